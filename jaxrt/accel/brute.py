@@ -1,0 +1,80 @@
+"""Brute force: every ray against every primitive. The oracle every other structure is tested against."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
+
+
+class BruteForce(AbstractAccel, strict=True):
+    """Tests primitives in chunks of `chunk` rows (padding rows never hit)."""
+
+    rows: jax.Array  # (n_chunks, chunk, 9)
+    ids: jax.Array  # (n_chunks, chunk) global ids, -1 for padding
+    n_triangles: int = eqx.field(static=True)
+    n_primitives: int = eqx.field(static=True)
+
+    def _chunk(self, rc, rows, ids, t_max):
+        is_sphere = ids >= self.n_triangles
+        hit, t, b1, b2 = jax.vmap(
+            lambda row, s: intersect_row(rc, row, s, t_max, self.has_triangles, self.has_spheres)
+        )(rows, is_sphere)
+        hit = hit & (ids >= 0)
+        t = jnp.where(hit, t, jnp.inf)
+        t_min = jnp.min(t)
+        # min then min over matching indices: cheaper than argmin on XLA:CPU; ties pick the lowest id.
+        big = jnp.iinfo(jnp.int32).max
+        best = jnp.min(jnp.where(hit & (t == t_min), ids, big))
+        sel = ids == best
+        pick = lambda x: jnp.sum(jnp.where(sel, x, 0.0))
+        return t_min, jnp.where(best == big, -1, best), pick(b1), pick(b2)
+
+    def closest_hit_counted(self, o, d, t_max):
+        rc = ray_constants(o, d)
+
+        def step(carry, chunk):
+            t_best, prim, b1, b2 = carry
+            t, p, u, v = self._chunk(rc, chunk[0], chunk[1], jnp.minimum(t_max, t_best))
+            better = t < t_best
+            return (jnp.where(better, t, t_best), jnp.where(better, p, prim), jnp.where(better, u, b1), jnp.where(better, v, b2)), None
+
+        init = (jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(-1, jnp.int32), jnp.float32(0), jnp.float32(0))
+        (t, prim, b1, b2), _ = jax.lax.scan(step, init, (self.rows, self.ids))
+        n = jnp.int32(self.n_primitives)
+        return Hit(t, prim, b1, b2), Counters(jnp.int32(self.rows.shape[0]), jnp.int32(0), n)
+
+    def any_hit(self, o, d, t_max):
+        rc = ray_constants(o, d)
+        n_chunks = self.rows.shape[0]
+
+        def cond(s):
+            i, found = s
+            return (i < n_chunks) & ~found
+
+        def body(s):
+            i, _ = s
+            t, _, _, _ = self._chunk(rc, self.rows[i], self.ids[i], t_max)
+            return i + 1, t < t_max
+
+        return jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.asarray(False)))[1]
+
+
+def build_brute(prims: PrimitiveRows, chunk: int = 2048) -> BruteForce:
+    """Host build: pad the rows to whole chunks (at least one chunk, so empty scenes work)."""
+    n = prims.count
+    chunk = max(1, min(chunk, max(n, 1)))
+    n_chunks = max(1, -(-n // chunk))
+    rows = np.zeros((n_chunks * chunk, prims.rows.shape[1]), np.float32)
+    ids = np.full(n_chunks * chunk, -1, np.int32)
+    rows[:n] = prims.rows
+    ids[:n] = np.arange(n, dtype=np.int32)
+    return BruteForce(
+        rows=jnp.asarray(rows.reshape(n_chunks, chunk, -1)),
+        ids=jnp.asarray(ids.reshape(n_chunks, chunk)),
+        n_triangles=prims.n_triangles,
+        n_primitives=n,
+    )

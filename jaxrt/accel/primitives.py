@@ -1,0 +1,124 @@
+"""The primitive table that every acceleration structure indexes, and the per-primitive test.
+
+Global primitive ids: triangles first (``0 .. n_triangles-1``), then spheres. Quads are stored as
+two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.geometry.sphere import intersect_sphere
+from jaxrt.geometry.triangle import WatertightRay, intersect_triangle, watertight_ray
+
+ROW_WIDTH = 9  # a triangle's three vertices; a sphere uses the first four floats
+
+
+class Hit(NamedTuple):
+    """Closest hit of one ray: distance, global primitive id (-1 on a miss) and barycentrics of v1, v2."""
+
+    t: jnp.ndarray
+    prim: jnp.ndarray
+    b1: jnp.ndarray
+    b2: jnp.ndarray
+
+
+class Counters(NamedTuple):
+    """Work done for one ray, for the cost model b*B + i*I: loop trips, box tests, primitive tests."""
+
+    steps: jnp.ndarray
+    box_tests: jnp.ndarray
+    prim_tests: jnp.ndarray
+
+
+def miss(dtype=jnp.float32) -> Hit:
+    return Hit(jnp.asarray(jnp.inf, dtype), jnp.asarray(-1, jnp.int32), jnp.asarray(0, dtype), jnp.asarray(0, dtype))
+
+
+class PrimitiveRows(NamedTuple):
+    """Host-side primitives as packed float32 rows, with their bounds (for the builds)."""
+
+    rows: np.ndarray  # (N, 9)
+    n_triangles: int
+    lo: np.ndarray  # (N, 3) float64
+    hi: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.rows)
+
+
+def pack_primitives(triangles: np.ndarray, spheres: np.ndarray) -> PrimitiveRows:
+    """Pack triangles `(T, 3, 3)` and spheres `(S, 4)` into rows with global ids and bounds."""
+    triangles = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
+    rows = np.zeros((len(triangles) + len(spheres), ROW_WIDTH), np.float32)
+    rows[: len(triangles)] = triangles.reshape(-1, 9)
+    rows[len(triangles) :, :4] = spheres
+    # Bounds of the float32 rows as traced, rounded outward so a float32 box always contains them.
+    t32 = rows[: len(triangles)].reshape(-1, 3, 3).astype(np.float64)
+    s32 = rows[len(triangles) :, :4].astype(np.float64)
+    lo = np.concatenate([t32.min(axis=1), s32[:, :3] - s32[:, 3:]], axis=0).astype(np.float32)
+    hi = np.concatenate([t32.max(axis=1), s32[:, :3] + s32[:, 3:]], axis=0).astype(np.float32)
+    lo = np.nextafter(lo, np.float32(-np.inf))
+    hi = np.nextafter(hi, np.float32(np.inf))
+    return PrimitiveRows(rows, len(triangles), lo, hi)
+
+
+class RayConstants(NamedTuple):
+    o: jnp.ndarray
+    d: jnp.ndarray
+    wt: WatertightRay
+
+
+def ray_constants(o, d) -> RayConstants:
+    return RayConstants(o, d, watertight_ray(o, d))
+
+
+def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, has_spheres: bool):
+    """Test one packed row. Types absent from the scene are skipped at trace time (static flags)."""
+    if has_triangles:
+        hit, t, b1, b2 = intersect_triangle(rc.wt, row, t_max)
+    if has_spheres:
+        s_hit, s_t = intersect_sphere(rc.o, rc.d, row, t_max)
+        if not has_triangles:
+            return s_hit, s_t, jnp.zeros_like(s_t), jnp.zeros_like(s_t)
+        hit = jnp.where(is_sphere, s_hit, hit)
+        t = jnp.where(is_sphere, s_t, t)
+        b1 = jnp.where(is_sphere, 0.0, b1)
+        b2 = jnp.where(is_sphere, 0.0, b2)
+    return hit, t, b1, b2
+
+
+class AbstractAccel(eqx.Module):
+    """Interface of every acceleration structure: per-ray searches (vmap them for batches).
+
+    Searches are `lax.while_loop`s and are not differentiated; the integrator re-evaluates the
+    found primitive loop-free ("search, then evaluate").
+    """
+
+    n_triangles: eqx.AbstractVar[int]
+    n_primitives: eqx.AbstractVar[int]
+
+    def closest_hit(self, o, d, t_max) -> Hit:
+        """Nearest hit with 0 < t < t_max of the ray `o + t d` (`o`, `d` of shape (3,), `d` unit)."""
+        return self.closest_hit_counted(o, d, t_max)[0]
+
+    def closest_hit_counted(self, o, d, t_max) -> tuple[Hit, Counters]:
+        raise NotImplementedError
+
+    def any_hit(self, o, d, t_max) -> jnp.ndarray:
+        """Whether anything is hit with 0 < t < t_max; stops at the first blocker."""
+        raise NotImplementedError
+
+    @property
+    def has_triangles(self) -> bool:
+        return self.n_triangles > 0
+
+    @property
+    def has_spheres(self) -> bool:
+        return self.n_primitives > self.n_triangles

@@ -1,0 +1,1 @@
+"""Geometry: transforms and bounds (numpy, host) and intersection kernels (jax, device)."""

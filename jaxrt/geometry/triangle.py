@@ -1,0 +1,98 @@
+"""Watertight ray-triangle intersection (Woop, Benthin, Wald 2013) and its differentiable re-evaluation.
+
+The search kernel works on scalars per ray (vmapped by the caller), so batched it operates on
+separate x/y/z arrays. Triangles are packed rows ``[v0 xyz, v1 xyz, v2 xyz]`` (9 floats).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+def _pick(k, a0, a1, a2):
+    return jnp.where(k == 0, a0, jnp.where(k == 1, a1, a2))
+
+
+class WatertightRay(NamedTuple):
+    """Per-ray constants of the watertight test: the permuted axes and shear."""
+
+    ox: jnp.ndarray
+    oy: jnp.ndarray
+    oz: jnp.ndarray
+    kx: jnp.ndarray
+    ky: jnp.ndarray
+    kz: jnp.ndarray
+    sx: jnp.ndarray
+    sy: jnp.ndarray
+    sz: jnp.ndarray
+
+
+def watertight_ray(o, d) -> WatertightRay:
+    """Precompute the shear for ray origin `o` and direction `d` (each `(3,)`)."""
+    ax, ay, az = jnp.abs(d[0]), jnp.abs(d[1]), jnp.abs(d[2])
+    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2))
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    dz = _pick(kz, d[0], d[1], d[2])
+    # Swap kx and ky when dz < 0 so the winding (and so the sign of det) is preserved.
+    kx, ky = jnp.where(dz < 0, ky, kx), jnp.where(dz < 0, kx, ky)
+    dx = _pick(kx, d[0], d[1], d[2])
+    dy = _pick(ky, d[0], d[1], d[2])
+    # |dz| is the largest component of a nonzero direction, so the division is safe.
+    sz = 1.0 / dz
+    return WatertightRay(o[0], o[1], o[2], kx, ky, kz, dx * sz, dy * sz, sz)
+
+
+def intersect_triangle(r: WatertightRay, row, t_max):
+    """Intersect one packed triangle `row` (9,). Returns (hit, t, b1, b2) with barycentrics of v1, v2.
+
+    Edges are shared exactly between neighbouring triangles (the edge functions depend only on the
+    edge's two vertices), and zero edge functions count as inside, so closed meshes do not leak.
+    """
+    ax, ay, az = row[0] - r.ox, row[1] - r.oy, row[2] - r.oz
+    bx, by, bz = row[3] - r.ox, row[4] - r.oy, row[5] - r.oz
+    cx, cy, cz = row[6] - r.ox, row[7] - r.oy, row[8] - r.oz
+    a_x, a_y, a_z = _pick(r.kx, ax, ay, az), _pick(r.ky, ax, ay, az), _pick(r.kz, ax, ay, az)
+    b_x, b_y, b_z = _pick(r.kx, bx, by, bz), _pick(r.ky, bx, by, bz), _pick(r.kz, bx, by, bz)
+    c_x, c_y, c_z = _pick(r.kx, cx, cy, cz), _pick(r.ky, cx, cy, cz), _pick(r.kz, cx, cy, cz)
+    ax_ = a_x - r.sx * a_z
+    ay_ = a_y - r.sy * a_z
+    bx_ = b_x - r.sx * b_z
+    by_ = b_y - r.sy * b_z
+    cx_ = c_x - r.sx * c_z
+    cy_ = c_y - r.sy * c_z
+    u = cx_ * by_ - cy_ * bx_
+    v = ax_ * cy_ - ay_ * cx_
+    w = bx_ * ay_ - by_ * ax_
+    inside = ((u >= 0) & (v >= 0) & (w >= 0)) | ((u <= 0) & (v <= 0) & (w <= 0))
+    det = u + v + w
+    t_scaled = (u * a_z + v * b_z + w * c_z) * r.sz
+    # Compare t*det against the range without dividing: sign-correct for both windings.
+    sgn = jnp.where(det < 0, -1.0, 1.0)
+    in_range = (t_scaled * sgn > 0) & (t_scaled * sgn < t_max * det * sgn)
+    hit = inside & (det != 0) & in_range
+    inv_det = 1.0 / jnp.where(det == 0, 1.0, det)
+    return hit, t_scaled * inv_det, v * inv_det, w * inv_det
+
+
+def evaluate_triangle(o, d, v0, v1, v2):
+    """Loop-free, differentiable re-evaluation of a known hit: (t, b1, b2, geometric normal).
+
+    `o, d, v*` are `(3,)`. Used after the search so that derivatives flow to the ray
+    (camera) and the shading inputs; the search itself is not differentiated.
+    """
+    e1 = v1 - v0
+    e2 = v2 - v0
+    n = jnp.cross(e1, e2)
+    denom = jnp.dot(n, d)
+    safe = jnp.where(denom == 0, 1.0, denom)
+    t = jnp.dot(n, v0 - o) / safe
+    p = o + t * d
+    # Barycentrics by areas of the sub-triangles, relative to the full (signed) area.
+    nn = jnp.dot(n, n)
+    nn = jnp.where(nn == 0, 1.0, nn)
+    b1 = jnp.dot(jnp.cross(p - v0, e2), n) / nn
+    b2 = jnp.dot(jnp.cross(e1, p - v0), n) / nn
+    return t, b1, b2, n

@@ -1,0 +1,1 @@
+"""Host-side I/O: EXR and PNG images, meshes."""

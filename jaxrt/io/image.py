@@ -1,0 +1,80 @@
+"""Images on disk: OpenEXR (float32, linear) and PNG previews (tone-mapped sRGB), written atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+from jaxrt.errors import JaxrtError
+
+
+def _atomic_write(path: str, write) -> None:
+    """Write through a temporary file in the same folder, then rename: readers never see half a file."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise JaxrtError(f"{path}: the output folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_exr(path: str, image: np.ndarray, *, extra_channels: dict | None = None, attributes: dict | None = None) -> None:
+    """Write `(H, W, 3)` linear radiance as float32 R, G, B (+ `extra_channels` of shape (H, W))."""
+    import OpenEXR
+
+    img = np.asarray(image, np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise JaxrtError(f"{path}: expected an image of shape (H, W, 3), got {img.shape}")
+    channels = {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate("RGB")}
+    for name, ch in (extra_channels or {}).items():
+        channels[name] = np.ascontiguousarray(np.asarray(ch, np.float32))
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header.update({k: str(v) for k, v in (attributes or {}).items()})
+
+    def write(tmp):
+        with OpenEXR.File(header, channels) as f:
+            f.write(tmp)
+
+    _atomic_write(path, write)
+
+
+def read_exr(path: str) -> tuple[np.ndarray, dict]:
+    """Read an EXR: (image (H, W, 3) float32, header dict). Other channels are in header['channels_data']."""
+    import OpenEXR
+
+    with OpenEXR.File(os.fspath(path), separate_channels=True) as f:
+        ch = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+        header = dict(f.header())
+    image = np.stack([ch.pop(c) for c in "RGB"], axis=-1).astype(np.float32)
+    header["channels_data"] = ch
+    return image, header
+
+
+def tonemap_srgb(image: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """Linear radiance -> 8-bit sRGB: exposure scale, clamp to [0, 1], sRGB transfer curve.
+
+    Non-finite values show as magenta so they cannot hide in a preview.
+    """
+    x = np.asarray(image, np.float64) * (2.0 ** exposure)
+    bad = ~np.isfinite(x).all(axis=-1)
+    x = np.clip(np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    out = np.round(srgb * 255).astype(np.uint8)
+    out[bad] = (255, 0, 255)
+    return out
+
+
+def write_png(path: str, image: np.ndarray, exposure: float = 0.0) -> None:
+    from PIL import Image
+
+    rgb = tonemap_srgb(image, exposure)
+    _atomic_write(path, lambda tmp: Image.fromarray(rgb, "RGB").save(tmp, format="PNG"))

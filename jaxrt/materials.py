@@ -1,0 +1,56 @@
+"""Whitted-style scattering: the BRDF evaluated for point lights, and the deterministic children
+(mirror reflection, Fresnel-weighted dielectric reflection and refraction) of a hit.
+
+All functions are loop-free and differentiable in the material parameters and directions.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxrt.geometry.ray import normalize, reflect
+
+
+def brdf_times_cos(kd, ks, exponent, n, wo, wi):
+    """f(wo, wi) * cos(theta_i) for Lambert + normalized Blinn-Phong; zero below the surface.
+
+    Blinn-Phong lobe ``ks * (e + 8) / (8 pi) * cos^e(theta_h)`` (Akenine-Moller et al.,
+    Real-Time Rendering): its energy stays bounded by ks for every exponent.
+    """
+    cos_i = jnp.dot(n, wi)
+    h = normalize(wo + wi)
+    cos_h = jnp.maximum(jnp.dot(n, h), 0.0)
+    # cos_h ** e written via exp/log, guarded so that neither cos_h = 0 nor e = 0 makes NaN.
+    safe = jnp.where(cos_h > 0, cos_h, 1.0)
+    lobe = jnp.where(cos_h > 0, jnp.exp(exponent * jnp.log(safe)), jnp.where(exponent == 0, 1.0, 0.0))
+    f = kd / jnp.pi + ks * ((exponent + 8.0) / (8.0 * jnp.pi)) * lobe
+    return jnp.where(cos_i > 0, f * cos_i, 0.0)
+
+
+def fresnel_dielectric(cos_i, eta):
+    """Unpolarized Fresnel reflectance; `eta` = n_transmitted / n_incident. Returns (F, cos_t)."""
+    sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
+    tir = sin2_t >= 1.0
+    cos_t = jnp.sqrt(jnp.where(tir, 0.0, 1.0 - sin2_t))
+    rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
+    rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
+    f = jnp.where(tir, 1.0, 0.5 * (rs * rs + rp * rp))
+    return f, cos_t
+
+
+def specular_children(d, n, entering, mirror, transmission, ior):
+    """Directions and weights of the reflected and refracted rays at a hit.
+
+    `n` faces the incoming ray (dot(d, n) <= 0). A dielectric reflects F * max(transmission) and
+    transmits (1 - F) * transmission / eta^2 (radiance is compressed entering a denser medium,
+    as in pbrt-v4 and Mitsuba 3).
+    """
+    cos_i = jnp.clip(-jnp.dot(d, n), 0.0, 1.0)
+    eta = jnp.where(entering, ior, 1.0 / ior)
+    f, cos_t = fresnel_dielectric(cos_i, eta)
+    glass = jnp.max(transmission)
+    w_reflect = mirror + f * glass
+    w_refract = jnp.where(glass > 0, (1.0 - f) * transmission / (eta * eta), 0.0)
+    d_reflect = reflect(d, n)
+    d_refract = normalize(d / eta + (cos_i / eta - cos_t) * n)
+    return d_reflect, w_reflect, d_refract, w_refract

@@ -1,0 +1,12 @@
+"""Scenes: description (builder API), file loading, flattening and compilation to arrays."""
+
+from jaxrt.scene.compile import CompiledScene, Features, SceneArrays, compile_scene
+from jaxrt.scene.description import (
+    Camera, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, RenderSettings, Scene, Sphere,
+)
+from jaxrt.scene.load import load_scene
+
+__all__ = [
+    "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
+    "Quad", "RenderSettings", "Scene", "SceneArrays", "Sphere", "compile_scene", "load_scene",
+]

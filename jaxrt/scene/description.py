@@ -1,0 +1,401 @@
+"""The scene description: plain Python dataclasses, validated, shared by files and the builder API.
+
+Every field is checked when an object is made; a scene loaded from a file reports errors with
+the file and key path (``scenes/x.toml: shapes[2].radius: expected a positive number``), one
+built in Python with ``<python>`` and the class and field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Union
+
+from jaxrt.errors import SceneError
+from jaxrt.scene import validate as v
+
+FOV_AXES = ("x", "y")
+
+
+class _Validated:
+    """Mixin: `_SPEC` maps each field to a validator; `__post_init__` runs them."""
+
+    _SPEC: ClassVar[dict[str, Any]] = {}
+
+    def __post_init__(self):
+        for name, check in self._SPEC.items():
+            object.__setattr__(self, name, check(getattr(self, name), f"<python>: {type(self).__name__}.{name}"))
+        self._check(f"<python>: {type(self).__name__}")
+
+    def _check(self, where: str) -> None:
+        """Cross-field checks; `where` names the object."""
+
+    @classmethod
+    def from_dict(cls, d, where: str, **extra):
+        """Build from a parsed table; unknown and missing keys are reported with `where.key`."""
+        if not isinstance(d, dict):
+            raise SceneError(where, f"expected a table, got {type(d).__name__} {d!r}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        known = set(cls._SPEC)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SceneError(f"{where}.{unknown[0]}", f"unknown key; expected one of {', '.join(sorted(known))}")
+        kwargs = dict(extra)
+        for name in known:
+            f = fields[name]
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            if name not in d:
+                if required:
+                    raise SceneError(f"{where}.{name}", "missing required key")
+                continue
+            kwargs[name] = cls._SPEC[name](d[name], f"{where}.{name}")
+        try:
+            obj = cls.__new__(cls)
+            for name, f in fields.items():
+                if name in kwargs:
+                    value = kwargs[name]
+                elif f.default is not dataclasses.MISSING:
+                    value = f.default
+                else:
+                    value = f.default_factory()
+                object.__setattr__(obj, name, value)
+        except Exception as e:  # pragma: no cover - defensive
+            raise SceneError(where, str(e)) from e
+        obj._check(where)
+        return obj
+
+
+@dataclass(frozen=True)
+class Camera(_Validated):
+    """Pinhole camera. `fov` is the full field of view in degrees along image axis `fov_axis`."""
+
+    position: tuple = (0.0, 0.0, 5.0)
+    look_at: tuple = (0.0, 0.0, 0.0)
+    up: tuple = (0.0, 1.0, 0.0)
+    fov: float = 40.0
+    fov_axis: str = "y"
+    width: int = 320
+    height: int = 240
+
+    _SPEC: ClassVar = dict(
+        position=v.vec3, look_at=v.vec3, up=v.direction3,
+        fov=lambda x, w: v.number(x, w, positive=True, maximum=179.0),
+        fov_axis=v.choice(FOV_AXES),
+        width=lambda x, w: v.integer(x, w, minimum=1),
+        height=lambda x, w: v.integer(x, w, minimum=1),
+    )
+
+    def _check(self, where):
+        f = [b - a for a, b in zip(self.position, self.look_at)]
+        if math.sqrt(sum(c * c for c in f)) == 0:
+            raise SceneError(f"{where}.look_at", "must differ from position")
+        cross = (f[1] * self.up[2] - f[2] * self.up[1], f[2] * self.up[0] - f[0] * self.up[2], f[0] * self.up[1] - f[1] * self.up[0])
+        if math.sqrt(sum(c * c for c in cross)) <= 1e-9 * math.sqrt(sum(c * c for c in f)) * math.sqrt(sum(c * c for c in self.up)):
+            raise SceneError(f"{where}.up", "must not be parallel to the viewing direction (look_at - position)")
+
+
+@dataclass(frozen=True)
+class Material(_Validated):
+    """Whitted-style material; all colors are linear RGB reflectances in [0, 1] (emission is radiance).
+
+    * ``diffuse``: Lambertian albedo (BRDF albedo / pi).
+    * ``specular`` and ``exponent``: normalized Blinn-Phong highlight from point lights,
+      BRDF ``specular * (exponent + 8) / (8 pi) * cos^exponent(theta_h)``.
+    * ``mirror``: perfect mirror reflectance (a reflected ray).
+    * ``transmission`` and ``ior``: dielectric; Fresnel-weighted reflected and refracted rays.
+    * ``emission``: emitted radiance, seen by camera and secondary rays.
+    """
+
+    diffuse: tuple = (0.8, 0.8, 0.8)
+    specular: tuple = (0.0, 0.0, 0.0)
+    exponent: float = 32.0
+    mirror: tuple = (0.0, 0.0, 0.0)
+    transmission: tuple = (0.0, 0.0, 0.0)
+    ior: float = 1.5
+    emission: tuple = (0.0, 0.0, 0.0)
+
+    _SPEC: ClassVar = dict(
+        diffuse=v.color, specular=v.color,
+        exponent=lambda x, w: v.number(x, w, minimum=0.0),
+        mirror=v.color, transmission=v.color,
+        ior=lambda x, w: v.number(x, w, positive=True),
+        emission=v.color,
+    )
+
+    def _check(self, where):
+        for c, name in enumerate("RGB"):
+            total = self.diffuse[c] + self.specular[c] + self.mirror[c] + self.transmission[c]
+            if total > 1.0 + 1e-6:
+                raise SceneError(where, f"diffuse + specular + mirror + transmission is {total:g} in channel {name}; "
+                                 "it must be <= 1 or the material creates energy")
+
+    @property
+    def is_dielectric(self) -> bool:
+        return any(t > 0 for t in self.transmission)
+
+
+@dataclass(frozen=True)
+class PointLight(_Validated):
+    """Isotropic point light; `intensity` in W/sr per channel (radiance falls off as 1/r^2)."""
+
+    position: tuple = (0.0, 5.0, 0.0)
+    intensity: tuple = (10.0, 10.0, 10.0)
+    _SPEC: ClassVar = dict(position=v.vec3, intensity=v.color)
+
+
+def _transform_step(step, where):
+    if not isinstance(step, dict) or len(step) != 1:
+        raise SceneError(where, f"expected a table with exactly one of translate, rotate, scale, matrix; got {step!r}")
+    (kind, value), = step.items()
+    w = f"{where}.{kind}"
+    if kind == "translate":
+        return {"translate": v.vec3(value, w)}
+    if kind == "scale":
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            s = v.number(value, w)
+            value = (s, s, s)
+        s3 = v.vec3(value, w)
+        if any(c == 0 for c in s3):
+            raise SceneError(w, f"scale factors must be nonzero, got {value!r}")
+        return {"scale": s3}
+    if kind == "rotate":
+        if not isinstance(value, dict) or set(value) != {"axis", "degrees"}:
+            raise SceneError(w, f"expected a table {{axis = [x, y, z], degrees = angle}}, got {value!r}")
+        return {"rotate": {"axis": v.direction3(value["axis"], f"{w}.axis"), "degrees": v.number(value["degrees"], f"{w}.degrees")}}
+    if kind == "matrix":
+        if not isinstance(value, (list, tuple)) or len(value) not in (3, 4):
+            raise SceneError(w, "expected 3 or 4 rows of 4 numbers (an affine matrix, row-major)")
+        rows = [v.vector(4)(r, f"{w}[{i}]") for i, r in enumerate(value)]
+        if len(rows) == 4 and rows[3] != (0.0, 0.0, 0.0, 1.0):
+            raise SceneError(f"{w}[3]", f"the last row of an affine matrix must be [0, 0, 0, 1], got {list(rows[3])}")
+        lin = [r[:3] for r in rows[:3]]
+        det = (lin[0][0] * (lin[1][1] * lin[2][2] - lin[1][2] * lin[2][1])
+               - lin[0][1] * (lin[1][0] * lin[2][2] - lin[1][2] * lin[2][0])
+               + lin[0][2] * (lin[1][0] * lin[2][1] - lin[1][1] * lin[2][0]))
+        if det == 0:
+            raise SceneError(w, "the matrix is singular")
+        return {"matrix": tuple(rows[:3])}
+    raise SceneError(w, "unknown transform; expected translate, rotate, scale or matrix")
+
+
+def transform_list(value, where):
+    if not isinstance(value, (list, tuple)):
+        raise SceneError(where, f"expected a list of transform steps, got {value!r}")
+    return tuple(_transform_step(s, f"{where}[{i}]") for i, s in enumerate(value))
+
+
+_material_ref = v.optional(v.string)
+
+
+@dataclass(frozen=True)
+class Sphere(_Validated):
+    center: tuple = (0.0, 0.0, 0.0)
+    radius: float = 1.0
+    material: str | None = None
+    transform: tuple = ()
+    _SPEC: ClassVar = dict(center=v.vec3, radius=lambda x, w: v.number(x, w, positive=True), material=_material_ref,
+                           transform=transform_list)
+
+
+@dataclass(frozen=True)
+class Quad(_Validated):
+    """Parallelogram ``corner + s * edge_u + t * edge_v``, s, t in [0, 1]; normal along edge_u x edge_v."""
+
+    corner: tuple = (0.0, 0.0, 0.0)
+    edge_u: tuple = (1.0, 0.0, 0.0)
+    edge_v: tuple = (0.0, 0.0, 1.0)
+    material: str | None = None
+    transform: tuple = ()
+    _SPEC: ClassVar = dict(corner=v.vec3, edge_u=v.direction3, edge_v=v.direction3, material=_material_ref,
+                           transform=transform_list)
+
+    def _check(self, where):
+        u, w = self.edge_u, self.edge_v
+        cross = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
+        if math.sqrt(sum(c * c for c in cross)) == 0:
+            raise SceneError(f"{where}.edge_v", "edge_u and edge_v are parallel: the quad has no area")
+
+
+@dataclass(frozen=True)
+class MeshAsset(_Validated):
+    """A triangle mesh, from a file (OBJ, PLY, STL, ... through trimesh) or given inline.
+
+    `file` is relative to the scene file. `smooth` interpolates vertex normals for shading.
+    """
+
+    file: str | None = None
+    vertices: tuple | None = None
+    faces: tuple | None = None
+    smooth: bool = False
+    _SPEC: ClassVar = dict(file=v.optional(v.string), vertices=v.optional(lambda x, w: _rows(x, w, 3, float)),
+                           faces=v.optional(lambda x, w: _rows(x, w, 3, int)), smooth=v.boolean)
+
+    def _check(self, where):
+        if (self.file is None) == (self.vertices is None):
+            raise SceneError(where, "give exactly one of `file` or `vertices` (with `faces`)")
+        if (self.vertices is None) != (self.faces is None):
+            raise SceneError(where, "`vertices` and `faces` go together")
+        if self.faces is not None:
+            n = len(self.vertices)
+            for i, f in enumerate(self.faces):
+                if any(k < 0 or k >= n for k in f):
+                    raise SceneError(f"{where}.faces[{i}]", f"vertex index out of range 0..{n - 1}: {list(f)}")
+
+
+def _rows(value, where, width, kind):
+    if not isinstance(value, (list, tuple)):
+        raise SceneError(where, f"expected a list of rows of {width}")
+    check = v.vector(width) if kind is float else (lambda r, w: tuple(v.integer(k, f"{w}[{j}]") for j, k in enumerate(_len(r, w, width))))
+    return tuple(check(r, f"{where}[{i}]") for i, r in enumerate(value))
+
+
+def _len(r, where, width):
+    if not isinstance(r, (list, tuple)) or len(r) != width:
+        raise SceneError(where, f"expected a list of {width} integers, got {r!r}")
+    return r
+
+
+@dataclass(frozen=True)
+class MeshInstance(_Validated):
+    """One placement of a mesh asset (by name); several instances share one asset."""
+
+    mesh: str = ""
+    material: str | None = None
+    transform: tuple = ()
+    _SPEC: ClassVar = dict(mesh=v.string, material=_material_ref, transform=transform_list)
+
+
+@dataclass(frozen=True)
+class Group(_Validated):
+    """A transformed group; children without a material take the group's."""
+
+    children: tuple = ()
+    material: str | None = None
+    transform: tuple = ()
+    _SPEC: ClassVar = dict(children=lambda x, w: _shapes(x, w), material=_material_ref, transform=transform_list)
+
+
+Shape = Union[Sphere, Quad, MeshInstance, Group]
+SHAPE_TYPES = {"sphere": Sphere, "quad": Quad, "mesh": MeshInstance, "group": Group}
+
+
+def _shape(d, where):
+    if isinstance(d, (Sphere, Quad, MeshInstance, Group)):
+        return d
+    if not isinstance(d, dict):
+        raise SceneError(where, f"expected a shape table, got {type(d).__name__}")
+    if "type" not in d:
+        raise SceneError(f"{where}.type", f"missing required key; expected one of {', '.join(SHAPE_TYPES)}")
+    kind = v.choice(tuple(SHAPE_TYPES))(d["type"], f"{where}.type")
+    return SHAPE_TYPES[kind].from_dict({k: x for k, x in d.items() if k != "type"}, where)
+
+
+def _shapes(value, where):
+    if not isinstance(value, (list, tuple)):
+        raise SceneError(where, "expected a list of shapes")
+    return tuple(_shape(s, f"{where}[{i}]") for i, s in enumerate(value))
+
+
+def _lights(value, where):
+    if not isinstance(value, (list, tuple)):
+        raise SceneError(where, "expected a list of lights")
+    out = []
+    for i, d in enumerate(value):
+        w = f"{where}[{i}]"
+        if isinstance(d, PointLight):
+            out.append(d)
+            continue
+        if not isinstance(d, dict):
+            raise SceneError(w, "expected a light table")
+        kind = v.choice(("point",))(d.get("type", "point"), f"{w}.type")
+        del kind
+        out.append(PointLight.from_dict({k: x for k, x in d.items() if k != "type"}, w))
+    return tuple(out)
+
+
+def _table_of(cls):
+    def check(value, where):
+        if not isinstance(value, dict):
+            raise SceneError(where, f"expected a table of named {cls.__name__} entries")
+        return {k: (x if isinstance(x, cls) else cls.from_dict(x, f"{where}.{k}")) for k, x in value.items()}
+
+    return check
+
+
+ACCEL_NAMES = ("bvh", "brute")
+BVH_SPLITS = ("sah", "midpoint", "median")
+
+
+@dataclass(frozen=True)
+class RenderSettings(_Validated):
+    """How to render: samples per pixel, recursion limits, the acceleration structure."""
+
+    spp: int = 4
+    max_depth: int = 5
+    min_throughput: float = 1e-3
+    accel: str = "bvh"
+    bvh_split: str = "sah"
+    bvh_leaf_size: int = 4
+    tile_size: int = 32
+    _SPEC: ClassVar = dict(
+        spp=lambda x, w: v.integer(x, w, minimum=1),
+        max_depth=lambda x, w: v.integer(x, w, minimum=1),
+        min_throughput=lambda x, w: v.number(x, w, minimum=0.0),
+        accel=v.choice(ACCEL_NAMES),
+        bvh_split=v.choice(BVH_SPLITS),
+        bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1),
+        tile_size=lambda x, w: v.integer(x, w, minimum=1),
+    )
+
+
+@dataclass(frozen=True)
+class Scene(_Validated):
+    """A whole scene. `source` is the file it came from (for messages and relative mesh paths)."""
+
+    camera: Camera = field(default_factory=Camera)
+    render: RenderSettings = field(default_factory=RenderSettings)
+    background: tuple = (0.0, 0.0, 0.0)
+    materials: dict = field(default_factory=dict)
+    meshes: dict = field(default_factory=dict)
+    lights: tuple = ()
+    shapes: tuple = ()
+    source: str = "<python>"
+
+    _SPEC: ClassVar = dict(
+        camera=lambda x, w: x if isinstance(x, Camera) else Camera.from_dict(x, w),
+        render=lambda x, w: x if isinstance(x, RenderSettings) else RenderSettings.from_dict(x, w),
+        background=v.color,
+        materials=_table_of(Material),
+        meshes=_table_of(MeshAsset),
+        lights=_lights,
+        shapes=_shapes,
+    )
+
+    def __post_init__(self):
+        for name, check in self._SPEC.items():
+            object.__setattr__(self, name, check(getattr(self, name), f"{self.source}: {name}"))
+        self._check(self.source)
+
+    def _check(self, where):
+        if not self.shapes:
+            raise SceneError(f"{where}: shapes", "the scene is empty; add at least one shape")
+
+        def walk(shapes, path, inherited):
+            for i, s in enumerate(shapes):
+                p = f"{path}[{i}]"
+                mat = s.material if s.material is not None else inherited
+                if mat is not None and mat not in self.materials:
+                    raise SceneError(f"{where}: {p}.material", f"no material named {mat!r}; defined: {sorted(self.materials) or 'none'}")
+                if isinstance(s, Group):
+                    walk(s.children, f"{p}.children", mat)
+                    continue
+                if mat is None:
+                    raise SceneError(f"{where}: {p}.material", "missing: give the shape (or an enclosing group) a material")
+                if isinstance(s, MeshInstance) and s.mesh not in self.meshes:
+                    raise SceneError(f"{where}: {p}.mesh", f"no mesh named {s.mesh!r} in [meshes]; defined: {sorted(self.meshes) or 'none'}")
+
+        walk(self.shapes, "shapes", None)
+
+    def replace(self, **changes) -> "Scene":
+        return dataclasses.replace(self, **changes)
