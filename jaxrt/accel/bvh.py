@@ -60,7 +60,8 @@ class BVH(AbstractAccel, strict=True):
                 r = jnp.minimum(leaf[0] + k, n_rows - 1)
                 gid = self.ids[r]
                 hit, tk, u, v = intersect_row(rc, self.rows[r], gid >= self.n_triangles, t, self.has_triangles, self.has_spheres)
-                better = valid & hit & (tk < t)
+                # exact ties (rays through shared vertices) go to the lowest id, as in brute force
+                better = valid & hit & ((tk < t) | ((tk == t) & (gid < prim)))
                 t = jnp.where(better, tk, t)
                 prim = jnp.where(better, gid, prim)
                 b1 = jnp.where(better, u, b1)

@@ -81,6 +81,9 @@ def ray_constants(o, d) -> RayConstants:
 
 def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, has_spheres: bool):
     """Test one packed row. Types absent from the scene are skipped at trace time (static flags)."""
+    if not (has_triangles or has_spheres):  # empty scene: nothing to hit
+        f = jnp.zeros_like(row[0])
+        return jnp.zeros(f.shape, bool), f + jnp.inf, f, f
     if has_triangles:
         hit, t, b1, b2 = intersect_triangle(rc.wt, row, t_max)
     if has_spheres:

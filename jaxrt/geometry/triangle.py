@@ -15,6 +15,18 @@ def _pick(k, a0, a1, a2):
     return jnp.where(k == 0, a0, jnp.where(k == 1, a1, a2))
 
 
+def _edge(px, py, qx, qy):
+    """Twice the 2D edge function ``px*qy - py*qx``, written so that ``_edge(q, p) == -_edge(p, q)`` exactly.
+
+    XLA:CPU contracts ``a*b - c*d`` into an FMA, which rounds the two products differently, so the
+    plain form is not antisymmetric and a ray through a shared edge can miss both neighbours
+    (measured: 23 of 4000 rays leaked through an icosphere). Swapping p and q swaps the two
+    bracketed terms of this form, whatever the compiler fuses, and IEEE subtraction is exactly
+    antisymmetric.
+    """
+    return (px * qy - py * qx) - (py * qx - px * qy)
+
+
 class WatertightRay(NamedTuple):
     """Per-ray constants of the watertight test: the permuted axes and shear."""
 
@@ -49,7 +61,8 @@ def intersect_triangle(r: WatertightRay, row, t_max):
     """Intersect one packed triangle `row` (9,). Returns (hit, t, b1, b2) with barycentrics of v1, v2.
 
     Edges are shared exactly between neighbouring triangles (the edge functions depend only on the
-    edge's two vertices), and zero edge functions count as inside, so closed meshes do not leak.
+    edge's two vertices and are exactly antisymmetric, see `_edge`), and zero edge functions count
+    as inside, so closed meshes do not leak.
     """
     ax, ay, az = row[0] - r.ox, row[1] - r.oy, row[2] - r.oz
     bx, by, bz = row[3] - r.ox, row[4] - r.oy, row[5] - r.oz
@@ -63,9 +76,9 @@ def intersect_triangle(r: WatertightRay, row, t_max):
     by_ = b_y - r.sy * b_z
     cx_ = c_x - r.sx * c_z
     cy_ = c_y - r.sy * c_z
-    u = cx_ * by_ - cy_ * bx_
-    v = ax_ * cy_ - ay_ * cx_
-    w = bx_ * ay_ - by_ * ax_
+    u = _edge(cx_, cy_, bx_, by_)
+    v = _edge(ax_, ay_, cx_, cy_)
+    w = _edge(bx_, by_, ax_, ay_)
     inside = ((u >= 0) & (v >= 0) & (w >= 0)) | ((u <= 0) & (v <= 0) & (w <= 0))
     det = u + v + w
     t_scaled = (u * a_z + v * b_z + w * c_z) * r.sz

@@ -100,8 +100,9 @@ class Material(_Validated):
     """Whitted-style material; all colors are linear RGB reflectances in [0, 1] (emission is radiance).
 
     * ``diffuse``: Lambertian albedo (BRDF albedo / pi).
-    * ``specular`` and ``exponent``: normalized Blinn-Phong highlight from point lights,
-      BRDF ``specular * (exponent + 8) / (8 pi) * cos^exponent(theta_h)``.
+    * ``specular`` and ``exponent``: normalized Phong highlight from point lights,
+      BRDF ``specular * (exponent + 2) / (2 pi) * cos^exponent(alpha)``, alpha the angle to
+      the mirror direction (energy conserving: albedo <= specular).
     * ``mirror``: perfect mirror reflectance (a reflected ray).
     * ``transmission`` and ``ior``: dielectric; Fresnel-weighted reflected and refracted rays.
     * ``emission``: emitted radiance, seen by camera and secondary rays.

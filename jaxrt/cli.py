@@ -1,0 +1,117 @@
+"""Command line: ``jaxrt render [SCENE] -o OUT.exr --spp N --seed S --width W --height H``.
+
+Errors in the input are printed as one line naming the file and key, with exit status 2 and no
+output written. Ctrl-C during a render writes the finished tiles as an EXR marked partial
+(header attribute ``jaxrt_partial = 1``) and exits with status 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+EXIT_INPUT_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxrt", description="A functional ray tracer in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("render", help="render a scene file (or the built-in default scene) to EXR + PNG")
+    r.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
+    r.add_argument("-o", "--output", default="render.exr", help="output EXR path (default: render.exr); "
+                   "a PNG preview is written beside it")
+    r.add_argument("--spp", type=int, help="samples per pixel (default: the scene's [render] spp)")
+    r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0); one seed gives one image bit for bit")
+    r.add_argument("--width", type=int, help="image width in pixels (default: the scene's camera)")
+    r.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
+    r.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
+    r.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
+    r.add_argument("--accel", choices=("bvh", "brute"), help="acceleration structure (default: the scene's, else bvh)")
+    r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
+    r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
+    r.add_argument("--no-png", action="store_true", help="write only the EXR")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _positive(name, value):
+    from jaxrt.errors import JaxrtError
+
+    if value is not None and value < 1:
+        raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
+
+
+def _render(args) -> int:
+    import jax
+    import numpy as np
+
+    import jaxrt
+    from jaxrt.errors import JaxrtError
+
+    for name in ("spp", "width", "height", "max-depth", "tile-size"):
+        _positive(name, getattr(args, name.replace("-", "_")))
+    if args.min_throughput is not None and not (args.min_throughput >= 0):
+        raise JaxrtError(f"--min-throughput: expected a number >= 0, got {args.min_throughput}")
+    out = args.output
+    if not out.lower().endswith(".exr"):
+        raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {out!r}")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise JaxrtError(f"-o/--output: the folder {folder} does not exist")
+    png = None if args.no_png else os.path.splitext(out)[0] + ".png"
+
+    scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
+    settings = scene.render
+    compiled = jaxrt.compile_scene(scene, accel=args.accel, width=args.width, height=args.height)
+    options = jaxrt.RenderOptions(
+        spp=args.spp or settings.spp,
+        max_depth=args.max_depth or settings.max_depth,
+        min_throughput=settings.min_throughput if args.min_throughput is None else args.min_throughput,
+        tile_size=args.tile_size or settings.tile_size,
+    )
+    cam = compiled.camera
+    key = jax.random.key(args.seed)
+    result = jaxrt.render_tiles(compiled.arrays, cam, key, options, progress=not args.no_progress)
+    attributes = {
+        "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
+        "jaxrt_spp": options.spp, "jaxrt_partial": int(not result.complete),
+        "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}",
+    }
+    jaxrt.write_exr(out, result.image, attributes=attributes)
+    if png:
+        jaxrt.write_png(png, result.image, args.exposure)
+    samples = int(result.done.sum()) * options.spp
+    rate = samples / max(result.render_seconds, 1e-9) / 1e6
+    written = out + (f" and {png}" if png else "")
+    if result.interrupted:
+        print(f"jaxrt: interrupted after {result.tiles_done}/{result.tiles_total} tiles; "
+              f"wrote the finished tiles to {written} (marked partial)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finite = bool(np.isfinite(result.image).all())
+    print(f"{cam.width}x{cam.height}, {options.spp} spp, accel {compiled.arrays.accel.__class__.__name__}: "
+          f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
+          f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
+          + ("" if finite else "  WARNING: the image has non-finite pixels"))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from jaxrt.errors import JaxrtError
+
+    try:
+        if args.command == "render":
+            return _render(args)
+    except JaxrtError as e:
+        print(f"jaxrt: error: {e}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except KeyboardInterrupt:
+        print("jaxrt: interrupted before rendering began; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
