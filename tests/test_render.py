@@ -1,0 +1,323 @@
+"""Renders against closed-form radiance, predicted image positions, analytic series, and themselves
+(determinism, tiling, interrupts, derivatives)."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt.integrator import trace
+from jaxrt.sampling.keys import sample_uniforms
+
+from conftest import REPO
+
+
+def small_options(**kw):
+    return jaxrt.RenderOptions(**{"spp": 1, "tile_size": 16, **kw})
+
+
+# ---------------------------------------------------------------- camera model, independent numpy
+
+
+def np_camera_ray(cam: jaxrt.Camera, x, y):
+    """float64 reference of the documented pixel convention (row 0 at the top, +x to the right)."""
+    pos, at, up = (np.asarray(v, np.float64) for v in (cam.position, cam.look_at, cam.up))
+    f = (at - pos) / np.linalg.norm(at - pos)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = np.tan(np.deg2rad(cam.fov) / 2)
+    tx, ty = (t * cam.width / cam.height, t) if cam.fov_axis == "y" else (t, t * cam.height / cam.width)
+    sx = (2 * x / cam.width - 1) * tx
+    sy = (1 - 2 * y / cam.height) * ty
+    d = f + sx[..., None] * r + sy[..., None] * u
+    return pos, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def np_project(cam: jaxrt.Camera, p):
+    pos, at, up = (np.asarray(v, np.float64) for v in (cam.position, cam.look_at, cam.up))
+    f = (at - pos) / np.linalg.norm(at - pos)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = np.tan(np.deg2rad(cam.fov) / 2)
+    tx, ty = (t * cam.width / cam.height, t) if cam.fov_axis == "y" else (t, t * cam.height / cam.width)
+    q = np.asarray(p) - pos
+    return (q @ r / (q @ f) / tx + 1) * cam.width / 2, (1 - q @ u / (q @ f) / ty) * cam.height / 2
+
+
+def blob_centroid(image):
+    w = image.sum(axis=-1)
+    ys, xs = np.mgrid[: w.shape[0], : w.shape[1]]
+    return (w * (xs + 0.5)).sum() / w.sum(), (w * (ys + 0.5)).sum() / w.sum()
+
+
+# ---------------------------------------------------------------- radiometry
+
+
+def test_diffuse_quad_under_point_light_matches_closed_form(key):
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "quad_point_light.toml"))
+    c = jaxrt.compile_scene(scene)
+    spp = 16
+    img = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, small_options(spp=spp)))
+    cam, light = scene.camera, scene.lights[0]
+    albedo, intensity = 0.5, light.intensity[0]
+    lp = np.asarray(light.position)
+
+    def radiance(x, y):
+        o, d = np_camera_ray(cam, x, y)
+        t = -o[1] / d[..., 1]
+        p = o + t[..., None] * d
+        inside = (np.abs(p[..., 0]) <= 1) & (np.abs(p[..., 2]) <= 1)
+        to_l = lp - p
+        r2 = np.sum(to_l**2, -1)
+        cos = to_l[..., 1] / np.sqrt(r2)
+        return np.where(inside, albedo / np.pi * intensity * cos / r2, 0.0)
+
+    # (1) the same film samples the renderer used (documented key derivation): float32 vs float64 only
+    h, w = cam.height, cam.width
+    pid = np.arange(h * w)
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_uniforms(key, p, s, 2))(jnp.arange(spp)))(pid))
+    xs = (pid % w)[:, None] + u[..., 0]
+    ys = (pid // w)[:, None] + u[..., 1]
+    same = radiance(xs, ys).mean(axis=1).reshape(h, w)
+    interior = same > 0.05 * same.max()
+    np.testing.assert_allclose(img[..., 0][interior], same[interior], rtol=1e-3)
+    # (2) converged: against the pixel integral (64 x 64 stratified points per pixel), image mean within 1%
+    g = (np.arange(64) + 0.5) / 64
+    gx, gy = np.meshgrid(g, g)
+    exact = np.array([[radiance(i + gx, j + gy).mean() for i in range(w)] for j in range(h)])
+    assert abs(img[..., 0].mean() / exact.mean() - 1) < 0.01
+    np.testing.assert_allclose(img[..., 0], img[..., 1])
+
+
+def test_mirror_shows_reflection_at_predicted_position(key):
+    cam = jaxrt.Camera(position=(0.0, 0.0, 4.0), look_at=(0.0, 0.0, 0.0), fov=40.0, width=64, height=48)
+    scene = jaxrt.Scene(
+        camera=cam,
+        materials={"mirror": jaxrt.Material(diffuse=0.0, mirror=1.0), "lamp": jaxrt.Material(diffuse=0.0, emission=1.0)},
+        shapes=(jaxrt.Quad(corner=(-10, -10, 0), edge_u=(20, 0, 0), edge_v=(0, 20, 0), material="mirror"),
+                # behind the camera: visible only in the mirror z = 0, as its image at z = -5
+                jaxrt.Sphere(center=(0.6, 0.35, 5.0), radius=0.08, material="lamp")),
+    )
+    c = jaxrt.compile_scene(scene)
+    img = np.asarray(jaxrt.render(c.arrays, c.camera, key, small_options(spp=16, max_depth=2)))
+    x, y = np_project(cam, np.array([0.6, 0.35, -5.0]))
+    cx, cy = blob_centroid(img)
+    assert abs(cx - x) < 0.25 and abs(cy - y) < 0.25, ((cx, cy), (x, y))
+    # with max_depth 1 the mirror's reflection is not traced: nothing is visible
+    img1 = np.asarray(jaxrt.render(c.arrays, c.camera, key, small_options(max_depth=1)))
+    assert img1.max() == 0.0
+
+
+def test_transform_hierarchy_places_object_at_predicted_position(key):
+    cam = jaxrt.Camera(position=(0.0, 0.0, 6.0), look_at=(0.0, 0.0, 0.0), fov=45.0, width=64, height=64)
+    leaf = jaxrt.Sphere(center=(0.5, 0.0, 0.0), radius=0.1, transform=({"scale": 1.5},))
+    mid = jaxrt.Group(transform=({"rotate": {"axis": (0, 0, 1), "degrees": 90.0}}, {"translate": (0.0, 0.0, 1.0)}), children=(leaf,))
+    top = jaxrt.Group(material="lamp", transform=({"translate": (-0.8, -0.3, 0.0)},), children=(mid,))
+    scene = jaxrt.Scene(camera=cam, materials={"lamp": jaxrt.Material(diffuse=0.0, emission=1.0)}, shapes=(top,))
+    c = jaxrt.compile_scene(scene)
+    img = np.asarray(jaxrt.render(c.arrays, c.camera, key, small_options(spp=16)))
+    # by hand: scale 1.5 -> (0.75, 0, 0); rotate 90 deg about z -> (0, 0.75, 0); + (0, 0, 1); + (-0.8, -0.3, 0)
+    world = np.array([-0.8, 0.45, 1.0])
+    x, y = np_project(cam, world)
+    cx, cy = blob_centroid(img)
+    assert abs(cx - x) < 0.25 and abs(cy - y) < 0.25, ((cx, cy), (x, y))
+    # the image of the sphere (radius 0.15 after scaling) covers the predicted area in pixels
+    area = (img[..., 0] > 0).sum()
+    focal = cam.height / 2 / np.tan(np.deg2rad(cam.fov) / 2)
+    predicted = np.pi * (0.15 * focal / (6.0 - 1.0)) ** 2
+    assert abs(img[..., 0].sum() / predicted - 1) < 0.1 and area > 0.8 * predicted
+
+
+def _center_ray_radiance(scene, **kw):
+    c = jaxrt.compile_scene(scene)
+    o, d = jnp.array([0.0, 0.0, 0.0]), jnp.array([0.0, 0.0, -1.0])
+    return float(jax.jit(lambda s: trace(s, o, d, **kw))(c.arrays)[0])
+
+
+@pytest.mark.parametrize("max_depth,min_throughput", [(5, 0.0), (64, 0.01), (64, 0.2), (1, 0.0)])
+def test_adaptive_depth_control_truncates_the_mirror_series(max_depth, min_throughput):
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "hall_of_mirrors.toml"))
+    r, le = 0.8, 0.1
+    # interactions at depths k = 0, 1, ... with throughput r^k; a child is traced while
+    # k < max_depth and r^k > min_throughput
+    k = 0
+    while k + 1 < max_depth and r ** (k + 1) > min_throughput:
+        k += 1
+    expected = le * sum(r**j for j in range(k + 1))
+    got = _center_ray_radiance(scene, max_depth=max_depth, min_throughput=min_throughput)
+    assert got == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("max_depth", [3, 5, 9])
+def test_glass_slab_follows_both_fresnel_branches(max_depth):
+    """Whitted's two rays per hit: transmission through a slab is (1-F)^2 * sum F^(2j) at normal incidence."""
+    n = 1.5
+    box = jaxrt.MeshAsset(vertices=((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)),
+                          faces=((0, 2, 1), (0, 3, 2), (4, 5, 6), (4, 6, 7), (0, 1, 5), (0, 5, 4), (3, 7, 6), (3, 6, 2),
+                                 (0, 4, 7), (0, 7, 3), (1, 2, 6), (1, 6, 5)))
+    scene = jaxrt.Scene(
+        materials={"glass": jaxrt.Material(diffuse=0.0, transmission=1.0, ior=n), "lamp": jaxrt.Material(diffuse=0.0, emission=1.0)},
+        meshes={"box": box},
+        shapes=(jaxrt.MeshInstance(mesh="box", material="glass",
+                                   transform=({"translate": (-0.5, -0.5, 0.0)}, {"scale": (10.0, 10.0, 0.5)}, {"translate": (0.0, 0.0, -1.5)})),
+                jaxrt.Quad(corner=(-5, -5, -4), edge_u=(10, 0, 0), edge_v=(0, 10, 0), material="lamp")),
+    )
+    f = ((n - 1) / (n + 1)) ** 2
+    # camera ray: front face (depth 0), back face (1), 2j more internal bounces, the lamp at depth 2 + 2j
+    expected = sum((1 - f) ** 2 * f ** (2 * j) for j in range(max_depth) if 2 + 2 * j < max_depth)
+    got = _center_ray_radiance(scene, max_depth=max_depth, min_throughput=0.0)
+    assert got == pytest.approx(expected, rel=1e-5)
+
+
+# ---------------------------------------------------------------- purity, determinism, tiling
+
+
+@pytest.fixture(scope="module")
+def materials_scene():
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
+    return jaxrt.compile_scene(scene, width=40, height=24)
+
+
+def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
+    c = materials_scene
+    opts = small_options(spp=2, tile_size=16)
+    a = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
+    b = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
+    assert a.complete and np.array_equal(a.image, b.image)
+    other_tiles = jaxrt.render_tiles(c.arrays, c.camera, key, small_options(spp=2, tile_size=8))
+    assert np.array_equal(a.image, other_tiles.image)
+    pure = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, opts))
+    assert np.array_equal(a.image, pure)
+    other_key = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(99), opts)
+    assert not np.array_equal(a.image, other_key.image)
+    assert np.isfinite(a.image).all()
+
+
+def test_interrupt_keeps_finished_tiles(materials_scene, key):
+    c = materials_scene
+    opts = small_options(spp=1, tile_size=8)
+    full = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
+
+    def stop_after_two(done, total):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    part = jaxrt.render_tiles(c.arrays, c.camera, key, opts, on_tile=stop_after_two)
+    assert part.interrupted and part.tiles_done == 2 and not part.complete
+    assert part.done.sum() == 2 * 64
+    np.testing.assert_array_equal(part.image[part.done], full.image[part.done])
+    assert (part.image[~part.done] == 0).all()
+
+
+def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys):
+    import jaxrt.cli
+
+    real = jaxrt.render_tiles
+
+    def interrupted(*args, **kw):
+        def stop(done, total):
+            if done == 1:
+                raise KeyboardInterrupt
+        return real(*args, **kw, on_tile=stop)
+
+    monkeypatch.setattr(jaxrt, "render_tiles", interrupted)
+    out = tmp_path / "part.exr"
+    code = jaxrt.cli.main(["render", os.path.join(REPO, "scenes", "hall_of_mirrors.toml"), "-o", str(out),
+                           "--width", "16", "--height", "16", "--tile-size", "8", "--no-progress"])
+    assert code == 130
+    image, header = jaxrt.read_exr(str(out))
+    assert header["jaxrt_partial"] == "1" and header["jaxrt_tiles_done"] == "1/4"
+    assert (image[:8, :8] > 0).all() and (image[8:, :] == 0).all()
+    assert (tmp_path / "part.png").exists()
+    assert "interrupted" in capsys.readouterr().err
+
+
+def test_exr_round_trip_and_png_preview(tmp_path):
+    img = np.random.default_rng(0).uniform(0, 4, (5, 7, 3)).astype(np.float32)
+    p = tmp_path / "x.exr"
+    jaxrt.write_exr(str(p), img, extra_channels={"spp": np.full((5, 7), 3.0)}, attributes={"note": "hi"})
+    back, header = jaxrt.read_exr(str(p))
+    assert np.array_equal(back, img) and header["note"] == "hi"
+    np.testing.assert_array_equal(header["channels_data"]["spp"], 3.0)
+    assert oct(p.stat().st_mode & 0o777) != "0o600"
+    from PIL import Image
+
+    png = tmp_path / "x.png"
+    jaxrt.write_png(str(png), np.array([[[0.0, 0.5, 1.0], [np.nan, 2.0, 0.0031308]]], np.float32))
+    px = np.asarray(Image.open(png))
+    assert px[0, 0].tolist() == [0, 188, 255]  # sRGB(0.5) = 0.7354 -> 188
+    assert px[0, 1].tolist() == [255, 0, 255]  # NaN is flagged magenta
+    assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".tmp")] == []
+
+
+# ---------------------------------------------------------------- derivatives and sweeps
+
+
+def test_forward_mode_derivatives_match_finite_differences(key):
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "quad_point_light.toml"))
+    c = jaxrt.compile_scene(scene, width=16, height=16)
+    opts = small_options(spp=2)
+
+    def image_at(cam_y, intensity_scale):
+        cam = jax.tree.map(lambda x: x, c.camera)
+        cam = jaxrt.PinholeCamera(c.camera.position.at[1].set(cam_y), c.camera.look_at, c.camera.up, c.camera.fov,
+                                  c.camera.width, c.camera.height, c.camera.fov_axis)
+        arrays = jax.tree_util.tree_map(lambda x: x, c.arrays)
+        import equinox as eqx
+        arrays = eqx.tree_at(lambda a: a.light_intensity, arrays, arrays.light_intensity * intensity_scale)
+        return jaxrt.render(arrays, cam, key, opts)
+
+    f = jax.jit(image_at)
+    y0 = 3.0
+    _, d_int = jax.jvp(lambda s: f(y0, s), (1.0,), (1.0,))
+    eps = 0.25
+    fd_int = (f(y0, 1 + eps) - f(y0, 1 - eps)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(d_int), np.asarray(fd_int), rtol=1e-4, atol=1e-6)
+    _, d_cam = jax.jvp(lambda y: f(y, 1.0), (y0,), (1.0,))
+    h = 1e-2
+    fd_cam = np.asarray((f(y0 + h, 1.0) - f(y0 - h, 1.0)) / (2 * h))
+    base = np.asarray(f(y0, 1.0))
+    # away from the quad's silhouette (where visibility changes), the derivative is smooth
+    inner = np.zeros(base.shape[:2], bool)
+    inner[4:12, 4:12] = True
+    np.testing.assert_allclose(np.asarray(d_cam)[inner], fd_cam[inner], rtol=2e-2, atol=1e-4)
+    assert np.abs(np.asarray(d_cam)[inner]).max() > 1e-3
+
+
+def test_vmapped_sweep_equals_loop_of_renders(key):
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "quad_point_light.toml"))
+    c = jaxrt.compile_scene(scene, width=12, height=12)
+    opts = small_options()
+    fovs = jnp.array([30.0, 50.0, 70.0])
+
+    def with_fov(fov):
+        cam = jaxrt.PinholeCamera(c.camera.position, c.camera.look_at, c.camera.up, fov, 12, 12, "y")
+        return jaxrt.render(c.arrays, cam, key, opts)
+
+    batch = np.asarray(jax.jit(jax.vmap(with_fov))(fovs))
+    single = jax.jit(with_fov)
+    for i, fov in enumerate(fovs):
+        np.testing.assert_allclose(batch[i], np.asarray(single(fov)), rtol=1e-6, atol=1e-7)
+    assert not np.allclose(batch[0], batch[2])
+
+
+# ---------------------------------------------------------------- the CLI's default scene
+
+
+def test_cli_default_scene_writes_finite_exr_and_png(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", "--no-progress"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    image, header = jaxrt.read_exr(str(tmp_path / "render.exr"))
+    assert image.shape == (240, 320, 3) and np.isfinite(image).all() and image.mean() > 0.01
+    assert header["jaxrt_partial"] == "0"
+    assert (tmp_path / "render.png").stat().st_size > 1000
+    assert "compile" in r.stdout and "render" in r.stdout

@@ -1,0 +1,182 @@
+"""Scene files, the builder API, flattening of transform hierarchies, and every kind of bad input."""
+
+import glob
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt.scene.flatten import flatten
+
+from conftest import REPO, SHARED_MESHES
+
+SCENES = sorted(glob.glob(os.path.join(REPO, "scenes", "*.toml")))
+
+MINIMAL = """
+[camera]
+position = [0.0, 0.0, 5.0]
+look_at = [0.0, 0.0, 0.0]
+width = 8
+height = 8
+
+[materials.m]
+diffuse = 0.5
+
+[[lights]]
+position = [0.0, 3.0, 3.0]
+intensity = 1.0
+
+[[shapes]]
+type = "sphere"
+center = [0.0, 0.0, 0.0]
+radius = 1.0
+material = "m"
+"""
+
+
+def write(tmp_path, text, name="scene.toml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return str(p)
+
+
+@pytest.mark.parametrize("path", SCENES, ids=os.path.basename)
+def test_example_scenes_load_and_flatten(path):
+    if "shared/meshes" in open(path).read() and not os.path.isdir(SHARED_MESHES):
+        pytest.skip("needs ../shared/meshes")
+    scene = jaxrt.load_scene(path)
+    flat = flatten(scene)
+    assert len(flat.triangles) + len(flat.spheres) > 0
+    assert np.isfinite(flat.triangles).all() and np.isfinite(flat.spheres).all()
+
+
+def test_minimal_scene_round_trip(tmp_path):
+    scene = jaxrt.load_scene(write(tmp_path, MINIMAL))
+    assert scene.camera.width == 8 and scene.materials["m"].diffuse == (0.5, 0.5, 0.5)
+    assert scene.shapes[0] == jaxrt.Sphere(center=(0, 0, 0), radius=1.0, material="m")
+
+
+BAD = [
+    # (what to change, expected fragment of "where", expected fragment of the message)
+    ("unknown top-level key", MINIMAL + "\n[extra]\nx = 1\n", ": extra", "unknown key"),
+    ("unknown shape key", MINIMAL.replace('radius = 1.0', 'radius = 1.0\ncolour = 1'), "shapes[0].colour", "unknown key"),
+    ("wrong type", MINIMAL.replace("radius = 1.0", 'radius = "big"'), "shapes[0].radius", "expected a number"),
+    ("negative radius", MINIMAL.replace("radius = 1.0", "radius = -1.0"), "shapes[0].radius", "positive"),
+    ("nan", MINIMAL.replace("radius = 1.0", "radius = nan"), "shapes[0].radius", "finite"),
+    ("inf", MINIMAL.replace("center = [0.0, 0.0, 0.0]", "center = [0.0, inf, 0.0]"), "shapes[0].center[1]", "finite"),
+    ("short vector", MINIMAL.replace("center = [0.0, 0.0, 0.0]", "center = [0.0, 0.0]"), "shapes[0].center", "3 numbers"),
+    ("bool for number", MINIMAL.replace("width = 8", "width = true"), "camera.width", "integer"),
+    ("zero width", MINIMAL.replace("width = 8", "width = 0"), "camera.width", ">= 1"),
+    ("unknown shape type", MINIMAL.replace('type = "sphere"', 'type = "torus"'), "shapes[0].type", "expected one of"),
+    ("missing material", MINIMAL.replace('material = "m"', 'material = "nope"'), "shapes[0].material", "no material named"),
+    ("no material at all", MINIMAL.replace('material = "m"', ''), "shapes[0].material", "missing"),
+    ("empty scene", MINIMAL[: MINIMAL.index("[[shapes]]")], "shapes", "empty"),
+    ("energy", MINIMAL.replace("diffuse = 0.5", "diffuse = 0.8\nmirror = 0.5"), "materials.m", "creates energy"),
+    ("missing mesh file", MINIMAL + '\n[meshes.b]\nfile = "no_such.obj"\n', "meshes.b.file", "not found"),
+    ("unknown mesh", MINIMAL.replace('type = "sphere"\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0', 'type = "mesh"\nmesh = "b"'),
+     "shapes[0].mesh", "no mesh named"),
+    ("bad transform", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ spin = 3 }]"), "shapes[0].transform[0].spin",
+     "unknown transform"),
+    ("two steps in one", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ scale = 2, translate = [1, 0, 0] }]"),
+     "shapes[0].transform[0]", "exactly one"),
+    ("zero scale", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ scale = 0 }]"), "transform[0].scale", "nonzero"),
+    ("projective matrix", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ matrix = [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]] }]"),
+     "transform[0].matrix[3]", "affine"),
+    ("up parallel to view", MINIMAL.replace("[camera]", "[camera]\nup = [0.0, 0.0, 1.0]"), "camera.up", "parallel"),
+    ("bad fov axis", MINIMAL.replace("[camera]", '[camera]\nfov_axis = "z"'), "camera.fov_axis", "expected one of"),
+    ("bad accel", MINIMAL + '\n[render]\naccel = "octree9"\n', "render.accel", "expected one of"),
+    ("invalid toml", MINIMAL.replace("radius = 1.0", "radius = = 1.0"), "scene.toml", "invalid TOML"),
+    ("group child error", MINIMAL.replace('[[shapes]]\ntype = "sphere"', '[[shapes]]\ntype = "group"\n[[shapes.children]]\ntype = "sphere"')
+     .replace("radius = 1.0", "radius = 0.0"), "shapes[0].children[0].radius", "positive"),
+    ("ellipsoid", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ scale = [1, 2, 1] }]"), "shapes[0].transform",
+     "uniformly"),
+]
+
+
+@pytest.mark.parametrize("name,text,where,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_names_file_key_and_expectation(tmp_path, name, text, where, message):
+    path = write(tmp_path, text)
+    with pytest.raises(jaxrt.SceneError) as err:
+        flatten(jaxrt.load_scene(path))
+    text = str(err.value)
+    assert text.startswith(path), text
+    assert where in text, text
+    assert message in text, text
+
+
+def test_missing_scene_file(tmp_path):
+    with pytest.raises(jaxrt.SceneError, match="scene file not found"):
+        jaxrt.load_scene(str(tmp_path / "nope.toml"))
+
+
+def test_unreadable_mesh_file(tmp_path):
+    (tmp_path / "broken.obj").write_text("this is not a mesh\n")
+    path = write(tmp_path, MINIMAL + '\n[meshes.b]\nfile = "broken.obj"\n'.replace("", "") +
+                 '\n[[shapes]]\ntype = "mesh"\nmesh = "b"\nmaterial = "m"\n')
+    with pytest.raises(jaxrt.SceneError) as err:
+        flatten(jaxrt.load_scene(path))
+    assert "meshes.b.file" in str(err.value)
+
+
+def test_builder_api_validates_too():
+    with pytest.raises(jaxrt.SceneError, match=r"<python>: Sphere.radius: expected a positive number"):
+        jaxrt.Sphere(radius=-2.0, material="m")
+    with pytest.raises(jaxrt.SceneError, match="empty"):
+        jaxrt.Scene(materials={"m": jaxrt.Material()})
+
+
+def test_flatten_applies_nested_transforms_in_order():
+    """A sphere in two nested groups lands where the composed transforms (computed by hand) put it."""
+    inner = jaxrt.Group(transform=({"rotate": {"axis": (0, 0, 1), "degrees": 90.0}},),
+                        children=(jaxrt.Sphere(center=(1.0, 0.0, 0.0), radius=0.5, transform=({"scale": (2.0, 2.0, 2.0)},)),))
+    outer = jaxrt.Group(material="m", transform=({"translate": (0.0, 0.0, 3.0)},), children=(inner,))
+    scene = jaxrt.Scene(materials={"m": jaxrt.Material()}, shapes=(outer,))
+    flat = flatten(scene)
+    # scale 2: center (2, 0, 0), radius 1; rotate 90 about z: (0, 2, 0); translate: (0, 2, 3)
+    np.testing.assert_allclose(flat.spheres[0], [0.0, 2.0, 3.0, 1.0], atol=1e-12)
+
+
+def test_instances_share_one_asset_and_place_it_independently():
+    tri = jaxrt.MeshAsset(vertices=((0, 0, 0), (1, 0, 0), (0, 1, 0)), faces=((0, 1, 2),))
+    shapes = tuple(jaxrt.MeshInstance(mesh="t", material="m", transform=({"translate": (float(k), 0.0, 0.0)},)) for k in range(3))
+    flat = flatten(jaxrt.Scene(materials={"m": jaxrt.Material()}, meshes={"t": tri}, shapes=shapes))
+    assert flat.triangles.shape == (3, 3, 3)
+    np.testing.assert_allclose(flat.triangles[:, 0, 0], [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(flat.triangle_normals[:, 0], [[0, 0, 1]] * 3)
+
+
+def test_quad_mesh_file_is_split_into_triangles():
+    path = os.path.join(SHARED_MESHES, "suzanne.obj")
+    if not os.path.isfile(path):
+        pytest.skip("needs ../shared/meshes")
+    from jaxrt.io.mesh import load_mesh
+
+    v, f = load_mesh(path, "suzanne")
+    assert f.shape == (968, 3)
+
+
+def _cli(args, cwd):
+    return subprocess.run([sys.executable, "-m", "jaxrt.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("name,text,where,message", [BAD[3], BAD[10], BAD[12], BAD[14]], ids=lambda x: str(x)[:20])
+def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, name, text, where, message):
+    path = write(tmp_path, text)
+    out = tmp_path / "out.exr"
+    r = _cli(["render", path, "-o", str(out), "--no-progress"], tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and where in r.stderr and message in r.stderr
+    assert not out.exists() and not (tmp_path / "out.png").exists()
+
+
+def test_cli_rejects_bad_arguments(tmp_path):
+    path = write(tmp_path, MINIMAL)
+    for args, fragment in ((["--spp", "0"], "--spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
+                           (["-o", str(tmp_path / "missing" / "x.exr")], "does not exist")):
+        r = _cli(["render", path, "--no-progress", *args], tmp_path)
+        assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == [tmp_path / "scene.toml"]
