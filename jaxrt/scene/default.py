@@ -44,7 +44,7 @@ def default_scene() -> Scene:
                 cow(1.4, -1.4, 145.0, "cow2"),
             )),
             Sphere(center=(0.2, 0.6, 1.2), radius=0.6, material="glass"),
-            Sphere(center=(-2.6, 0.9, -1.8), radius=0.9, material="mirror"),
-            Sphere(center=(2.4, 0.35, 0.9), radius=0.35, material="red"),
+            Sphere(center=(-2.2, 0.9, -1.9), radius=0.9, material="mirror"),
+            Sphere(center=(2.0, 0.35, 0.9), radius=0.35, material="red"),
         ),
     )
