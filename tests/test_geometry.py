@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from jaxrt.geometry import transform as tf
-from jaxrt.geometry.bounds import safe_inverse, slab_entry
+from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.sphere import evaluate_sphere, intersect_sphere
 from jaxrt.geometry.triangle import evaluate_triangle, intersect_triangle, watertight_ray
 
@@ -170,3 +170,19 @@ def test_transforms_compose_in_listed_order():
     n = tf.apply_normals(tf.scale((1.0, 4.0, 1.0)), np.array([[0.0, 1.0, 1.0]]))
     # a plane y + z = 0 scaled by 4 in y becomes y/4 + z = 0, normal ~ (0, 1/4, 1)
     np.testing.assert_allclose(n[0], np.array([0, 0.25, 1.0]) / np.linalg.norm([0, 0.25, 1.0]), atol=1e-12)
+
+
+def test_build_modules_never_import_jax():
+    """Host builds are numpy only (design rule): checked on the source, import by import."""
+    import ast
+    import glob
+    import os
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jaxrt")
+    files = glob.glob(os.path.join(root, "**", "*_build.py"), recursive=True) + [os.path.join(root, "geometry", "bounds.py")]
+    assert files
+    for path in files:
+        for node in ast.walk(ast.parse(open(path).read())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n == "jax" or n.startswith("jax.") for n in names), (path, names)

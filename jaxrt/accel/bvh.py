@@ -15,7 +15,7 @@ import numpy as np
 
 from jaxrt.accel.bvh_build import build_bvh
 from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
-from jaxrt.geometry.bounds import safe_inverse, slab_entry
+from jaxrt.geometry.slab import safe_inverse, slab_entry
 
 _DONE = np.int32(np.iinfo(np.int32).min)
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxrt.geometry.bounds import group_bounds
+
 SPLIT_METHODS = ("sah", "midpoint", "median")
 EMPTY_BOX = np.array([np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf])
 
@@ -102,7 +104,7 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 4, method:
     n_ordered = 0
 
     def box_of(idx):
-        return np.concatenate([lo[idx].min(axis=0), hi[idx].max(axis=0)])
+        return np.concatenate(group_bounds(lo[idx], hi[idx]))
 
     # The root is always an inner node (a small or empty scene gets empty leaves beside it) so
     # the traversal has a single entry point.
@@ -117,7 +119,7 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 4, method:
     stack = [(0, 1, root_parts[1], 2), (0, 0, root_parts[0], 2)]
     while stack:
         parent, slot, idx, depth = stack.pop()
-        boxes[parent][slot * 6 : slot * 6 + 6] = box_of(idx) if len(idx) else EMPTY_BOX
+        boxes[parent][slot * 6 : slot * 6 + 6] = box_of(idx)
         if len(idx) <= max_leaf_size:
             leaves.append((n_ordered, len(idx)))
             order.append(idx)

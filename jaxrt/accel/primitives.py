@@ -12,6 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrt.geometry.bounds import round_outward, sphere_bounds, triangle_bounds
 from jaxrt.geometry.sphere import intersect_sphere
 from jaxrt.geometry.triangle import WatertightRay, intersect_triangle, watertight_ray
 
@@ -60,12 +61,10 @@ def pack_primitives(triangles: np.ndarray, spheres: np.ndarray) -> PrimitiveRows
     rows[: len(triangles)] = triangles.reshape(-1, 9)
     rows[len(triangles) :, :4] = spheres
     # Bounds of the float32 rows as traced, rounded outward so a float32 box always contains them.
-    t32 = rows[: len(triangles)].reshape(-1, 3, 3).astype(np.float64)
+    t_lo, t_hi = triangle_bounds(rows[: len(triangles)].reshape(-1, 3, 3).astype(np.float64))
     s32 = rows[len(triangles) :, :4].astype(np.float64)
-    lo = np.concatenate([t32.min(axis=1), s32[:, :3] - s32[:, 3:]], axis=0).astype(np.float32)
-    hi = np.concatenate([t32.max(axis=1), s32[:, :3] + s32[:, 3:]], axis=0).astype(np.float32)
-    lo = np.nextafter(lo, np.float32(-np.inf))
-    hi = np.nextafter(hi, np.float32(np.inf))
+    s_lo, s_hi = sphere_bounds(s32[:, :3], s32[:, 3])
+    lo, hi = round_outward(np.concatenate([t_lo, s_lo]), np.concatenate([t_hi, s_hi]))
     return PrimitiveRows(rows, len(triangles), lo, hi)
 
 

@@ -1,16 +1,8 @@
-"""Axis-aligned bounding boxes (host side, numpy) and the NaN-free slab test (device side, jax)."""
+"""Axis-aligned bounding boxes (host side, numpy only: the builds use these)."""
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
-
-# Relative widening of the slab test's far distance: 1 + 2*gamma(3) (Ize 2013, pbrt-v4).
-_EPS32 = np.finfo(np.float32).eps * 0.5
-_GAMMA3 = 3 * _EPS32 / (1 - 3 * _EPS32)
-SLAB_FAR_SCALE = float(1 + 2 * _GAMMA3)
-# Direction components are clamped away from zero (as Embree does) so 1/d is finite.
-MIN_DIRECTION_COMPONENT = 1e-18
 
 
 def triangle_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -25,34 +17,14 @@ def sphere_bounds(center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, n
 
 
 def group_bounds(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Union of boxes `(N, 3)`; an empty group gives an inverted (empty) box."""
+    """Union of boxes `(N, 3)`; an empty group gives an inverted (empty) box that no ray enters."""
     if len(lo) == 0:
         return np.full(3, np.inf), np.full(3, -np.inf)
     return lo.min(axis=0), hi.max(axis=0)
 
 
-def safe_inverse(d):
-    """1/d with components clamped to |d| >= 1e-18, so slab products never make inf*0 = NaN."""
-    d = jnp.where(jnp.abs(d) < MIN_DIRECTION_COMPONENT, jnp.where(d < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, d)
-    return 1.0 / d
-
-
-def slab_entry(ox, oy, oz, ix, iy, iz, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, t_max):
-    """Entry distance of a ray into a box, and whether it enters within [0, t_max].
-
-    Components are separate arrays (structure of arrays: faster on XLA:CPU than `[..., 3]`).
-    `ix, iy, iz` come from `safe_inverse`, so every product is finite: no NaN can arise, and an
-    inverted (empty) box is never hit.
-    """
-    t0x = (lo_x - ox) * ix
-    t1x = (hi_x - ox) * ix
-    t0y = (lo_y - oy) * iy
-    t1y = (hi_y - oy) * iy
-    t0z = (lo_z - oz) * iz
-    t1z = (hi_z - oz) * iz
-    near = jnp.maximum(jnp.maximum(jnp.minimum(t0x, t1x), jnp.minimum(t0y, t1y)), jnp.minimum(t0z, t1z))
-    far = jnp.minimum(jnp.minimum(jnp.maximum(t0x, t1x), jnp.maximum(t0y, t1y)), jnp.maximum(t0z, t1z))
-    far = far * SLAB_FAR_SCALE
-    near = jnp.maximum(near, 0.0)
-    hit = (near <= far) & (near <= t_max)
-    return near, hit
+def round_outward(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 boxes that contain the float64 ones: one float32 step outward, so no primitive
+    lies exactly on its box's face (where a ray in the face plane could miss the box)."""
+    return (np.nextafter(np.asarray(lo, np.float32), np.float32(-np.inf)),
+            np.nextafter(np.asarray(hi, np.float32), np.float32(np.inf)))
