@@ -3,6 +3,7 @@
 
 import os
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,8 +23,8 @@ def small_options(**kw):
 # ---------------------------------------------------------------- camera model, independent numpy
 
 
-def np_camera_ray(cam: jaxrt.Camera, x, y):
-    """float64 reference of the documented pixel convention (row 0 at the top, +x to the right)."""
+def np_camera_frame(cam: jaxrt.Camera):
+    """float64 reference of the documented camera: eye, forward, right, up, tan half-extents x and y."""
     pos, at, up = (np.asarray(v, np.float64) for v in (cam.position, cam.look_at, cam.up))
     f = (at - pos) / np.linalg.norm(at - pos)
     r = np.cross(f, up)
@@ -31,6 +32,12 @@ def np_camera_ray(cam: jaxrt.Camera, x, y):
     u = np.cross(r, f)
     t = np.tan(np.deg2rad(cam.fov) / 2)
     tx, ty = (t * cam.width / cam.height, t) if cam.fov_axis == "y" else (t, t * cam.height / cam.width)
+    return pos, f, r, u, tx, ty
+
+
+def np_camera_ray(cam: jaxrt.Camera, x, y):
+    """Rays of the documented pixel convention (row 0 at the top, +x to the right)."""
+    pos, f, r, u, tx, ty = np_camera_frame(cam)
     sx = (2 * x / cam.width - 1) * tx
     sy = (1 - 2 * y / cam.height) * ty
     d = f + sx[..., None] * r + sy[..., None] * u
@@ -38,13 +45,7 @@ def np_camera_ray(cam: jaxrt.Camera, x, y):
 
 
 def np_project(cam: jaxrt.Camera, p):
-    pos, at, up = (np.asarray(v, np.float64) for v in (cam.position, cam.look_at, cam.up))
-    f = (at - pos) / np.linalg.norm(at - pos)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    t = np.tan(np.deg2rad(cam.fov) / 2)
-    tx, ty = (t * cam.width / cam.height, t) if cam.fov_axis == "y" else (t, t * cam.height / cam.width)
+    pos, f, r, u, tx, ty = np_camera_frame(cam)
     q = np.asarray(p) - pos
     return (q @ r / (q @ f) / tx + 1) * cam.width / 2, (1 - q @ u / (q @ f) / ty) * cam.height / 2
 
@@ -264,12 +265,9 @@ def test_forward_mode_derivatives_match_finite_differences(key):
     opts = small_options(spp=2)
 
     def image_at(cam_y, intensity_scale):
-        cam = jax.tree.map(lambda x: x, c.camera)
         cam = jaxrt.PinholeCamera(c.camera.position.at[1].set(cam_y), c.camera.look_at, c.camera.up, c.camera.fov,
                                   c.camera.width, c.camera.height, c.camera.fov_axis)
-        arrays = jax.tree_util.tree_map(lambda x: x, c.arrays)
-        import equinox as eqx
-        arrays = eqx.tree_at(lambda a: a.light_intensity, arrays, arrays.light_intensity * intensity_scale)
+        arrays = eqx.tree_at(lambda a: a.light_intensity, c.arrays, c.arrays.light_intensity * intensity_scale)
         return jaxrt.render(arrays, cam, key, opts)
 
     f = jax.jit(image_at)
