@@ -28,7 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
     r.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
     r.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
-    r.add_argument("--accel", choices=("bvh", "brute"), help="acceleration structure (default: the scene's, else bvh)")
+    r.add_argument("--accel", choices=("bvh", "bvh_stack", "brute"),
+                   help="acceleration structure (default: the scene's, else bvh)")
     r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")

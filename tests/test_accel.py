@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from jaxrt.accel import build_accel, pack_primitives
-from jaxrt.accel.primitives import intersect_row, ray_constants
 from jaxrt.accel.bvh_build import SPLIT_METHODS, build_bvh
 from jaxrt.io.mesh import load_mesh
 
@@ -14,12 +13,20 @@ from conftest import shared_mesh
 
 
 def _closest(accel, o, d, t_max=np.inf):
-    f = jax.jit(jax.vmap(lambda o, d: accel.closest_hit(o, d, t_max)))
-    return jax.tree.map(np.asarray, f(o, d))
+    """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search."""
+    batch = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch(o, d, t_max))(accel, o, d))
+    single = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda o, d: accel.closest_hit(o, d, t_max)))(o, d))
+    np.testing.assert_array_equal(batch.prim, single.prim)
+    # two separately compiled programs may contract FMAs differently: t agrees to an ULP or so
+    np.testing.assert_allclose(batch.t, single.t, rtol=1e-6)
+    return batch
 
 
 def _any(accel, o, d, t_max):
-    return np.asarray(jax.jit(jax.vmap(lambda o, d, t: accel.any_hit(o, d, t)))(o, d, t_max))
+    batch = np.asarray(jax.jit(lambda a, o, d, t: a.any_hit_batch(o, d, t))(accel, o, d, t_max))
+    single = np.asarray(jax.jit(jax.vmap(lambda o, d, t: accel.any_hit(o, d, t)))(o, d, t_max))
+    np.testing.assert_array_equal(batch, single)
+    return batch
 
 
 def _random_rays(rng, n, lo, hi, axis_parallel_fraction=0.1):
@@ -45,12 +52,19 @@ def _assert_same(ref, got, prims=None, o=None, d=None):
         return
     assert prims is not None, f"different primitives for rays {differ[:10]}"
     assert len(differ) <= 0.005 * len(ref.prim), f"{len(differ)} rays disagree on the primitive"
-    rows = jnp.asarray(prims.rows[got.prim[differ]])
-    is_sphere = jnp.asarray(got.prim[differ] >= prims.n_triangles)
-    check = jax.vmap(lambda o, d, r, s: intersect_row(ray_constants(o, d), r, s, jnp.inf, True, True))
-    confirmed, t, _, _ = check(jnp.asarray(o[differ]), jnp.asarray(d[differ]), rows, is_sphere)
-    assert np.all(np.asarray(confirmed))
-    np.testing.assert_allclose(np.asarray(t), ref.t[differ], rtol=1e-5)
+    for i in differ:
+        assert got.prim[i] < prims.n_triangles, "ties are expected only at shared triangle edges"
+        v0, v1, v2 = prims.rows[got.prim[i]].astype(np.float64).reshape(3, 3)
+        oo, dd = o[i].astype(np.float64), d[i].astype(np.float64)
+        n = np.cross(v1 - v0, v2 - v0)
+        t = np.dot(v0 - oo, n) / np.dot(dd, n)
+        p = oo + t * dd
+        area = np.dot(n, n)
+        b1 = np.dot(np.cross(p - v0, v2 - v0), n) / area
+        b2 = np.dot(np.cross(v1 - v0, p - v0), n) / area
+        # float64: on the triangle's boundary or inside (these scenes have exact coordinates)
+        assert min(b1, b2, 1 - b1 - b2) > -1e-6, (i, b1, b2)
+        assert abs(t - ref.t[i]) <= 1e-5 * abs(ref.t[i])
 
 
 def _soup(rng, n_tri=400, n_sph=30):
@@ -60,18 +74,44 @@ def _soup(rng, n_tri=400, n_sph=30):
     return pack_primitives(tri, sph)
 
 
-@pytest.mark.parametrize("method", SPLIT_METHODS)
-@pytest.mark.parametrize("leaf", [1, 4])
-def test_bvh_matches_brute_on_random_soup(rng, method, leaf):
+@pytest.mark.parametrize("name,method,leaf", [("bvh", "sah", 2), ("bvh", "midpoint", 1), ("bvh", "median", 4),
+                                              ("bvh_stack", "sah", 4), ("bvh_stack", "median", 1)])
+def test_bvh_matches_brute_on_random_soup(rng, name, method, leaf):
     prims = _soup(rng)
     brute = build_accel("brute", prims, chunk=128)
-    bvh = build_accel("bvh", prims, method=method, max_leaf_size=leaf)
+    extra = dict(lanes=64, refill_every=4) if name == "bvh" else {}
+    bvh = build_accel(name, prims, method=method, max_leaf_size=leaf, **extra)
     o, d = _random_rays(rng, 3000, -1.5, 1.5)
     ref = _closest(brute, o, d)
     assert 0.2 < (ref.prim >= 0).mean() < 0.99
     _assert_same(ref, _closest(bvh, o, d))
     t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
     np.testing.assert_array_equal(_any(bvh, o, d, t_max), _any(brute, o, d, t_max))
+
+
+def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
+    """Packet traversal gives each ray exactly its own closest hit, also when its packet's rays diverge."""
+    prims = _soup(rng)
+    bvh = build_accel("bvh", prims)
+    brute = build_accel("brute", prims)
+    # coherent: 16 packets of 8x8 rays from one eye; incoherent: 16 packets of random rays
+    ys, xs = np.mgrid[0:8, 0:8]
+    eye = np.array([0.1, 0.2, 3.0], np.float32)
+    dirs = []
+    for k in range(16):
+        cx, cy = rng.uniform(-0.4, 0.4, 2)
+        d = np.stack([cx + 0.02 * xs.ravel(), cy + 0.02 * ys.ravel(), -np.ones(64)], 1)
+        dirs.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+    o1 = np.broadcast_to(eye, (1024, 3)).astype(np.float32)
+    d1 = np.concatenate(dirs).astype(np.float32)
+    o2, d2 = _random_rays(rng, 1024, -1.5, 1.5)
+    for o, d in ((o1, d1), (o2, d2)):
+        ref = _closest(brute, o, d)
+        got = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_packets(o, d, np.inf, lanes=4))(bvh, o, d))
+        _assert_same(ref, got, prims, o, d)
+        t_max = rng.uniform(0.05, 3.0, len(o)).astype(np.float32)
+        occluded = np.asarray(jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))(bvh, o, d, t_max))
+        np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max))
 
 
 def test_bvh_matches_brute_on_real_mesh(rng):
@@ -81,14 +121,20 @@ def test_bvh_matches_brute_on_real_mesh(rng):
     bvh = build_accel("bvh", prims)
     lo, hi = v.min(axis=0), v.max(axis=0)
     o, d = _random_rays(rng, 2000, lo - 0.2, hi + 0.2)
-    # plus rays from far away aimed at vertices (node and triangle boundaries)
-    tgt = v[rng.integers(0, len(v), 1000)]
-    o2 = (tgt + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
-    d2 = tgt - o2
+    _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
+    # rays from far away aimed exactly at vertices: every triangle around the vertex is hit at the
+    # same t, so either answer must be a triangle incident to that vertex, at the same t
+    target = rng.integers(0, len(v), 1000)
+    o2 = (v[target] + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
+    d2 = v[target] - o2
     d2 = (d2 / np.linalg.norm(d2, axis=1, keepdims=True)).astype(np.float32)
-    o, d = np.concatenate([o, o2]), np.concatenate([d, d2])
-    ref = _closest(brute, o, d)
-    _assert_same(ref, _closest(bvh, o, d), prims, o, d)
+    ref, got = _closest(brute, o2, d2), _closest(bvh, o2, d2)
+    np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
+    hit = ref.prim >= 0
+    np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5)
+    differ = np.nonzero(got.prim != ref.prim)[0]
+    for i in differ:
+        assert target[i] in f[got.prim[i]] and target[i] in f[ref.prim[i]], i
 
 
 def test_empty_and_single_primitive_scenes(rng):
@@ -114,25 +160,57 @@ def test_t_max_limits_closest_hit(rng):
     np.testing.assert_array_equal(capped.prim, expect)
 
 
-def test_build_puts_every_primitive_in_exactly_one_leaf(rng):
+def test_build_puts_every_primitive_in_exactly_one_leaf_inside_nested_boxes(rng):
     prims = _soup(rng, 1000, 0)
     for method in SPLIT_METHODS:
-        a = build_bvh(prims.lo, prims.hi, max_leaf_size=3, method=method)
-        assert sorted(a.order.tolist()) == list(range(1000))
-        assert a.leaves[:, 1].max() <= 3
+        tree = build_bvh(prims.lo, prims.hi, max_leaf_size=3, method=method)
+        assert sorted(tree.order.tolist()) == list(range(1000))
+        leaf = tree.left < 0
+        assert tree.count[leaf].max() <= 3
         covered = np.zeros(1000, int)
-        for first, count in a.leaves:
+        for first, count in zip(tree.first[leaf], tree.count[leaf]):
             covered[first:first + count] += 1
+            ids = tree.order[first:first + count]
         assert (covered == 1).all()
-        # each child box contains the boxes of its primitives
-        for node in range(len(a.node_children)):
-            for slot in range(2):
-                c = a.node_children[node, slot]
-                box = a.node_boxes[node, slot * 6:slot * 6 + 6]
-                if c < 0:
-                    first, count = a.leaves[~c]
-                    ids = a.order[first:first + count]
-                    assert (prims.lo[ids] >= box[:3]).all() and (prims.hi[ids] <= box[3:]).all()
+        for node in np.nonzero(leaf)[0]:
+            ids = tree.order[tree.first[node]:tree.first[node] + tree.count[node]]
+            assert (prims.lo[ids] >= tree.lo[node]).all() and (prims.hi[ids] <= tree.hi[node]).all()
+        for node in np.nonzero(~leaf)[0]:
+            for child in (tree.left[node], tree.right[node]):
+                assert (tree.lo[child] >= tree.lo[node]).all() and (tree.hi[child] <= tree.hi[node]).all()
+                assert tree.level[child] == tree.level[node] + 1
+
+
+def test_octant_layouts_are_near_first_preorders_with_valid_skip_links(rng):
+    from jaxrt.accel.bvh_build import octant_layout
+
+    prims = _soup(rng, 300, 0)
+    tree = build_bvh(prims.lo, prims.hi, max_leaf_size=2)
+    rows = octant_layout(tree).reshape(8, tree.n_nodes, 8)
+    n = tree.n_nodes
+    for o in range(8):
+        skip = rows[o, :, 6].view(np.int32)
+        info = rows[o, :, 7].view(np.int32)
+        # every node's skip link points past its subtree and never backwards; the root's is the end
+        assert skip[0] == n and (skip > np.arange(n)).all() and (skip <= n).all()
+        # an inner node's subtree holds exactly the nodes up to its skip link; leaves skip to i + 1
+        assert (skip[info >= 0] == np.arange(n)[info >= 0] + 1).all()
+        # each inner node's two children are i + 1 and skip[i + 1], and their boxes lie inside its box
+        for i in np.nonzero(info < 0)[0]:
+            for child in (i + 1, skip[i + 1]):
+                assert (rows[o, child, :3] >= rows[o, i, :3]).all() and (rows[o, child, 3:6] <= rows[o, i, 3:6]).all()
+            assert skip[skip[i + 1] - 1] <= skip[i]
+        assert sorted(np.concatenate([rows[o, info >= 0, 7].view(np.int32) >> 3])) == sorted(tree.first[tree.left < 0])
+
+
+def test_queue_handles_fewer_rays_than_lanes_and_no_rays(rng):
+    prims = _soup(rng, 50, 5)
+    bvh = build_accel("bvh", prims, lanes=1024)
+    brute = build_accel("brute", prims)
+    o, d = _random_rays(rng, 37, -1.5, 1.5)
+    _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
+    empty = jax.jit(lambda a: a.closest_hit_batch(jnp.zeros((0, 3)), jnp.zeros((0, 3)), np.inf))(bvh)
+    assert empty.prim.shape == (0,)
 
 
 def test_bvh_stack_never_overflows_on_deep_tree(rng):

@@ -1,126 +1,158 @@
-"""BVH traversal: near-child-first, fixed-size stack, one `lax.while_loop` per ray (vmapped by callers).
+"""Stackless BVH traversal over per-octant depth-first layouts with skip links.
 
-Each loop trip handles either an inner node (both child boxes come in one gathered row) or a
-leaf (its at most `max_leaf_size` primitives are unrolled and masked). The traversal never
-returns early from closest-hit: a far child is culled only by the box test against the current
-best t, so a closer hit in it is always found.
+A ray uses the layout of its direction octant, in which each node's near child (by the sign of
+the direction along the node's split axis) directly follows it. One loop trip = one node: its
+packed row (box, skip link, leaf info) is gathered, its box tested against the current best t;
+a hit inner node continues with the next row, a hit leaf tests its (at most `max_leaf_size`)
+primitives, and a miss or a finished leaf follows the skip link. There is no stack, so the loop
+state is a handful of scalars per ray. Closest hit never stops early: a subtree is skipped only
+when its box is entered beyond the best t found so far.
+
+Batches go through the work queue (`queue.run_queue`); per-ray calls (for `vmap`) run the same
+step in a plain `while_loop`.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.bvh_build import build_bvh
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
+from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, build_bvh, octant_layout
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, RayConstants, intersect_row
+from jaxrt.geometry.triangle import WatertightRay, watertight_ray
+from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
+from jaxrt.accel.queue import run_queue
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 
-_DONE = np.int32(np.iinfo(np.int32).min)
+_bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
+
+
+class _Lane(NamedTuple):
+    """One ray's traversal state, all scalars (batched: separate arrays per field, true SoA)."""
+
+    o: tuple  # origin x, y, z
+    d: tuple  # direction x, y, z (for spheres)
+    inv: tuple  # safe 1 / direction
+    wt: WatertightRay  # per-ray constants of the watertight triangle test, computed once
+    base: jax.Array  # first row of this ray's octant layout
+    node: jax.Array  # next node to visit; n_nodes when done
+    t: jax.Array
+    prim: jax.Array
+    b1: jax.Array
+    b2: jax.Array
+    steps: jax.Array
+    tests: jax.Array
 
 
 class BVH(AbstractAccel, strict=True):
-    node_boxes: jax.Array  # (n_inner, 12)
-    node_children: jax.Array  # (n_inner, 2)
-    leaves: jax.Array  # (n_leaves, 2)
-    rows: jax.Array  # (n_prims (>= 1), 9) primitive rows in leaf order
-    ids: jax.Array  # (n_prims (>= 1),) global primitive id of each row
+    nodes: jax.Array  # (8 * n_nodes, 8) float32 rows; columns 6, 7 hold int32 bits
+    rows: jax.Array  # (max(n_prims, 1), 10) primitive rows in leaf order; column 9 = global id bits
+    packets: PacketTraversal  # the same tree in the two-child layout, for packets of coherent rays
+    n_nodes: int = eqx.field(static=True)
     n_triangles: int = eqx.field(static=True)
     n_primitives: int = eqx.field(static=True)
-    stack_size: int = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
+    lanes: int = eqx.field(static=True, default=1024)
+    refill_every: int = eqx.field(static=True, default=8)
+    unroll: int = eqx.field(static=True, default=1)
 
-    def _search(self, o, d, t_max, any_hit: bool):
-        rc = ray_constants(o, d)
+    # ---------------------------------------------------------------- one lane
+
+    def _init(self, o, d, t_max) -> _Lane:
+        neg = (d < 0).astype(jnp.int32)
+        octant = neg[0] | (neg[1] << 1) | (neg[2] << 2)
+        z = jnp.int32(0)
         inv = safe_inverse(d)
-        n_rows = self.rows.shape[0]
+        return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), (inv[0], inv[1], inv[2]), watertight_ray(o, d),
+                     octant * self.n_nodes, z, jnp.asarray(t_max, jnp.float32), jnp.int32(-1), jnp.float32(0),
+                     jnp.float32(0), z, z)
 
-        def cond(s):
-            go = s["cur"] != _DONE
-            if any_hit:
-                go = go & (s["prim"] < 0)
-            return go
+    def _step(self, s: _Lane, any_hit: bool) -> _Lane:
+        done = s.node >= self.n_nodes
+        row = self.nodes[s.base + jnp.minimum(s.node, self.n_nodes - 1)]
+        skip, info = _bits(row[6]), _bits(row[7])
+        _, enter = slab_entry(*s.o, *s.inv, row[0], row[1], row[2], row[3], row[4], row[5], s.t)
+        enter = enter & ~done
+        is_leaf = info >= 0
+        count = jnp.where(enter & is_leaf, info & ((1 << LEAF_COUNT_BITS) - 1), 0)
+        first = info >> LEAF_COUNT_BITS
+        rc = RayConstants(s.o, s.d, s.wt)
+        t, prim, b1, b2 = s.t, s.prim, s.b1, s.b2
+        for k in range(self.max_leaf_size):
+            r = self.rows[jnp.minimum(first + k, self.rows.shape[0] - 1)]
+            gid = _bits(r[9])
+            hit, tk, u, v = intersect_row(rc, r, gid >= self.n_triangles, t, self.has_triangles, self.has_spheres)
+            # exact ties (rays through shared vertices) go to the lowest id, as in brute force
+            better = (k < count) & hit & ((tk < t) | ((tk == t) & (gid < prim)))
+            t, prim = jnp.where(better, tk, t), jnp.where(better, gid, prim)
+            b1, b2 = jnp.where(better, u, b1), jnp.where(better, v, b2)
+        node = jnp.where(done, s.node, jnp.where(enter & ~is_leaf, s.node + 1, skip))
+        if any_hit:
+            node = jnp.where(prim >= 0, self.n_nodes, node)
+        return s._replace(node=node, t=t, prim=prim, b1=b1, b2=b2, steps=s.steps + (~done).astype(jnp.int32),
+                          tests=s.tests + count)
 
-        def body(s):
-            cur, sp, stack, t = s["cur"], s["sp"], s["stack"], s["t"]
-            is_leaf = cur < 0
-            # inner node: test both children against the current best distance
-            b = self.node_boxes[jnp.maximum(cur, 0)]
-            ch = self.node_children[jnp.maximum(cur, 0)]
-            l_near, l_hit = slab_entry(o[0], o[1], o[2], inv[0], inv[1], inv[2], *[b[k] for k in range(6)], t)
-            r_near, r_hit = slab_entry(o[0], o[1], o[2], inv[0], inv[1], inv[2], *[b[k] for k in range(6, 12)], t)
-            l_hit = l_hit & ~is_leaf
-            r_hit = r_hit & ~is_leaf
-            # leaf: unrolled, masked primitive tests
-            leaf = self.leaves[jnp.maximum(~cur, 0)]
-            prim, b1, b2 = s["prim"], s["b1"], s["b2"]
-            for k in range(self.max_leaf_size):
-                valid = is_leaf & (k < leaf[1])
-                r = jnp.minimum(leaf[0] + k, n_rows - 1)
-                gid = self.ids[r]
-                hit, tk, u, v = intersect_row(rc, self.rows[r], gid >= self.n_triangles, t, self.has_triangles, self.has_spheres)
-                # exact ties (rays through shared vertices) go to the lowest id, as in brute force
-                better = valid & hit & ((tk < t) | ((tk == t) & (gid < prim)))
-                t = jnp.where(better, tk, t)
-                prim = jnp.where(better, gid, prim)
-                b1 = jnp.where(better, u, b1)
-                b2 = jnp.where(better, v, b2)
-            # next node: the nearer child; the farther one is pushed when both are entered
-            both = l_hit & r_hit
-            left_first = l_near <= r_near
-            near = jnp.where(both, jnp.where(left_first, ch[0], ch[1]), jnp.where(l_hit, ch[0], ch[1]))
-            far = jnp.where(left_first, ch[1], ch[0])
-            stack = jnp.where(both, stack.at[sp].set(far), stack)
-            sp_pushed = sp + both.astype(jnp.int32)
-            descend = l_hit | r_hit
-            top = stack[jnp.maximum(sp_pushed - 1, 0)]
-            popped = jnp.where(sp_pushed > 0, top, _DONE)
-            cur = jnp.where(descend, near, popped)
-            sp = jnp.where(descend, sp_pushed, jnp.maximum(sp_pushed - 1, 0))
-            return dict(
-                cur=cur, sp=sp, stack=stack, t=t, prim=prim, b1=b1, b2=b2,
-                steps=s["steps"] + 1,
-                boxes=s["boxes"] + 2 * (~is_leaf).astype(jnp.int32),
-                tests=s["tests"] + jnp.where(is_leaf, leaf[1], 0),
-            )
+    def _finished(self, s: _Lane):
+        return s.node >= self.n_nodes
 
-        init = dict(
-            cur=jnp.int32(0),
-            sp=jnp.int32(0),
-            stack=jnp.zeros(self.stack_size, jnp.int32),
-            t=jnp.asarray(t_max, jnp.float32),
-            prim=jnp.int32(-1),
-            b1=jnp.float32(0),
-            b2=jnp.float32(0),
-            steps=jnp.int32(0),
-            boxes=jnp.int32(0),
-            tests=jnp.int32(0),
-        )
-        s = jax.lax.while_loop(cond, body, init)
-        t = jnp.where(s["prim"] >= 0, s["t"], jnp.inf)
-        return Hit(t, s["prim"], s["b1"], s["b2"]), Counters(s["steps"], s["boxes"], s["tests"])
+    @staticmethod
+    def _hit(s: _Lane) -> Hit:
+        return Hit(jnp.where(s.prim >= 0, s.t, jnp.inf), s.prim, s.b1, s.b2)
+
+    def _search(self, o, d, t_max, any_hit: bool) -> _Lane:
+        return jax.lax.while_loop(lambda s: ~self._finished(s), lambda s: self._step(s, any_hit), self._init(o, d, t_max))
+
+    # ---------------------------------------------------------------- interface
 
     def closest_hit_counted(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=False)
+        s = self._search(o, d, t_max, any_hit=False)
+        return self._hit(s), Counters(s.steps, s.steps, s.tests)
 
     def any_hit(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=True)[0].prim >= 0
+        return self._search(o, d, t_max, any_hit=True).prim >= 0
+
+    def _batch(self, o, d, t_max, any_hit: bool, emit):
+        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
+        if o.shape[0] == 0:  # trace one dummy ray for the result's structure, return none of it
+            one = self._batch(jnp.zeros((1, 3)), jnp.array([[1.0, 0.0, 0.0]]), jnp.zeros(1), any_hit, emit)
+            return jax.tree.map(lambda x: x[:0], one)
+        t_max = jnp.broadcast_to(t_max, o.shape[:1])
+        return run_queue(lambda i: self._init(o[i], d[i], t_max[i]), lambda s: self._step(s, any_hit),
+                         self._finished, emit, o.shape[0], lanes=self.lanes, refill_every=self.refill_every,
+                         unroll=self.unroll)
+
+    def closest_hit_batch(self, o, d, t_max):
+        return self._batch(o, d, t_max, False, self._hit)
+
+    def closest_hit_batch_counted(self, o, d, t_max):
+        return self._batch(o, d, t_max, False, lambda s: (self._hit(s), Counters(s.steps, s.steps, s.tests)))
+
+    def any_hit_batch(self, o, d, t_max):
+        return self._batch(o, d, t_max, True, lambda s: s.prim >= 0)
+
+    # Coherent rays: consecutive groups of `packet` rays (e.g. 8x8 pixel blocks) share a traversal.
+
+    def closest_hit_packets(self, o, d, t_max, packet: int = 64, lanes: int = 128, refill_every: int = 4) -> Hit:
+        return trace_packets(self, o, d, t_max, packet=packet, any_hit=False, lanes=lanes, refill_every=refill_every)
+
+    def any_hit_packets(self, o, d, t_max, packet: int = 64, lanes: int = 128, refill_every: int = 4):
+        return trace_packets(self, o, d, t_max, packet=packet, any_hit=True, lanes=lanes, refill_every=refill_every)
 
 
-def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 4, method: str = "sah", bins: int = 16) -> BVH:
-    """Host build of the BVH over the packed primitives."""
-    arrays = build_bvh(prims.lo, prims.hi, max_leaf_size=max_leaf_size, method=method, bins=bins)
-    rows = prims.rows[arrays.order] if prims.count else np.zeros((1, prims.rows.shape[1]), np.float32)
-    ids = arrays.order if prims.count else np.full(1, -1, np.int32)
-    return BVH(
-        node_boxes=jnp.asarray(arrays.node_boxes),
-        node_children=jnp.asarray(arrays.node_children),
-        leaves=jnp.asarray(arrays.leaves),
-        rows=jnp.asarray(rows),
-        ids=jnp.asarray(ids),
-        n_triangles=prims.n_triangles,
-        n_primitives=prims.count,
-        stack_size=arrays.depth + 1,
-        max_leaf_size=arrays.max_leaf_size,
-    )
+def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str = "sah", lanes: int = 1024,
+                    refill_every: int = 8, unroll: int = 1) -> BVH:
+    """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order."""
+    tree = build_bvh(prims.lo, prims.hi, max_leaf_size=max_leaf_size, method=method)
+    rows = np.zeros((max(prims.count, 1), 10), np.float32)
+    if prims.count:
+        rows[:, :9] = prims.rows[tree.order]
+        rows[:, 9] = tree.order.astype(np.int32).view(np.float32)
+    else:
+        rows[:, 9] = np.array([-1], np.int32).view(np.float32)
+    return BVH(nodes=jnp.asarray(octant_layout(tree)), rows=jnp.asarray(rows), packets=packet_layout(tree), n_nodes=tree.n_nodes,
+               n_triangles=prims.n_triangles, n_primitives=prims.count, max_leaf_size=tree.max_leaf_size,
+               lanes=lanes, refill_every=refill_every, unroll=unroll)

@@ -1,8 +1,26 @@
 """Host-side BVH construction (numpy only; no jax here).
 
-Output layout (after Aila & Laine): each inner node stores the boxes of *both* children, so one
-gathered row decides which children a ray enters. Child codes: ``c >= 0`` is an inner node,
-``c < 0`` is leaf ``~c``. Leaves are ``(first, count)`` ranges of the reordered primitive rows.
+The build is level-synchronous: all nodes of one tree level are split at once with array
+operations, so the Python overhead grows with the depth of the tree, not with its size (1M
+triangles build in seconds). Split methods:
+
+* ``sah``: binned surface area heuristic (16 bins over the centroid extent of each node's
+  longest axis); cost ``n_left * area_left + n_right * area_right``.
+* ``midpoint``: the spatial middle of the centroid extent along the longest axis.
+* ``median``: the median centroid along the longest axis (balanced tree).
+
+A node is split until it holds at most `max_leaf_size` primitives, so the leaf capacity is a
+static bound the traversal unrolls. Where a method finds no split that separates anything
+(coincident centroids), the node's primitives are halved in their current order.
+
+Two flat layouts are made from the tree:
+
+* `octant_layout`: for each of the 8 ray-direction octants, the nodes in depth-first order with
+  the child on the ray's near side (by the sign of the direction along the node's split axis)
+  first, and a skip link per node: the next node once its subtree is done or missed. Traversal
+  then needs no stack (Hapala et al. 2011 style). One packed float32 row per node.
+* `two_child_layout`: each inner node stores both children's boxes (Aila & Laine 2009), for
+  the stack-based traversal kept as a reference and for the formulation study.
 """
 
 from __future__ import annotations
@@ -11,134 +29,253 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxrt.geometry.bounds import group_bounds
 
 SPLIT_METHODS = ("sah", "midpoint", "median")
-EMPTY_BOX = np.array([np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf])
+SAH_BINS = 16
+LEAF_COUNT_BITS = 3  # leaf info = first << 3 | count: up to 7 primitives per leaf
+MAX_LEAF_SIZE = (1 << LEAF_COUNT_BITS) - 1
 
 
 @dataclass(frozen=True)
-class BVHArrays:
-    node_boxes: np.ndarray  # (n_inner, 12) float32: left lo, left hi, right lo, right hi
-    node_children: np.ndarray  # (n_inner, 2) int32 child codes
-    leaves: np.ndarray  # (n_leaves, 2) int32 (first, count)
-    order: np.ndarray  # (n_prims,) int32 global primitive id at each reordered position
-    depth: int  # levels of inner nodes on the longest root-to-leaf path
+class BVHTree:
+    """A binary BVH as arrays over nodes; node 0 is the root."""
+
+    lo: np.ndarray  # (n_nodes, 3) float32 box
+    hi: np.ndarray
+    left: np.ndarray  # (n_nodes,) child ids, -1 for leaves
+    right: np.ndarray
+    axis: np.ndarray  # split axis of inner nodes (left holds the lower coordinates)
+    first: np.ndarray  # leaves: first primitive (into `order`); inner: 0
+    count: np.ndarray  # leaves: number of primitives; inner: 0
+    level: np.ndarray  # depth of each node, root 0
+    order: np.ndarray  # (n_prims,) primitive id at each leaf position
     max_leaf_size: int
 
+    @property
+    def n_nodes(self) -> int:
+        return len(self.left)
 
-def _sah_split(lo, hi, cent, bins: int):
-    """Best binned-SAH split over the three axes: (axis, boundary position, cost) or None."""
-    c_lo, c_hi = cent.min(axis=0), cent.max(axis=0)
-    extent = c_hi - c_lo
-    best = None
-    for axis in range(3):
-        if extent[axis] <= 0:
-            continue
-        b = np.minimum(((cent[:, axis] - c_lo[axis]) / extent[axis] * bins).astype(np.int64), bins - 1)
-        counts = np.bincount(b, minlength=bins)
-        blo = np.full((bins, 3), np.inf)
-        bhi = np.full((bins, 3), -np.inf)
-        np.minimum.at(blo, b, lo)
-        np.maximum.at(bhi, b, hi)
-        # prefix (left) and suffix (right) sweeps of counts and box areas
-        l_lo = np.minimum.accumulate(blo, axis=0)[:-1]
-        l_hi = np.maximum.accumulate(bhi, axis=0)[:-1]
-        r_lo = np.minimum.accumulate(blo[::-1], axis=0)[::-1][1:]
-        r_hi = np.maximum.accumulate(bhi[::-1], axis=0)[::-1][1:]
-        l_n = np.cumsum(counts)[:-1]
-        r_n = len(cent) - l_n
-
-        def area(a, b_):
-            d = np.maximum(b_ - a, 0)
-            return d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0]
-
-        with np.errstate(invalid="ignore"):
-            cost = np.where(l_n > 0, l_n * area(l_lo, l_hi), 0) + np.where(r_n > 0, r_n * area(r_lo, r_hi), 0)
-        cost = np.where((l_n > 0) & (r_n > 0), cost, np.inf)
-        k = int(np.argmin(cost))
-        if np.isfinite(cost[k]) and (best is None or cost[k] < best[2]):
-            best = (axis, c_lo[axis] + extent[axis] * (k + 1) / bins, cost[k])
-    return best
+    @property
+    def depth(self) -> int:
+        return int(self.level.max()) + 1
 
 
-def _partition(idx, lo, hi, cent, method: str, bins: int):
-    """Split index array `idx` into two non-empty parts."""
-    c = cent[idx]
-    extent = c.max(axis=0) - c.min(axis=0)
-    axis = int(np.argmax(extent))
-    mask = None
-    if method == "sah":
-        split = _sah_split(lo[idx], hi[idx], c, bins)
-        if split is not None:
-            mask = c[:, split[0]] < split[1]
-    elif method == "midpoint":
-        mid = 0.5 * (c[:, axis].min() + c[:, axis].max())
-        mask = c[:, axis] < mid
-    if mask is None or mask.all() or not mask.any():
-        # median (also the fallback when centroids coincide or a plane separates nothing)
-        order = np.argsort(c[:, axis], kind="stable")
-        half = len(idx) // 2
-        return idx[order[:half]], idx[order[half:]]
-    return idx[mask], idx[~mask]
-
-
-def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 4, method: str = "sah", bins: int = 16) -> BVHArrays:
-    """Build a binary BVH over primitive boxes `lo, hi` (N, 3), depth first, iteratively.
-
-    Nodes are split until a leaf holds at most `max_leaf_size` primitives, so the leaf capacity is
-    a static bound the traversal can unroll.
-    """
+def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 2, method: str = "sah") -> BVHTree:
+    """Build over primitive boxes `lo, hi` (N, 3). Boxes should already be rounded outward to float32."""
     if method not in SPLIT_METHODS:
         raise ValueError(f"BVH split method must be one of {SPLIT_METHODS}, got {method!r}")
-    if max_leaf_size < 1:
-        raise ValueError(f"BVH max_leaf_size must be >= 1, got {max_leaf_size}")
-    lo = np.asarray(lo, np.float64)
-    hi = np.asarray(hi, np.float64)
+    if not 1 <= max_leaf_size <= MAX_LEAF_SIZE:
+        raise ValueError(f"BVH max_leaf_size must be in 1..{MAX_LEAF_SIZE}, got {max_leaf_size}")
+    lo = np.asarray(lo, np.float32)
+    hi = np.asarray(hi, np.float32)
     n = len(lo)
-    cent = 0.5 * (lo + hi)
-    boxes: list[np.ndarray] = []
-    children: list[list[int]] = []
-    leaves: list[tuple[int, int]] = []
-    order: list[np.ndarray] = []
-    n_ordered = 0
+    cent = 0.5 * (lo.astype(np.float64) + hi.astype(np.float64))
+    order = np.arange(n, dtype=np.int64)
 
-    def box_of(idx):
-        return np.concatenate(group_bounds(lo[idx], hi[idx]))
+    # per node (grown level by level)
+    n_lo, n_hi, left, right, axis, first, count, level = [], [], [], [], [], [], [], []
 
-    # The root is always an inner node (a small or empty scene gets empty leaves beside it) so
-    # the traversal has a single entry point.
-    boxes.append(np.concatenate([EMPTY_BOX, EMPTY_BOX]))
-    children.append([0, 0])
-    max_depth = 1
-    all_idx = np.arange(n)
-    if n <= max_leaf_size:
-        root_parts = (all_idx, all_idx[:0])
+    def add_nodes(starts, ends, lvl):
+        """Create nodes for the ranges [starts, ends) of `order`; returns their ids."""
+        base = sum(len(x) for x in left)
+        k = len(starts)
+        box_lo = np.full((k, 3), np.inf, np.float32)
+        box_hi = np.full((k, 3), -np.inf, np.float32)
+        nonempty = ends > starts
+        if nonempty.any():
+            pos, offsets = _range_positions(starts[nonempty], ends[nonempty])
+            prims = order[pos]
+            box_lo[nonempty] = np.minimum.reduceat(lo[prims], offsets, axis=0)
+            box_hi[nonempty] = np.maximum.reduceat(hi[prims], offsets, axis=0)
+        n_lo.append(box_lo)
+        n_hi.append(box_hi)
+        left.append(np.full(k, -1, np.int64))
+        right.append(np.full(k, -1, np.int64))
+        axis.append(np.zeros(k, np.int64))
+        first.append(starts.astype(np.int64))
+        count.append((ends - starts).astype(np.int64))
+        level.append(np.full(k, lvl, np.int64))
+        return base + np.arange(k)
+
+    ids = add_nodes(np.array([0]), np.array([n]), 0)
+    starts, ends = np.array([0]), np.array([n])
+    lvl = 0
+    while True:
+        split = (ends - starts) > max_leaf_size
+        if not split.any():
+            break
+        ids, starts, ends = ids[split], starts[split], ends[split]
+        mids, axes = _split_level(order, cent, lo, hi, starts, ends, method)
+        lvl += 1
+        left_ids = add_nodes(starts, mids, lvl)
+        right_ids = add_nodes(mids, ends, lvl)
+        # patch parents (they were created at an earlier level)
+        for arr, vals in ((left, left_ids), (right, right_ids), (axis, axes)):
+            _assign(arr, ids, vals)
+        for arr in (first, count):
+            _assign(arr, ids, np.zeros(len(ids), np.int64))
+        ids = np.concatenate([left_ids, right_ids])
+        starts = np.concatenate([starts, mids])
+        ends = np.concatenate([mids, ends])
+
+    cat = lambda xs: np.concatenate(xs)
+    return BVHTree(cat(n_lo), cat(n_hi), cat(left), cat(right), cat(axis), cat(first), cat(count), cat(level),
+                   order.astype(np.int32), max_leaf_size)
+
+
+def _assign(chunks: list, ids: np.ndarray, values: np.ndarray) -> None:
+    """chunks is a list of arrays forming one logical array; set logical[ids] = values."""
+    offsets = np.cumsum([0] + [len(c) for c in chunks])
+    for c, (a, b) in zip(chunks, zip(offsets[:-1], offsets[1:])):
+        m = (ids >= a) & (ids < b)
+        if m.any():
+            c[ids[m] - a] = values[m]
+
+
+def _range_positions(starts, ends):
+    """All positions of the ranges [starts[i], ends[i]) concatenated, and each range's offset in that list."""
+    sizes = ends - starts
+    offsets = np.cumsum(np.r_[0, sizes[:-1]]).astype(np.int64)
+    return np.repeat(starts - offsets, sizes) + np.arange(sizes.sum()), offsets
+
+
+def _ranges_reduce(values, starts, ends, op):
+    """op over each non-empty range [starts[i], ends[i]) of `values`, in any order."""
+    pos, offsets = _range_positions(starts, ends)
+    return op.reduceat(values[pos], offsets, axis=0)
+
+
+def _split_level(order, cent, lo, hi, starts, ends, method):
+    """Split every range [starts, ends) of `order` in two; reorders `order` in place.
+
+    Returns (mid positions, split axes)."""
+    k = len(starts)
+    sizes = ends - starts
+    # each active position, and the node (0..k-1) it belongs to
+    pos, offsets = _range_positions(starts, ends)
+    node_of = np.repeat(np.arange(k), sizes)
+    prims = order[pos]
+    c = cent[prims]
+    c_lo = np.minimum.reduceat(c, offsets, axis=0)
+    c_hi = np.maximum.reduceat(c, offsets, axis=0)
+    extent = c_hi - c_lo
+    axes = np.argmax(extent, axis=1)
+    ca = c[np.arange(len(c)), axes[node_of]]
+    lo_a = c_lo[np.arange(k), axes]
+    ext_a = extent[np.arange(k), axes]
+    degenerate = ext_a <= 0
+    if method == "median":
+        right_side = None
+    elif method == "midpoint":
+        right_side = ca >= (lo_a + 0.5 * ext_a)[node_of]
     else:
-        root_parts = _partition(all_idx, lo, hi, cent, method, bins)
-    stack = [(0, 1, root_parts[1], 2), (0, 0, root_parts[0], 2)]
-    while stack:
-        parent, slot, idx, depth = stack.pop()
-        boxes[parent][slot * 6 : slot * 6 + 6] = box_of(idx)
-        if len(idx) <= max_leaf_size:
-            leaves.append((n_ordered, len(idx)))
-            order.append(idx)
-            n_ordered += len(idx)
-            children[parent][slot] = ~(len(leaves) - 1)
-            continue
-        node = len(boxes)
-        boxes.append(np.concatenate([EMPTY_BOX, EMPTY_BOX]))
-        children.append([0, 0])
-        children[parent][slot] = node
-        max_depth = max(max_depth, depth)
-        left, right = _partition(idx, lo, hi, cent, method, bins)
-        stack.append((node, 1, right, depth + 1))
-        stack.append((node, 0, left, depth + 1))
-    return BVHArrays(
-        node_boxes=np.asarray(boxes, np.float32),
-        node_children=np.asarray(children, np.int32),
-        leaves=np.asarray(leaves, np.int32).reshape(-1, 2),
-        order=(np.concatenate(order) if order else np.zeros(0, np.int64)).astype(np.int32),
-        depth=max_depth,
-        max_leaf_size=max_leaf_size,
-    )
+        right_side = _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k)
+    if right_side is not None:
+        n_right = np.bincount(node_of, weights=right_side, minlength=k).astype(np.int64)
+        no_split = degenerate | (n_right == 0) | (n_right == sizes)
+    else:
+        no_split = np.ones(k, bool)
+    # nodes without a separating split: median along the axis (halving, for coincident centroids)
+    rank_key = node_of.astype(np.float64) * 2.0 + np.where(ext_a[node_of] > 0, (ca - lo_a[node_of]) / np.where(ext_a > 0, ext_a, 1)[node_of], 0.0) * 0.999
+    if right_side is None:
+        right_side = np.zeros(len(c), bool)
+    if no_split.any():
+        by_rank = np.argsort(rank_key, kind="stable")
+        rank = np.empty(len(c), np.int64)
+        rank[by_rank] = np.arange(len(c))
+        local_rank = rank - np.repeat(offsets, sizes)
+        half = sizes // 2
+        median_right = local_rank >= half[node_of]
+        right_side = np.where(no_split[node_of], median_right, right_side)
+    # stable partition inside each node: left part first
+    new = np.argsort(node_of * 2 + right_side, kind="stable")
+    order[pos] = prims[new]
+    n_left = sizes - np.bincount(node_of, weights=right_side, minlength=k).astype(np.int64)
+    return starts + n_left, axes
+
+
+def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
+    bins = SAH_BINS
+    safe = np.where(ext_a > 0, ext_a, 1.0)
+    b = np.clip(((ca - lo_a[node_of]) / safe[node_of] * bins).astype(np.int64), 0, bins - 1)
+    key = node_of * bins + b
+    counts = np.bincount(key, minlength=k * bins).reshape(k, bins)
+    box = np.full((k * bins, 6), np.inf, np.float32)
+    np.minimum.at(box, key, np.concatenate([lo[prims], -hi[prims]], axis=1))
+    box = box.reshape(k, bins, 6)
+    pre = np.minimum.accumulate(box, axis=1)[:, :-1]
+    suf = np.minimum.accumulate(box[:, ::-1], axis=1)[:, ::-1][:, 1:]
+
+    def half_area(bx):
+        d = np.maximum(-bx[..., 3:] - bx[..., :3], 0).astype(np.float64)
+        d = np.where(np.isfinite(d), d, 0.0)
+        return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+
+    n_left = np.cumsum(counts, axis=1)[:, :-1]
+    n_right = counts.sum(axis=1, keepdims=True) - n_left
+    cost = n_left * half_area(pre) + n_right * half_area(suf)
+    cost = np.where((n_left > 0) & (n_right > 0), cost, np.inf)
+    best = np.argmin(cost, axis=1)
+    return b > best[node_of]
+
+
+# ------------------------------------------------------------------------------------------ layouts
+
+
+def _subtree_sizes(tree: BVHTree) -> np.ndarray:
+    size = np.ones(tree.n_nodes, np.int64)
+    for lvl in range(tree.depth - 1, -1, -1):
+        inner = np.nonzero((tree.level == lvl) & (tree.left >= 0))[0]
+        size[inner] = 1 + size[tree.left[inner]] + size[tree.right[inner]]
+    return size
+
+
+def octant_layout(tree: BVHTree) -> np.ndarray:
+    """Rows `(8 * n_nodes, 8)` float32: octant o's nodes at rows o*n .. o*n+n-1 in near-first
+    depth-first order. Columns: box lo (3), box hi (3), skip link and leaf info as int32 bits.
+
+    Octant bit a is set when the ray's direction component along axis a is negative; then the
+    right (higher) child of a node split on axis a comes first.
+    """
+    n = tree.n_nodes
+    size = _subtree_sizes(tree)
+    rows = np.zeros((8, n, 8), np.float32)
+    inner = tree.left >= 0
+    # inner nodes: -1; leaves: first << 3 | count (count 0 only for the root of an empty scene)
+    leaf_info = np.where(inner, -1, (tree.first << LEAF_COUNT_BITS) | tree.count).astype(np.int32)
+    for o in range(8):
+        pos = np.zeros(n, np.int64)
+        for lvl in range(tree.depth - 1):
+            nodes = np.nonzero((tree.level == lvl) & inner)[0]
+            neg = (o >> tree.axis[nodes]) & 1
+            near = np.where(neg == 1, tree.right[nodes], tree.left[nodes])
+            far = np.where(neg == 1, tree.left[nodes], tree.right[nodes])
+            pos[near] = pos[nodes] + 1
+            pos[far] = pos[nodes] + 1 + size[near]
+        skip = (pos + size).astype(np.int32)  # == n after the last subtree: the end sentinel
+        r = rows[o]
+        r[pos, 0:3] = tree.lo
+        r[pos, 3:6] = tree.hi
+        r[pos, 6] = skip.view(np.float32)
+        r[pos, 7] = leaf_info.view(np.float32)
+    return rows.reshape(8 * n, 8)
+
+
+def two_child_layout(tree: BVHTree):
+    """(boxes (n_inner, 12), child codes (n_inner, 2), leaves (n_leaves, 2)) with codes c >= 0 an
+    inner node and c < 0 leaf ~c. A root that is a leaf gets an inner parent with an empty sibling."""
+    empty = np.array([np.inf] * 3 + [-np.inf] * 3, np.float32)
+    inner_ids = np.nonzero(tree.left >= 0)[0]
+    leaf_ids = np.nonzero(tree.left < 0)[0]
+    code = np.zeros(tree.n_nodes, np.int64)
+    code[inner_ids] = np.arange(len(inner_ids))
+    code[leaf_ids] = ~np.arange(len(leaf_ids))
+    leaves = np.stack([tree.first[leaf_ids], tree.count[leaf_ids]], axis=1).astype(np.int32)
+    box = lambda ids: np.concatenate([tree.lo[ids], tree.hi[ids]], axis=1)
+    if len(inner_ids) == 0:  # the root is a leaf
+        boxes = np.concatenate([box([0]), empty[None]], axis=1)
+        leaves = np.concatenate([leaves, np.array([[0, 0]], np.int32)])
+        return boxes.astype(np.float32), np.array([[~0, ~1]], np.int32), leaves
+    boxes = np.concatenate([box(tree.left[inner_ids]), box(tree.right[inner_ids])], axis=1)
+    children = np.stack([code[tree.left[inner_ids]], code[tree.right[inner_ids]]], axis=1)
+    return boxes.astype(np.float32), children.astype(np.int32), leaves

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -116,6 +117,21 @@ class AbstractAccel(eqx.Module):
     def any_hit(self, o, d, t_max) -> jnp.ndarray:
         """Whether anything is hit with 0 < t < t_max; stops at the first blocker."""
         raise NotImplementedError
+
+    # Batches: `o`, `d` of shape (N, 3), `t_max` (N,) or scalar. Structures with a faster batched
+    # formulation (the BVH's work queue) override these; the default vmaps the per-ray search.
+
+    def closest_hit_batch(self, o, d, t_max) -> Hit:
+        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
+        return jax.vmap(self.closest_hit)(o, d, jnp.broadcast_to(t_max, o.shape[:1]))
+
+    def closest_hit_batch_counted(self, o, d, t_max) -> tuple[Hit, Counters]:
+        t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), o.shape[:1])
+        return jax.vmap(self.closest_hit_counted)(o, d, t_max)
+
+    def any_hit_batch(self, o, d, t_max) -> jnp.ndarray:
+        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
+        return jax.vmap(self.any_hit)(o, d, jnp.broadcast_to(t_max, o.shape[:1]))
 
     @property
     def has_triangles(self) -> bool:

@@ -83,7 +83,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     flat: FlatScene = flatten(scene)
     r = scene.render
     name = accel or r.accel
-    if name == "bvh" and not accel_params:
+    if name in ("bvh", "bvh_stack") and not accel_params:
         accel_params = dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size)
     prims = pack_primitives(flat.triangles, flat.spheres)
     structure = build_accel(name, prims, **accel_params)

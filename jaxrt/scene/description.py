@@ -324,7 +324,7 @@ def _table_of(cls):
     return check
 
 
-ACCEL_NAMES = ("bvh", "brute")
+ACCEL_NAMES = ("bvh", "bvh_stack", "brute")
 BVH_SPLITS = ("sah", "midpoint", "median")
 
 
@@ -337,7 +337,7 @@ class RenderSettings(_Validated):
     min_throughput: float = 1e-3
     accel: str = "bvh"
     bvh_split: str = "sah"
-    bvh_leaf_size: int = 4
+    bvh_leaf_size: int = 2
     tile_size: int = 32
     _SPEC: ClassVar = dict(
         spp=lambda x, w: v.integer(x, w, minimum=1),
