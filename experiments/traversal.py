@@ -64,15 +64,18 @@ def packets(accel, any_hit):
     return lambda o, d, t: accel.closest_hit_packets(o, d, t).prim
 
 
-def sharded(fn, n_dev):
-    """Split the rays into n_dev interleaved-free contiguous shards, one per host device (pmap)."""
+def compiled(make, accel, any_hit, n_dev):
+    """jit (or pmap over n_dev contiguous shards of the rays) with the structure as an *argument*:
+    scene data baked in as constants would make compile time grow with the triangle count."""
+    fn = lambda a, o, d, t: make(a, any_hit)(o, d, t)
     if n_dev == 1:
-        return jax.jit(fn)
-    p = jax.pmap(fn)
+        f = jax.jit(fn)
+        return lambda o, d, t: f(accel, o, d, t)
+    p = jax.pmap(fn, in_axes=(None, 0, 0, 0))
 
     def run(o, d, t):
         shape = lambda x: x.reshape(n_dev, -1, *x.shape[1:])
-        return p(shape(o), shape(d), shape(t)).reshape(-1)
+        return p(accel, shape(o), shape(d), shape(t)).reshape(-1)
     return run
 
 
@@ -113,7 +116,7 @@ def study(args, record):
         prims = pack_primitives(tri, np.zeros((0, 4)))
         t0 = time.perf_counter()
         es = embree(tri)
-        es.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32) / np.sqrt(3), output=1)  # Embree builds lazily
+        es.run(np.zeros((1, 3), np.float32), np.full((1, 3), 3 ** -0.5, np.float32), output=1)  # Embree builds lazily
         row = {"mesh": name, "triangles": len(f), "embree_build_s": time.perf_counter() - t0}
         rays = ray_sets(v, args.rays, es)
         builds = {}
@@ -134,7 +137,7 @@ def study(args, record):
             for vlabel, accel, make in variants:
                 if vlabel == "packets" and ray_label == "incoherent":
                     continue
-                fn = sharded(lambda a, b, c, accel=accel, make=make: make(accel, any_hit)(a, b, c), n_dev)
+                fn = compiled(make, accel, any_hit, n_dev)
                 t0 = time.perf_counter()
                 out = np.asarray(fn(o, d, t))
                 first = time.perf_counter() - t0
@@ -166,11 +169,11 @@ def scaling(args, record):
             out[f"build_{method}_s"] = time.perf_counter() - t0
         o, d = incoherent_rays(tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0), args.rays)
         t = np.full(len(o), np.inf, np.float32)
-        fn = jax.jit(lambda a, b, c, accel=accel: accel.closest_hit_batch(a, b, c).prim)
+        fn = compiled(queue, accel, False, 1)
         t0 = time.perf_counter()
-        fn(o, d, t).block_until_ready()
+        jax.block_until_ready(fn(o, d, t))
         first = time.perf_counter() - t0
-        s = best_of(lambda: fn(o, d, t).block_until_ready())
+        s = best_of(lambda: jax.block_until_ready(fn(o, d, t)))
         out.update(incoherent_mrays_s=len(o) / s / 1e6, compile_s=max(first - s, 0.0), us_per_ray=s / len(o) * 1e6)
         print("scaling", out, flush=True)
         rows.append(out)

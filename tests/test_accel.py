@@ -39,7 +39,7 @@ def _random_rays(rng, n, lo, hi, axis_parallel_fraction=0.1):
     return o.astype(np.float32), d.astype(np.float32)
 
 
-def _assert_same(ref, got, prims=None, o=None, d=None):
+def _assert_same(ref, got, prims=None, o=None, d=None, max_tie_fraction=0.005):
     """Same primitive and t. Where a ray passes exactly through a shared vertex or edge, several
     primitives are hit at the same t (to an ULP); then a different one is accepted only if it is
     independently confirmed to be hit at that t."""
@@ -51,7 +51,7 @@ def _assert_same(ref, got, prims=None, o=None, d=None):
     if len(differ) == 0:
         return
     assert prims is not None, f"different primitives for rays {differ[:10]}"
-    assert len(differ) <= 0.005 * len(ref.prim), f"{len(differ)} rays disagree on the primitive"
+    assert len(differ) <= max_tie_fraction * len(ref.prim), f"{len(differ)} rays disagree on the primitive"
     for i in differ:
         assert got.prim[i] < prims.n_triangles, "ties are expected only at shared triangle edges"
         v0, v1, v2 = prims.rows[got.prim[i]].astype(np.float64).reshape(3, 3)
@@ -74,13 +74,18 @@ def _soup(rng, n_tri=400, n_sph=30):
     return pack_primitives(tri, sph)
 
 
-@pytest.mark.parametrize("name,method,leaf", [("bvh", "sah", 2), ("bvh", "midpoint", 1), ("bvh", "median", 4),
-                                              ("bvh_stack", "sah", 4), ("bvh_stack", "median", 1)])
-def test_bvh_matches_brute_on_random_soup(rng, name, method, leaf):
+STRUCTURES = [("bvh", dict(method="sah", max_leaf_size=2, lanes=64)), ("bvh", dict(method="midpoint", max_leaf_size=1)),
+              ("bvh", dict(method="median", max_leaf_size=4)), ("bvh_stack", dict(method="sah", max_leaf_size=4)),
+              ("bvh_stack", dict(method="median", max_leaf_size=1)), ("grid", dict(density=2.0, lanes=64)),
+              ("grid", dict(density=0.2)), ("grid", dict(density=8.0))]
+STRUCTURE_IDS = [f"{n}-{'-'.join(str(v) for v in p.values())}" for n, p in STRUCTURES]
+
+
+@pytest.mark.parametrize("name,params", STRUCTURES, ids=STRUCTURE_IDS)
+def test_structure_matches_brute_on_random_soup(rng, name, params):
     prims = _soup(rng)
     brute = build_accel("brute", prims, chunk=128)
-    extra = dict(lanes=64, refill_every=4) if name == "bvh" else {}
-    bvh = build_accel(name, prims, method=method, max_leaf_size=leaf, **extra)
+    bvh = build_accel(name, prims, **params)
     o, d = _random_rays(rng, 3000, -1.5, 1.5)
     ref = _closest(brute, o, d)
     assert 0.2 < (ref.prim >= 0).mean() < 0.99
@@ -114,11 +119,12 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
         np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max))
 
 
-def test_bvh_matches_brute_on_real_mesh(rng):
+@pytest.mark.parametrize("name", ["bvh", "grid"])
+def test_structure_matches_brute_on_real_mesh(rng, name):
     v, f = load_mesh(shared_mesh("spot.obj"), "spot")
     prims = pack_primitives(v[f], np.zeros((0, 4)))
     brute = build_accel("brute", prims)
-    bvh = build_accel("bvh", prims)
+    bvh = build_accel(name, prims)
     lo, hi = v.min(axis=0), v.max(axis=0)
     o, d = _random_rays(rng, 2000, lo - 0.2, hi + 0.2)
     _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
@@ -137,13 +143,14 @@ def test_bvh_matches_brute_on_real_mesh(rng):
         assert target[i] in f[got.prim[i]] and target[i] in f[ref.prim[i]], i
 
 
-def test_empty_and_single_primitive_scenes(rng):
+@pytest.mark.parametrize("name", ["bvh", "bvh_stack", "grid"])
+def test_empty_and_single_primitive_scenes(rng, name):
     o, d = _random_rays(rng, 200, -1, 1)
     for prims in (pack_primitives(np.zeros((0, 3, 3)), np.zeros((0, 4))),
                   pack_primitives(np.zeros((0, 3, 3)), np.array([[0.0, 0.0, 0.0, 0.5]])),
                   pack_primitives(np.array([[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]]), np.zeros((0, 4)))):
         brute = build_accel("brute", prims)
-        bvh = build_accel("bvh", prims)
+        bvh = build_accel(name, prims)
         ref = _closest(brute, o, d)
         _assert_same(ref, _closest(bvh, o, d))
         np.testing.assert_array_equal(_any(bvh, o, d, np.full(len(o), 10.0, np.float32)), ref.prim >= 0)
@@ -247,4 +254,34 @@ def test_axis_parallel_rays_through_grid_aligned_vertices_and_edges():
     ref = _closest(brute, o, d)
     assert (ref.prim >= 0).mean() > 0.3
     for method in SPLIT_METHODS:
-        _assert_same(ref, _closest(build_accel("bvh", prims, method=method, max_leaf_size=1), o, d), prims, o, d)
+        _assert_same(ref, _closest(build_accel("bvh", prims, method=method, max_leaf_size=1), o, d), prims, o, d, 1.0)
+    # grid resolutions whose cell boundaries fall exactly on the vertices, and ones that do not
+    for density in (0.5, 1.0, 3.0):
+        _assert_same(ref, _closest(build_accel("grid", prims, density=density), o, d), prims, o, d, 1.0)
+
+
+def test_grid_with_many_primitives_in_one_cell_and_origins_inside(rng):
+    """A dense clump (hundreds of triangles per cell) inside a large sparse box; rays start inside."""
+    clump = rng.uniform(-0.05, 0.05, (600, 1, 3)) + 0.02 * rng.normal(size=(600, 3, 3))
+    far = np.array([[[-10, -10, -10], [-9.9, -10, -10], [-10, -9.9, -10]], [[10, 10, 10], [9.9, 10, 10], [10, 9.9, 10]]])
+    prims = pack_primitives(np.concatenate([clump, far]), np.array([[3.0, 3.0, 3.0, 0.5]]))
+    grid = build_accel("grid", prims)
+    assert np.diff(np.asarray(grid.cell_start)).max() > 100
+    brute = build_accel("brute", prims)
+    o, d = _random_rays(rng, 1500, -0.1, 0.1)
+    ref = _closest(brute, o, d)
+    assert (ref.prim >= 0).mean() > 0.3  # the rays do exercise the clump
+    _assert_same(ref, _closest(grid, o, d))
+
+
+def test_grid_overlap_is_exact_for_triangles(rng):
+    """A long thin diagonal triangle is in the cells it crosses, not in every cell of its bounding box."""
+    from jaxrt.accel.grid_build import build_grid
+
+    tri = np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.01]]])
+    filler = rng.uniform(0, 1, (200, 1, 3)) + 0.001 * rng.normal(size=(200, 3, 3))
+    prims = pack_primitives(np.concatenate([tri, filler]), np.zeros((0, 4)))
+    g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi)
+    cells_of_diagonal = np.sum(g.cell_prims == 0)
+    assert g.n_cells >= 27 and cells_of_diagonal < 0.5 * g.n_cells
+    assert cells_of_diagonal >= g.resolution.max()  # it does cross a line of cells

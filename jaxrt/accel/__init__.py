@@ -5,6 +5,7 @@ from __future__ import annotations
 from jaxrt.accel.brute import BruteForce, build_brute
 from jaxrt.accel.bvh import BVH, build_bvh_accel
 from jaxrt.accel.bvh_stack import StackBVH, build_stack_bvh
+from jaxrt.accel.grid import UniformGrid, build_grid_accel
 from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, pack_primitives
 
 # name -> host build function (PrimitiveRows, **params) -> AbstractAccel
@@ -12,6 +13,7 @@ ACCEL_BUILDERS = {
     "brute": build_brute,
     "bvh": build_bvh_accel,
     "bvh_stack": build_stack_bvh,
+    "grid": build_grid_accel,
 }
 
 
@@ -22,4 +24,4 @@ def build_accel(name: str, prims: PrimitiveRows, **params) -> AbstractAccel:
     return ACCEL_BUILDERS[name](prims, **params)
 
 
-__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "Counters", "Hit", "PrimitiveRows", "build_accel", "pack_primitives"]
+__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "build_accel", "pack_primitives"]

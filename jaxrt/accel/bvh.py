@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, build_bvh, octant_layout
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, RayConstants, intersect_row
+from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, intersect_row
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
-from jaxrt.accel.queue import run_queue
+from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
@@ -48,7 +48,7 @@ class _Lane(NamedTuple):
     tests: jax.Array
 
 
-class BVH(AbstractAccel, strict=True):
+class BVH(AbstractQueuedAccel, strict=True):
     nodes: jax.Array  # (8 * n_nodes, 8) float32 rows; columns 6, 7 hold int32 bits
     rows: jax.Array  # (max(n_prims, 1), 10) primitive rows in leaf order; column 9 = global id bits
     packets: PacketTraversal  # the same tree in the two-child layout, for packets of coherent rays
@@ -57,8 +57,7 @@ class BVH(AbstractAccel, strict=True):
     n_primitives: int = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
-    refill_every: int = eqx.field(static=True, default=8)
-    unroll: int = eqx.field(static=True, default=1)
+    refill_every: int = eqx.field(static=True, default=4)
 
     # ---------------------------------------------------------------- one lane
 
@@ -100,39 +99,8 @@ class BVH(AbstractAccel, strict=True):
         return s.node >= self.n_nodes
 
     @staticmethod
-    def _hit(s: _Lane) -> Hit:
-        return Hit(jnp.where(s.prim >= 0, s.t, jnp.inf), s.prim, s.b1, s.b2)
-
-    def _search(self, o, d, t_max, any_hit: bool) -> _Lane:
-        return jax.lax.while_loop(lambda s: ~self._finished(s), lambda s: self._step(s, any_hit), self._init(o, d, t_max))
-
-    # ---------------------------------------------------------------- interface
-
-    def closest_hit_counted(self, o, d, t_max):
-        s = self._search(o, d, t_max, any_hit=False)
-        return self._hit(s), Counters(s.steps, s.steps, s.tests)
-
-    def any_hit(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=True).prim >= 0
-
-    def _batch(self, o, d, t_max, any_hit: bool, emit):
-        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
-        if o.shape[0] == 0:  # trace one dummy ray for the result's structure, return none of it
-            one = self._batch(jnp.zeros((1, 3)), jnp.array([[1.0, 0.0, 0.0]]), jnp.zeros(1), any_hit, emit)
-            return jax.tree.map(lambda x: x[:0], one)
-        t_max = jnp.broadcast_to(t_max, o.shape[:1])
-        return run_queue(lambda i: self._init(o[i], d[i], t_max[i]), lambda s: self._step(s, any_hit),
-                         self._finished, emit, o.shape[0], lanes=self.lanes, refill_every=self.refill_every,
-                         unroll=self.unroll)
-
-    def closest_hit_batch(self, o, d, t_max):
-        return self._batch(o, d, t_max, False, self._hit)
-
-    def closest_hit_batch_counted(self, o, d, t_max):
-        return self._batch(o, d, t_max, False, lambda s: (self._hit(s), Counters(s.steps, s.steps, s.tests)))
-
-    def any_hit_batch(self, o, d, t_max):
-        return self._batch(o, d, t_max, True, lambda s: s.prim >= 0)
+    def _counters(s: _Lane) -> Counters:
+        return Counters(s.steps, s.steps, s.tests)  # one box test per trip
 
     # Coherent rays: consecutive groups of `packet` rays (e.g. 8x8 pixel blocks) share a traversal.
 
@@ -144,7 +112,7 @@ class BVH(AbstractAccel, strict=True):
 
 
 def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str = "sah", lanes: int = 1024,
-                    refill_every: int = 8, unroll: int = 1) -> BVH:
+                    refill_every: int = 4) -> BVH:
     """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order."""
     tree = build_bvh(prims.lo, prims.hi, max_leaf_size=max_leaf_size, method=method)
     rows = np.zeros((max(prims.count, 1), 10), np.float32)
@@ -155,4 +123,4 @@ def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str
         rows[:, 9] = np.array([-1], np.int32).view(np.float32)
     return BVH(nodes=jnp.asarray(octant_layout(tree)), rows=jnp.asarray(rows), packets=packet_layout(tree), n_nodes=tree.n_nodes,
                n_triangles=prims.n_triangles, n_primitives=prims.count, max_leaf_size=tree.max_leaf_size,
-               lanes=lanes, refill_every=refill_every, unroll=unroll)
+               lanes=lanes, refill_every=refill_every)

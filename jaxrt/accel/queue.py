@@ -17,8 +17,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit
 
-def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, refill_every: int = 8, unroll: int = 1):
+
+def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, refill_every: int = 4):
     """Run all `n_rays` through the traversal; returns the stacked results of `emit`."""
     if n_rays < 1:
         raise ValueError("run_queue needs at least one ray (callers handle empty batches)")
@@ -31,7 +33,8 @@ def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, ref
 
     def body(carry):
         state, ray, next_ray, outputs, _ = carry
-        state = jax.lax.fori_loop(0, refill_every, lambda _, s: v_step(s), state, unroll=unroll)
+        # not unrolled: measured here, an unrolled body of 8 steps ran 2x slower than a loop of them
+        state = jax.lax.fori_loop(0, refill_every, lambda _, s: v_step(s), state)
         done = v_finished(state) & (ray < n_rays)
         slot = jnp.where(done, ray, n_rays)  # out of range: dropped
         outputs = jax.tree.map(lambda out, v: out.at[slot].set(v, mode="drop"), outputs, v_emit(state))
@@ -45,3 +48,56 @@ def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, ref
 
     carry = (state, ray, jnp.int32(n_lanes), outputs, jnp.asarray(True))
     return jax.lax.while_loop(lambda c: c[4], body, carry)[3]
+
+
+class AbstractQueuedAccel(AbstractAccel):
+    """A structure traversed one step per loop trip. Subclasses give `_init(o, d, t_max)`,
+    `_step(state, any_hit)` and `_finished(state)`; the state has fields t, prim, b1, b2 (the best
+    hit so far), steps (trips) and tests (primitive tests); and static fields `lanes` and
+    `refill_every` for the queue. This class runs them per ray (a plain while_loop, vmappable)
+    and in batches (the work queue)."""
+
+    def _init(self, o, d, t_max):
+        raise NotImplementedError
+
+    def _step(self, s, any_hit: bool):
+        raise NotImplementedError
+
+    def _finished(self, s):
+        raise NotImplementedError
+
+    @staticmethod
+    def _hit(s) -> Hit:
+        return Hit(jnp.where(s.prim >= 0, s.t, jnp.inf), s.prim, s.b1, s.b2)
+
+    @staticmethod
+    def _counters(s) -> Counters:
+        raise NotImplementedError
+
+    def _search(self, o, d, t_max, any_hit: bool):
+        return jax.lax.while_loop(lambda s: ~self._finished(s), lambda s: self._step(s, any_hit), self._init(o, d, t_max))
+
+    def closest_hit_counted(self, o, d, t_max):
+        s = self._search(o, d, t_max, any_hit=False)
+        return self._hit(s), self._counters(s)
+
+    def any_hit(self, o, d, t_max):
+        return self._search(o, d, t_max, any_hit=True).prim >= 0
+
+    def _batch(self, o, d, t_max, any_hit: bool, emit):
+        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
+        if o.shape[0] == 0:  # trace one dummy ray for the result's structure, return none of it
+            one = self._batch(jnp.zeros((1, 3)), jnp.array([[1.0, 0.0, 0.0]]), jnp.zeros(1), any_hit, emit)
+            return jax.tree.map(lambda x: x[:0], one)
+        t_max = jnp.broadcast_to(t_max, o.shape[:1])
+        return run_queue(lambda i: self._init(o[i], d[i], t_max[i]), lambda s: self._step(s, any_hit),
+                         self._finished, emit, o.shape[0], lanes=self.lanes, refill_every=self.refill_every)
+
+    def closest_hit_batch(self, o, d, t_max):
+        return self._batch(o, d, t_max, False, self._hit)
+
+    def closest_hit_batch_counted(self, o, d, t_max):
+        return self._batch(o, d, t_max, False, lambda s: (self._hit(s), self._counters(s)))
+
+    def any_hit_batch(self, o, d, t_max):
+        return self._batch(o, d, t_max, True, lambda s: s.prim >= 0)

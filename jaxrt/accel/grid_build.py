@@ -1,0 +1,107 @@
+"""Host-side uniform grid construction (numpy only; no jax here).
+
+Resolution: about `density` cells per primitive, cells shaped after the scene box (they need
+not be cubes; pbrt-v3's / Cleary & Wyvill's heuristic), at most `max_resolution` per axis.
+Every primitive is inserted into every cell it overlaps: triangles by the exact separating-axis
+triangle-box test (Akenine-Moller 2001), spheres by their distance to the box. Cells are grown
+by a relative epsilon in the test, so a primitive touching a cell boundary is in both cells.
+The cell lists are stored as CSR arrays (cell_start, cell_prims).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from jaxrt.geometry.bounds import group_bounds, round_outward
+
+
+@dataclass(frozen=True)
+class GridArrays:
+    lo: np.ndarray  # (3,) float32 grid box
+    hi: np.ndarray
+    resolution: np.ndarray  # (3,) cells per axis
+    cell_start: np.ndarray  # (n_cells + 1,) int32
+    cell_prims: np.ndarray  # (n_refs,) int32 global primitive ids, by cell (x fastest)
+
+    @property
+    def n_cells(self) -> int:
+        return int(np.prod(self.resolution))
+
+
+def grid_resolution(lo, hi, n_prims: int, density: float = 2.0, max_resolution: int = 256) -> np.ndarray:
+    extent = np.maximum(np.asarray(hi, np.float64) - lo, 0.0)
+    longest = extent.max()
+    if n_prims == 0 or longest <= 0:
+        return np.ones(3, np.int64)
+    extent = np.maximum(extent, 1e-3 * longest)  # flat scenes: one layer of cells, not zero
+    cell = (np.prod(extent) / (density * n_prims)) ** (1.0 / 3.0)
+    return np.clip(np.ceil(extent / cell), 1, max_resolution).astype(np.int64)
+
+
+def _triangle_box_overlap(v, center, half):
+    """SAT test of triangles `v` (M, 3, 3) against boxes (M, 3) center / half size. Returns (M,) bool."""
+    v = v - center[:, None, :]
+    e = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2]], axis=1)  # (M, 3 edges, 3)
+    ok = np.ones(len(v), bool)
+    # 9 axes: box axis x edge
+    for a in range(3):
+        unit = np.zeros(3)
+        unit[a] = 1.0
+        axes = np.cross(unit[None, None, :], e)  # (M, 3, 3)
+        proj = np.einsum("mkj,mij->mki", axes, v)  # (M, axis k, vertex i)
+        r = np.einsum("mkj,mj->mk", np.abs(axes), half)
+        ok &= ~((proj.min(axis=2) > r) | (proj.max(axis=2) < -r)).any(axis=1)
+    # 3 box face normals
+    ok &= ~((v.min(axis=1) > half) | (v.max(axis=1) < -half)).any(axis=1)
+    # triangle plane
+    n = np.cross(e[:, 0], e[:, 1])
+    d = np.einsum("mj,mj->m", n, v[:, 0])
+    r = np.einsum("mj,mj->m", np.abs(n), half)
+    ok &= np.abs(d) <= r
+    return ok
+
+
+def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,
+               max_resolution: int = 256, chunk: int = 1 << 20) -> GridArrays:
+    """Build over packed primitive rows (triangles first, then spheres) with their float32 bounds."""
+    n = len(rows)
+    g_lo, g_hi = group_bounds(lo, hi) if n else (np.zeros(3), np.zeros(3))
+    g_lo, g_hi = round_outward(g_lo, g_hi)
+    res = grid_resolution(g_lo, g_hi, n, density, max_resolution)
+    size = (g_hi.astype(np.float64) - g_lo) / res
+    size = np.where(size > 0, size, 1.0)
+    i0 = np.clip(np.floor((lo - g_lo) / size).astype(np.int64), 0, res - 1)
+    i1 = np.clip(np.floor((hi - g_lo) / size).astype(np.int64), 0, res - 1)
+    span = i1 - i0 + 1
+    count = np.prod(span, axis=1) if n else np.zeros(0, np.int64)
+    cells, prims = [], []
+    # candidate (primitive, cell) pairs from the bounding box ranges, tested in chunks
+    starts = np.cumsum(np.r_[0, count])
+    for c0 in range(0, int(starts[-1]), chunk):
+        c1 = min(c0 + chunk, int(starts[-1]))
+        k = np.arange(c0, c1)
+        p = np.searchsorted(starts, k, side="right") - 1
+        local = k - starts[p]
+        sx, sy = span[p, 0], span[p, 1]
+        ijk = np.stack([i0[p, 0] + local % sx, i0[p, 1] + (local // sx) % sy, i0[p, 2] + local // (sx * sy)], axis=1)
+        center = g_lo + (ijk + 0.5) * size
+        half = 0.5 * size * (1 + 1e-5) + 1e-7 * np.abs(center).max(axis=1, keepdims=True)
+        keep = np.ones(len(p), bool)
+        is_tri = p < n_triangles
+        if is_tri.any():
+            tri = rows[p[is_tri], :9].astype(np.float64).reshape(-1, 3, 3)
+            keep[is_tri] = _triangle_box_overlap(tri, center[is_tri], half[is_tri])
+        if (~is_tri).any():
+            s = rows[p[~is_tri], :4].astype(np.float64)
+            q = np.clip(s[:, :3], center[~is_tri] - half[~is_tri], center[~is_tri] + half[~is_tri])
+            keep[~is_tri] = np.sum((q - s[:, :3]) ** 2, axis=1) <= (s[:, 3] * (1 + 1e-6)) ** 2
+        cells.append(ijk[keep, 0] + res[0] * (ijk[keep, 1] + res[1] * ijk[keep, 2]))
+        prims.append(p[keep])
+    cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)
+    prim = np.concatenate(prims) if prims else np.zeros(0, np.int64)
+    order = np.lexsort((prim, cell))
+    n_cells = int(np.prod(res))
+    cell_start = np.searchsorted(cell[order], np.arange(n_cells + 1)).astype(np.int32)
+    return GridArrays(g_lo.astype(np.float32), g_hi.astype(np.float32), res, cell_start, prim[order].astype(np.int32))
