@@ -14,6 +14,7 @@ to a light). Formulations:
 * ``stackless/queue``: the same with the persistent work queue (1024 lanes, refill every 4 trips).
 * ``packets``: 8x8 packets sharing one stack, through the work queue (128 packets in flight);
   primary and shadow rays only (they are coherent).
+* ``grid/queue``: the uniform grid (2 cells per triangle), 3D-DDA through the work queue.
 * ``embree``: Embree 4 (pip embreex), one thread.
 """
 
@@ -120,12 +121,14 @@ def study(args, record):
         row = {"mesh": name, "triangles": len(f), "embree_build_s": time.perf_counter() - t0}
         rays = ray_sets(v, args.rays, es)
         builds = {}
-        for label, accel_name, params in (("stack", "bvh_stack", dict(max_leaf_size=4)), ("stackless", "bvh", dict(max_leaf_size=2))):
+        for label, accel_name, params in (("stack", "bvh_stack", dict(max_leaf_size=4)), ("stackless", "bvh", dict(max_leaf_size=2)),
+                                          ("grid", "grid", dict(density=2.0))):
             t0 = time.perf_counter()
             builds[label] = build_accel(accel_name, prims, **params)
             row[f"build_{label}_s"] = time.perf_counter() - t0
         variants = [("stack/vmap", builds["stack"], per_ray_vmap), ("stackless/vmap", builds["stackless"], per_ray_vmap),
-                    ("stackless/queue", builds["stackless"], queue), ("packets", builds["stackless"], packets)]
+                    ("stackless/queue", builds["stackless"], queue), ("packets", builds["stackless"], packets),
+                    ("grid/queue", builds["grid"], queue)]
         for ray_label, (o, d, t, any_hit) in rays.items():
             if any_hit:
                 es_s = best_of(lambda: es.run(o, d, dists=t, query="OCCLUDED"))
@@ -189,13 +192,13 @@ def plot(record, path):
     res = record["results"]
     fig, axes = plt.subplots(1, max(1, len(res)), figsize=(6.5 * max(1, len(res)), 4), squeeze=False)
     labels = ["primary", "incoherent", "shadow"]
-    variants = ["stack/vmap", "stackless/vmap", "stackless/queue", "packets", "embree"]
+    variants = ["stack/vmap", "stackless/vmap", "stackless/queue", "packets", "grid/queue", "embree"]
     for ax, row in zip(axes[0], res):
         x = np.arange(len(labels))
-        w = 0.16
+        w = 0.14
         for k, vname in enumerate(variants):
             vals = [row.get(f"{l}/{vname}_mrays_s", np.nan) for l in labels]
-            ax.bar(x + (k - 2) * w, vals, w, label=vname + (" (1 thread)" if vname == "embree" else ""))
+            ax.bar(x + (k - 2.5) * w, vals, w, label=vname + (" (1 thread)" if vname == "embree" else ""))
         ax.set_xticks(x, labels)
         ax.set_yscale("log")
         ax.set_ylabel("Mrays/s")

@@ -28,8 +28,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
     r.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
     r.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
-    r.add_argument("--accel", choices=("bvh", "bvh_stack", "brute"),
+    r.add_argument("--accel", choices=("bvh", "bvh_stack", "grid", "brute"),
                    help="acceleration structure (default: the scene's, else bvh)")
+    r.add_argument("--bvh-split", choices=("sah", "midpoint", "median"), help="BVH build (default: the scene's, else sah)")
+    r.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
+    r.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
     r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")
@@ -64,8 +67,13 @@ def _render(args) -> int:
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
 
     scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
+    overrides = {k: getattr(args, k) for k in ("accel", "bvh_split", "bvh_leaf_size", "grid_density")
+                 if getattr(args, k) is not None}
+    if overrides:  # validated like the scene file's [render] table
+        scene = scene.replace(render=jaxrt.RenderSettings.from_dict(
+            {**{k: getattr(scene.render, k) for k in scene.render._SPEC}, **overrides}, "command line"))
     settings = scene.render
-    compiled = jaxrt.compile_scene(scene, accel=args.accel, width=args.width, height=args.height)
+    compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
     options = jaxrt.RenderOptions(
         spp=args.spp or settings.spp,
         max_depth=args.max_depth or settings.max_depth,

@@ -319,3 +319,17 @@ def test_cli_default_scene_writes_finite_exr_and_png(tmp_path):
     assert header["jaxrt_partial"] == "0"
     assert (tmp_path / "render.png").stat().st_size > 1000
     assert "compile" in r.stdout and "render" in r.stdout
+
+
+def test_every_structure_renders_the_brute_force_image(key):
+    """Selected from the scene's [render] table (as the CLI's --accel does), each structure finds the
+    same primitives, so the images agree with brute force's (pixels at exact ties aside, none here)."""
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
+    images = {}
+    for name in ("brute", "bvh", "bvh_stack", "grid"):
+        s = scene.replace(render=jaxrt.RenderSettings(accel=name, max_depth=3))
+        c = jaxrt.compile_scene(s, width=32, height=16)
+        images[name] = np.asarray(jaxrt.render(c.arrays, c.camera, key, small_options(max_depth=3)))
+    for name in ("bvh", "bvh_stack", "grid"):
+        np.testing.assert_allclose(images[name], images["brute"], rtol=1e-5, atol=1e-6, err_msg=name)
+    assert images["brute"].max() > 0.1

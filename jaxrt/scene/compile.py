@@ -85,6 +85,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     name = accel or r.accel
     if name in ("bvh", "bvh_stack") and not accel_params:
         accel_params = dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size)
+    if name == "grid" and not accel_params:
+        accel_params = dict(density=r.grid_density)
     prims = pack_primitives(flat.triangles, flat.spheres)
     structure = build_accel(name, prims, **accel_params)
     mats = [scene.materials[n] for n in flat.material_names]

@@ -324,7 +324,7 @@ def _table_of(cls):
     return check
 
 
-ACCEL_NAMES = ("bvh", "bvh_stack", "brute")
+ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "brute")
 BVH_SPLITS = ("sah", "midpoint", "median")
 
 
@@ -338,6 +338,7 @@ class RenderSettings(_Validated):
     accel: str = "bvh"
     bvh_split: str = "sah"
     bvh_leaf_size: int = 2
+    grid_density: float = 2.0
     tile_size: int = 32
     _SPEC: ClassVar = dict(
         spp=lambda x, w: v.integer(x, w, minimum=1),
@@ -346,6 +347,7 @@ class RenderSettings(_Validated):
         accel=v.choice(ACCEL_NAMES),
         bvh_split=v.choice(BVH_SPLITS),
         bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1),
+        grid_density=lambda x, w: v.number(x, w, positive=True),
         tile_size=lambda x, w: v.integer(x, w, minimum=1),
     )
 
