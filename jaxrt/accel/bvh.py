@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, build_bvh, octant_layout
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, intersect_row
-from jaxrt.geometry.triangle import WatertightRay, watertight_ray
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
+from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, intersect_row
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
+from jaxrt.geometry.triangle import WatertightRay, watertight_ray
 
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
 
