@@ -285,3 +285,19 @@ def test_grid_overlap_is_exact_for_triangles(rng):
     cells_of_diagonal = np.sum(g.cell_prims == 0)
     assert g.n_cells >= 27 and cells_of_diagonal < 0.5 * g.n_cells
     assert cells_of_diagonal >= g.resolution.max()  # it does cross a line of cells
+
+
+@pytest.mark.parametrize("name", ["bvh", "grid", "bvh_stack"])
+def test_cost_counters_are_consistent(rng, name):
+    """Counters for the cost model b*B + i*I: a hit needs at least one primitive test, the structure
+    tests a small fraction of what brute force does, and trips cover the work counted."""
+    prims = _soup(rng, 2000, 0)
+    accel = build_accel(name, prims)
+    o, d = _random_rays(rng, 800, -1.5, 1.5)
+    hit, c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(accel, o, d))
+    assert (c.prim_tests[hit.prim >= 0] >= 1).all()
+    assert c.prim_tests.mean() < 0.05 * prims.count
+    assert (c.steps[hit.prim >= 0] >= 1).all() and (c.box_tests <= 2 * c.steps).all()
+    _, brute_c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(
+        build_accel("brute", prims), o, d))
+    assert (brute_c.prim_tests == prims.count).all()

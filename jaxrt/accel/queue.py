@@ -3,8 +3,8 @@
 `vmap` of a per-ray `while_loop` runs every lane until the slowest ray of the batch is done
 (measured here: mean 25 trips, max 257). Instead a fixed number of lanes step through their rays;
 every `refill_every` trips, lanes whose ray is done write its result and take the next ray from
-the queue, and the loop condition is checked only then (design.md: 1.8-2.3x from load balance,
-~10% from checking less often).
+the queue, and the loop condition is checked only then. Measured here (experiments/traversal.py,
+bunny): 1.3x for primary and 2.1x for incoherent rays over vmap of per-ray loops.
 
 A traversal plugs in as four per-lane functions (batched by `vmap` here):
 ``init(ray_index) -> state``, ``step(state) -> state`` (must leave a finished state unchanged),
