@@ -30,7 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
     r.add_argument("--accel", choices=("bvh", "bvh_stack", "grid", "brute"),
                    help="acceleration structure (default: the scene's, else bvh)")
-    r.add_argument("--bvh-split", choices=("sah", "midpoint", "median"), help="BVH build (default: the scene's, else sah)")
+    r.add_argument("--bvh-split", choices=("sah", "midpoint", "median", "hierarchy"),
+                   help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
     r.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
     r.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
     r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")

@@ -301,3 +301,34 @@ def test_cost_counters_are_consistent(rng, name):
     _, brute_c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(
         build_accel("brute", prims), o, d))
     assert (brute_c.prim_tests == prims.count).all()
+
+
+def test_bvh_from_the_modeling_hierarchy(rng):
+    """The hierarchy build follows the scene's groups at the top and is exact against brute force."""
+    import jaxrt
+    from jaxrt.accel.bvh_build import build_bvh_from_hierarchy
+    from jaxrt.scene.flatten import flatten
+
+    cube = jaxrt.MeshAsset(vertices=((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)),
+                           faces=((0, 2, 1), (0, 3, 2), (4, 5, 6), (4, 6, 7), (0, 1, 5), (0, 5, 4), (3, 7, 6), (3, 6, 2),
+                                  (0, 4, 7), (0, 7, 3), (1, 2, 6), (1, 6, 5)))
+    inst = lambda x, y: jaxrt.MeshInstance(mesh="cube", transform=({"translate": (x, y, 0.0)},))
+    left = jaxrt.Group(children=tuple(inst(-5 + k * 1.5, 0.0) for k in range(3)) + (jaxrt.Sphere(center=(-4, 3, 0), radius=0.5),))
+    right = jaxrt.Group(children=(inst(4.0, 0.0), inst(4.0, 2.0)))
+    scene = jaxrt.Scene(materials={"m": jaxrt.Material()}, meshes={"cube": cube},
+                        shapes=(jaxrt.Group(material="m", children=(left, right)),))
+    flat = flatten(scene)
+    prims = pack_primitives(flat.triangles, flat.spheres)._replace(hierarchy=flat.hierarchy)
+    tree = build_bvh_from_hierarchy(prims.lo, prims.hi, flat.hierarchy)
+    # the root's two children are exactly the two groups' boxes
+    group_box = lambda ids: (prims.lo[ids].min(axis=0), prims.hi[ids].max(axis=0))
+    left_ids = np.concatenate([np.ravel(x) for x in flat.hierarchy[0][0]])
+    right_ids = np.concatenate([np.ravel(x) for x in flat.hierarchy[0][1]])
+    boxes = {(tuple(tree.lo[c]), tuple(tree.hi[c])) for c in (tree.left[0], tree.right[0])}
+    assert boxes == {tuple(map(tuple, group_box(left_ids))), tuple(map(tuple, group_box(right_ids)))}
+    assert sorted(tree.order.tolist()) == list(range(prims.count))
+    o, d = _random_rays(rng, 4000, np.array([-6.0, -1.0, -2.0]), np.array([6.0, 4.0, 3.0]))
+    ref = _closest(build_accel("brute", prims), o, d)
+    assert (ref.prim >= 0).mean() > 0.05  # a sparse scene; still hundreds of hits
+    for name in ("bvh", "bvh_stack"):
+        _assert_same(ref, _closest(build_accel(name, prims, method="hierarchy"), o, d))

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, build_bvh, octant_layout
+from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, make_tree, octant_layout
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
 from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, intersect_row
 from jaxrt.accel.queue import AbstractQueuedAccel
@@ -114,7 +114,7 @@ class BVH(AbstractQueuedAccel, strict=True):
 def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str = "sah", lanes: int = 1024,
                     refill_every: int = 4) -> BVH:
     """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order."""
-    tree = build_bvh(prims.lo, prims.hi, max_leaf_size=max_leaf_size, method=method)
+    tree = make_tree(prims.lo, prims.hi, method=method, max_leaf_size=max_leaf_size, hierarchy=prims.hierarchy)
     rows = np.zeros((max(prims.count, 1), 10), np.float32)
     if prims.count:
         rows[:, :9] = prims.rows[tree.order]

@@ -31,6 +31,7 @@ import numpy as np
 
 
 SPLIT_METHODS = ("sah", "midpoint", "median")
+# "hierarchy" (a tree that follows the scene's groups) is built by `build_bvh_from_hierarchy`.
 SAH_BINS = 16
 LEAF_COUNT_BITS = 3  # leaf info = first << 3 | count: up to 7 primitives per leaf
 MAX_LEAF_SIZE = (1 << LEAF_COUNT_BITS) - 1
@@ -217,6 +218,72 @@ def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
     cost = np.where((n_left > 0) & (n_right > 0), cost, np.inf)
     best = np.argmin(cost, axis=1)
     return b > best[node_of]
+
+
+def _merge(trees: list, lo, hi) -> BVHTree:
+    """A new root over `trees` (each over its own primitives), split pairwise at the median of the
+    subtrees' box centers along the longest axis: a balanced binary tree of the scene's groups."""
+    if len(trees) == 1:
+        return trees[0]
+    centers = np.array([0.5 * (t.lo[0].astype(np.float64) + t.hi[0]) for t in trees])
+    axis = int(np.argmax(centers.max(axis=0) - centers.min(axis=0)))
+    order = np.argsort(centers[:, axis], kind="stable")
+    half = len(trees) // 2
+    left = _merge([trees[k] for k in order[:half]], lo, hi)
+    right = _merge([trees[k] for k in order[half:]], lo, hi)
+    nl, nr = left.n_nodes, right.n_nodes
+    shift = lambda a, by: np.where(a >= 0, a + by, a)
+    cat = lambda *xs: np.concatenate(xs)
+    n_left_prims = len(left.order)
+    return BVHTree(
+        lo=cat(np.minimum(left.lo[:1], right.lo[:1]), left.lo, right.lo),
+        hi=cat(np.maximum(left.hi[:1], right.hi[:1]), left.hi, right.hi),
+        left=cat([1], shift(left.left, 1), shift(right.left, 1 + nl)),
+        right=cat([1 + nl], shift(left.right, 1), shift(right.right, 1 + nl)),
+        axis=cat([axis], left.axis, right.axis),
+        first=cat([0], left.first, np.where(right.left < 0, right.first + n_left_prims, 0)),
+        count=cat([0], left.count, right.count),
+        level=cat([0], left.level + 1, right.level + 1),
+        order=cat(left.order, right.order),
+        max_leaf_size=max(left.max_leaf_size, right.max_leaf_size),
+    )
+
+
+def build_bvh_from_hierarchy(lo: np.ndarray, hi: np.ndarray, hierarchy, *, max_leaf_size: int = 2, method: str = "sah") -> BVHTree:
+    """A BVH whose top follows the modeling hierarchy: each scene shape (a mesh instance, a quad, a
+    sphere) gets its own subtree (built by `method`), and each group joins its children's subtrees.
+
+    `hierarchy` is a nested structure: an array of primitive ids (a shape) or a list of children
+    (a group). Primitives missing from it are added as one more child of the root.
+    """
+    lo = np.asarray(lo, np.float32)
+    hi = np.asarray(hi, np.float32)
+    seen = np.zeros(len(lo), bool)
+
+    def build(node):
+        if isinstance(node, np.ndarray):
+            ids = node.astype(np.int64)
+            if len(ids) == 0:
+                return None
+            seen[ids] = True
+            t = build_bvh(lo[ids], hi[ids], max_leaf_size=max_leaf_size, method=method)
+            return BVHTree(t.lo, t.hi, t.left, t.right, t.axis, t.first, t.count, t.level, ids[t.order].astype(np.int32),
+                           t.max_leaf_size)
+        trees = [t for t in (build(c) for c in node) if t is not None]
+        return _merge(trees, lo, hi) if trees else None
+
+    tree = build(list(hierarchy))
+    rest = np.nonzero(~seen)[0]
+    if len(rest):
+        tree = build([rest]) if tree is None else _merge([tree, build(rest)], lo, hi)
+    return tree if tree is not None else build_bvh(lo, hi, max_leaf_size=max_leaf_size, method=method)
+
+
+def make_tree(lo, hi, *, method: str, max_leaf_size: int, hierarchy=None) -> BVHTree:
+    """Dispatch on the split method; "hierarchy" follows the scene's groups (SAH inside shapes)."""
+    if method == "hierarchy":
+        return build_bvh_from_hierarchy(lo, hi, hierarchy if hierarchy is not None else [], max_leaf_size=max_leaf_size)
+    return build_bvh(lo, hi, max_leaf_size=max_leaf_size, method=method)
 
 
 # ------------------------------------------------------------------------------------------ layouts

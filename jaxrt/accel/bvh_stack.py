@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.bvh_build import build_bvh, two_child_layout
+from jaxrt.accel.bvh_build import make_tree, two_child_layout
 from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 
@@ -111,7 +111,7 @@ class StackBVH(AbstractAccel, strict=True):
 
 def build_stack_bvh(prims: PrimitiveRows, *, max_leaf_size: int = 4, method: str = "sah") -> StackBVH:
     """Host build of the two-child layout over the packed primitives."""
-    tree = build_bvh(prims.lo, prims.hi, max_leaf_size=max_leaf_size, method=method)
+    tree = make_tree(prims.lo, prims.hi, method=method, max_leaf_size=max_leaf_size, hierarchy=prims.hierarchy)
     boxes, children, leaves = two_child_layout(tree)
     rows = prims.rows[tree.order] if prims.count else np.zeros((1, prims.rows.shape[1]), np.float32)
     ids = tree.order if prims.count else np.full(1, -1, np.int32)

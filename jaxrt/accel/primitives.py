@@ -46,8 +46,9 @@ class PrimitiveRows(NamedTuple):
 
     rows: np.ndarray  # (N, 9)
     n_triangles: int
-    lo: np.ndarray  # (N, 3) float64
+    lo: np.ndarray  # (N, 3) float32, rounded outward
     hi: np.ndarray
+    hierarchy: object = None  # the scene's grouping (nested lists of primitive-id arrays), for BVH builds
 
     @property
     def count(self) -> int:

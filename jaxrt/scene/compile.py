@@ -87,7 +87,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         accel_params = dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size)
     if name == "grid" and not accel_params:
         accel_params = dict(density=r.grid_density)
-    prims = pack_primitives(flat.triangles, flat.spheres)
+    prims = pack_primitives(flat.triangles, flat.spheres)._replace(hierarchy=flat.hierarchy)
     structure = build_accel(name, prims, **accel_params)
     mats = [scene.materials[n] for n in flat.material_names]
     arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))

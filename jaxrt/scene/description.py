@@ -325,7 +325,7 @@ def _table_of(cls):
 
 
 ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "brute")
-BVH_SPLITS = ("sah", "midpoint", "median")
+BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 
 
 @dataclass(frozen=True)

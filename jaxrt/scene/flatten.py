@@ -20,6 +20,7 @@ class FlatScene:
     spheres: np.ndarray  # (S, 4) center, radius
     sphere_material: np.ndarray  # (S,) int32
     material_names: tuple
+    hierarchy: list  # the scene tree: a shape is an array of global primitive ids, a group a list
 
 
 def step_matrix(step: dict) -> np.ndarray:
@@ -55,7 +56,11 @@ def flatten(scene: Scene) -> FlatScene:
             cache[name] = (v, f, vertex_normals(v, f) if asset.smooth else None)
         return cache[name]
 
+    n_tris = [0]
+
     def add_triangles(v, f, vn, m, mat):
+        start = n_tris[0]
+        n_tris[0] += len(f)
         wv = tf.apply_points(m, v)
         t = wv[f]
         if vn is None:
@@ -68,14 +73,16 @@ def flatten(scene: Scene) -> FlatScene:
         tris.append(t)
         tri_n.append(n)
         tri_m.append(np.full(len(f), index[mat], np.int32))
+        return ("tri", start, start + len(f))
 
     def walk(shapes, path, m_parent, inherited):
+        nodes = []
         for i, s in enumerate(shapes):
             p = f"{path}[{i}]"
             m = m_parent @ local_matrix(s.transform)
             mat = s.material if s.material is not None else inherited
             if isinstance(s, Group):
-                walk(s.children, f"{p}.children", m, mat)
+                nodes.append(walk(s.children, f"{p}.children", m, mat))
             elif isinstance(s, Sphere):
                 k = tf.similarity_scale(m)
                 if k is None:
@@ -83,19 +90,29 @@ def flatten(scene: Scene) -> FlatScene:
                                      "a sphere (with its enclosing groups) may only be rotated, translated and scaled "
                                      "uniformly; use a mesh for an ellipsoid")
                 c = tf.apply_points(m, np.asarray(s.center, np.float64)[None])[0]
+                nodes.append(("sphere", len(sph)))
                 sph.append(np.r_[c, s.radius * k])
                 sph_m.append(index[mat])
             elif isinstance(s, Quad):
                 c, u, w = (np.asarray(x, np.float64) for x in (s.corner, s.edge_u, s.edge_v))
                 v = np.stack([c, c + u, c + u + w, c + w])
-                add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, mat)
+                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, mat))
             elif isinstance(s, MeshInstance):
                 v, f, vn = mesh_data(s.mesh, f"{scene.source}: {p}.mesh")
-                add_triangles(v, f, vn, m, mat)
+                nodes.append(add_triangles(v, f, vn, m, mat))
             else:  # pragma: no cover - the description only makes the four types
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
+        return nodes
 
-    walk(scene.shapes, "shapes", np.eye(4), None)
+    tree = walk(scene.shapes, "shapes", np.eye(4), None)
+
+    def ids(node):  # global primitive ids: triangles first, then spheres
+        if isinstance(node, list):
+            return [ids(c) for c in node]
+        if node[0] == "tri":
+            return np.arange(node[1], node[2])
+        return np.array([n_tris[0] + node[1]])
+
     cat = lambda xs, shape, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(shape, dt)
     flat = FlatScene(
         triangles=cat(tris, (0, 3, 3), np.float64),
@@ -104,6 +121,7 @@ def flatten(scene: Scene) -> FlatScene:
         spheres=np.asarray(sph, np.float64).reshape(-1, 4),
         sphere_material=np.asarray(sph_m, np.int32),
         material_names=names,
+        hierarchy=ids(tree),
     )
     for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres)):
         if not np.isfinite(arr).all() or np.abs(arr).max(initial=0) > 1e30:
