@@ -53,7 +53,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search) -> Surface:
     if feats.has_spheres:
         k = jnp.clip(prim - n_tri, 0, scene.spheres.shape[0] - 1)
         sph = scene.spheres[k]
-        t_s, n_sph = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
+        _, n_sph = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
         p_s = sph[:3] + sph[3] * n_sph  # on the surface exactly, not o + t d
         is_sph = prim >= n_tri
         p = jnp.where(is_sph, p_s, p)

@@ -6,7 +6,7 @@ same function of (key, pixel index, sample index), so they agree bit for bit.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import jax
@@ -95,7 +95,6 @@ class RenderResult:
     tiles_done: int
     tiles_total: int
     interrupted: bool = False
-    stats: dict = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:

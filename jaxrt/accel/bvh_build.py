@@ -140,12 +140,6 @@ def _range_positions(starts, ends):
     return np.repeat(starts - offsets, sizes) + np.arange(sizes.sum()), offsets
 
 
-def _ranges_reduce(values, starts, ends, op):
-    """op over each non-empty range [starts[i], ends[i]) of `values`, in any order."""
-    pos, offsets = _range_positions(starts, ends)
-    return op.reduceat(values[pos], offsets, axis=0)
-
-
 def _split_level(order, cent, lo, hi, starts, ends, method):
     """Split every range [starts, ends) of `order` in two; reorders `order` in place.
 
@@ -220,7 +214,7 @@ def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
     return b > best[node_of]
 
 
-def _merge(trees: list, lo, hi) -> BVHTree:
+def _merge(trees: list) -> BVHTree:
     """A new root over `trees` (each over its own primitives), split pairwise at the median of the
     subtrees' box centers along the longest axis: a balanced binary tree of the scene's groups."""
     if len(trees) == 1:
@@ -229,9 +223,9 @@ def _merge(trees: list, lo, hi) -> BVHTree:
     axis = int(np.argmax(centers.max(axis=0) - centers.min(axis=0)))
     order = np.argsort(centers[:, axis], kind="stable")
     half = len(trees) // 2
-    left = _merge([trees[k] for k in order[:half]], lo, hi)
-    right = _merge([trees[k] for k in order[half:]], lo, hi)
-    nl, nr = left.n_nodes, right.n_nodes
+    left = _merge([trees[k] for k in order[:half]])
+    right = _merge([trees[k] for k in order[half:]])
+    nl = left.n_nodes
     shift = lambda a, by: np.where(a >= 0, a + by, a)
     cat = lambda *xs: np.concatenate(xs)
     n_left_prims = len(left.order)
@@ -270,12 +264,12 @@ def build_bvh_from_hierarchy(lo: np.ndarray, hi: np.ndarray, hierarchy, *, max_l
             return BVHTree(t.lo, t.hi, t.left, t.right, t.axis, t.first, t.count, t.level, ids[t.order].astype(np.int32),
                            t.max_leaf_size)
         trees = [t for t in (build(c) for c in node) if t is not None]
-        return _merge(trees, lo, hi) if trees else None
+        return _merge(trees) if trees else None
 
     tree = build(list(hierarchy))
     rest = np.nonzero(~seen)[0]
     if len(rest):
-        tree = build([rest]) if tree is None else _merge([tree, build(rest)], lo, hi)
+        tree = build([rest]) if tree is None else _merge([tree, build(rest)])
     return tree if tree is not None else build_bvh(lo, hi, max_leaf_size=max_leaf_size, method=method)
 
 

@@ -65,7 +65,7 @@ class PacketTraversal(eqx.Module, strict=True):
         b = self.node_boxes[jnp.clip(s.cur, 0, self.node_boxes.shape[0] - 1)]
         ch = self.node_children[jnp.clip(s.cur, 0, self.node_boxes.shape[0] - 1)]
         # rays that already found a blocker (any-hit) no longer take part
-        t_live = jnp.where(any_hit & (s.prim >= 0), -1.0, s.t) if any_hit else s.t
+        t_live = jnp.where(s.prim >= 0, -1.0, s.t) if any_hit else s.t
         l_near, l_hit = slab_entry(*s.o, *s.inv, *[b[k] for k in range(6)], t_live)
         r_near, r_hit = slab_entry(*s.o, *s.inv, *[b[k] for k in range(6, 12)], t_live)
         inner = ~is_leaf & ~done

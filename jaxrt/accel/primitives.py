@@ -37,10 +37,6 @@ class Counters(NamedTuple):
     prim_tests: jnp.ndarray
 
 
-def miss(dtype=jnp.float32) -> Hit:
-    return Hit(jnp.asarray(jnp.inf, dtype), jnp.asarray(-1, jnp.int32), jnp.asarray(0, dtype), jnp.asarray(0, dtype))
-
-
 class PrimitiveRows(NamedTuple):
     """Host-side primitives as packed float32 rows, with their bounds (for the builds)."""
 

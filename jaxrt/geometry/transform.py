@@ -9,10 +9,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def identity() -> np.ndarray:
-    return np.eye(4)
-
-
 def translate(offset) -> np.ndarray:
     m = np.eye(4)
     m[:3, 3] = np.asarray(offset, dtype=np.float64)
@@ -46,10 +42,6 @@ def compose(steps) -> np.ndarray:
 
 def apply_points(m: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ m[:3, :3].T + m[:3, 3]
-
-
-def apply_vectors(m: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return v @ m[:3, :3].T
 
 
 def apply_normals(m: np.ndarray, n: np.ndarray) -> np.ndarray:
