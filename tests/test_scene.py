@@ -176,6 +176,9 @@ def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, name, text,
 def test_cli_rejects_bad_arguments(tmp_path):
     path = write(tmp_path, MINIMAL)
     for args, fragment in ((["--spp", "0"], "--spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
+                           (["--accel", "grid", "--grid-density", "0"], "command line.grid_density"),
+                           (["--bvh-leaf-size", "0"], "command line.bvh_leaf_size"),
+                           (["--bvh-leaf-size", "8"], "<= 7"),
                            (["-o", str(tmp_path / "missing" / "x.exr")], "does not exist")):
         r = _cli(["render", path, "--no-progress", *args], tmp_path)
         assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
 
 from jaxrt.errors import SceneError
+from jaxrt.accel.bvh_build import MAX_LEAF_SIZE
 from jaxrt.scene import validate as v
 
 FOV_AXES = ("x", "y")
@@ -346,7 +347,7 @@ class RenderSettings(_Validated):
         min_throughput=lambda x, w: v.number(x, w, minimum=0.0),
         accel=v.choice(ACCEL_NAMES),
         bvh_split=v.choice(BVH_SPLITS),
-        bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1),
+        bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1, maximum=MAX_LEAF_SIZE),
         grid_density=lambda x, w: v.number(x, w, positive=True),
         tile_size=lambda x, w: v.integer(x, w, minimum=1),
     )

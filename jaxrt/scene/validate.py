@@ -31,11 +31,13 @@ def number(value, where, *, minimum=None, positive=False, maximum=None) -> float
     return x
 
 
-def integer(value, where, *, minimum=None) -> int:
+def integer(value, where, *, minimum=None, maximum=None) -> int:
     if not isinstance(value, int) or isinstance(value, bool):
         raise SceneError(where, f"expected an integer, got {type(value).__name__} {value!r}")
     if minimum is not None and value < minimum:
         raise SceneError(where, f"expected an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise SceneError(where, f"expected an integer <= {maximum}, got {value!r}")
     return int(value)
 
 
