@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, make_tree, octant_layout
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
-from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, intersect_row
+from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, keep_closer
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
@@ -83,12 +83,8 @@ class BVH(AbstractQueuedAccel, strict=True):
         t, prim, b1, b2 = s.t, s.prim, s.b1, s.b2
         for k in range(self.max_leaf_size):
             r = self.rows[jnp.minimum(first + k, self.rows.shape[0] - 1)]
-            gid = _bits(r[9])
-            hit, tk, u, v = intersect_row(rc, r, gid >= self.n_triangles, t, self.has_triangles, self.has_spheres)
-            # exact ties (rays through shared vertices) go to the lowest id, as in brute force
-            better = (k < count) & hit & ((tk < t) | ((tk == t) & (gid < prim)))
-            t, prim = jnp.where(better, tk, t), jnp.where(better, gid, prim)
-            b1, b2 = jnp.where(better, u, b1), jnp.where(better, v, b2)
+            t, prim, b1, b2 = keep_closer(rc, r, _bits(r[9]), k < count, t, (t, prim, b1, b2), self.n_triangles,
+                                          self.has_triangles, self.has_spheres)
         node = jnp.where(done, s.node, jnp.where(enter & ~is_leaf, s.node + 1, skip))
         if any_hit:
             node = jnp.where(prim >= 0, self.n_nodes, node)

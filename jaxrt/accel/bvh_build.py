@@ -170,12 +170,13 @@ def _split_level(order, cent, lo, hi, starts, ends, method):
         no_split = degenerate | (n_right == 0) | (n_right == sizes)
     else:
         no_split = np.ones(k, bool)
-    # nodes without a separating split: median along the axis (halving, for coincident centroids)
-    rank_key = node_of.astype(np.float64) * 2.0 + np.where(ext_a[node_of] > 0, (ca - lo_a[node_of]) / np.where(ext_a > 0, ext_a, 1)[node_of], 0.0) * 0.999
     if right_side is None:
         right_side = np.zeros(len(c), bool)
     if no_split.any():
-        by_rank = np.argsort(rank_key, kind="stable")
+        # nodes without a separating split: median along the axis (halving, for coincident
+        # centroids); sort key = node, then the position along the axis scaled into [0, 1)
+        along = np.where(ext_a[node_of] > 0, (ca - lo_a[node_of]) / np.where(ext_a > 0, ext_a, 1.0)[node_of], 0.0)
+        by_rank = np.argsort(node_of * 2.0 + 0.999 * along, kind="stable")
         rank = np.empty(len(c), np.int64)
         rank[by_rank] = np.arange(len(c))
         local_rank = rank - np.repeat(offsets, sizes)

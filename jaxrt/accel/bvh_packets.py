@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import BVHTree, two_child_layout
-from jaxrt.accel.primitives import Hit, RayConstants, intersect_row
+from jaxrt.accel.primitives import Hit, RayConstants, keep_closer
 from jaxrt.accel.queue import run_queue
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import watertight_ray
@@ -78,10 +78,8 @@ class PacketTraversal(eqx.Module, strict=True):
         for k in range(max_leaf):
             r = rows[jnp.minimum(leaf[0] + k, rows.shape[0] - 1)]
             gid = jax.lax.bitcast_convert_type(r[9], jnp.int32)
-            hit, tk, u, v = intersect_row(rc, r, gid >= n_triangles, t_live, has_triangles, has_spheres)
-            better = (k < count) & hit & ((tk < t) | ((tk == t) & (gid < prim)))
-            t, prim = jnp.where(better, tk, t), jnp.where(better, gid, prim)
-            b1, b2 = jnp.where(better, u, b1), jnp.where(better, v, b2)
+            t, prim, b1, b2 = keep_closer(rc, r, gid, k < count, t_live, (t, prim, b1, b2), n_triangles, has_triangles,
+                                          has_spheres)
         inf = jnp.float32(jnp.inf)
         left_first = jnp.min(jnp.where(l_hit, l_near, inf)) <= jnp.min(jnp.where(r_hit, r_near, inf))
         both = go_l & go_r

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import make_tree, two_child_layout
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, ray_constants
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 
 _DONE = np.int32(np.iinfo(np.int32).min)
@@ -59,14 +59,8 @@ class StackBVH(AbstractAccel, strict=True):
             for k in range(self.max_leaf_size):
                 valid = is_leaf & (k < leaf[1])
                 r = jnp.minimum(leaf[0] + k, n_rows - 1)
-                gid = self.ids[r]
-                hit, tk, u, v = intersect_row(rc, self.rows[r], gid >= self.n_triangles, t, self.has_triangles, self.has_spheres)
-                # exact ties (rays through shared vertices) go to the lowest id, as in brute force
-                better = valid & hit & ((tk < t) | ((tk == t) & (gid < prim)))
-                t = jnp.where(better, tk, t)
-                prim = jnp.where(better, gid, prim)
-                b1 = jnp.where(better, u, b1)
-                b2 = jnp.where(better, v, b2)
+                t, prim, b1, b2 = keep_closer(rc, self.rows[r], self.ids[r], valid, t, (t, prim, b1, b2), self.n_triangles,
+                                              self.has_triangles, self.has_spheres)
             # next node: the nearer child; the farther one is pushed when both are entered
             both = l_hit & r_hit
             left_first = l_near <= r_near

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid_build import build_grid
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, intersect_row
+from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, keep_closer
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
@@ -93,11 +93,8 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
         pid = self.cell_prims[jnp.clip(s.k, 0, self.cell_prims.shape[0] - 1)]
         row = self.rows[jnp.clip(pid, 0, self.rows.shape[0] - 1)]
         fresh = in_list & ~jnp.any(s.mailbox == pid)
-        hit, tk, u, v = intersect_row(RayConstants(s.o, s.d, s.wt), row, pid >= self.n_triangles, s.t,
-                                      self.has_triangles, self.has_spheres)
-        better = fresh & hit & ((tk < s.t) | ((tk == s.t) & (pid < s.prim)))
-        t, prim = jnp.where(better, tk, s.t), jnp.where(better, pid, s.prim)
-        b1, b2 = jnp.where(better, u, s.b1), jnp.where(better, v, s.b2)
+        t, prim, b1, b2 = keep_closer(RayConstants(s.o, s.d, s.wt), row, pid, fresh, s.t, (s.t, s.prim, s.b1, s.b2),
+                                      self.n_triangles, self.has_triangles, self.has_spheres)
         mailbox = jnp.where(fresh, jnp.roll(s.mailbox, 1).at[0].set(pid), s.mailbox)
         # (b) the list is done: finish if the best hit is inside this cell, else step to the next cell
         t_exit = jnp.min(s.t_next)

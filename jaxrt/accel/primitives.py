@@ -94,6 +94,17 @@ def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, 
     return hit, t, b1, b2
 
 
+def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles: int, has_triangles: bool,
+                has_spheres: bool):
+    """Test primitive `gid` (packed `row`) against the ray and keep it if it is closer than `best`
+    = (t, prim, b1, b2). Exact ties (rays through shared vertices) go to the lowest id, as in brute
+    force, so every structure picks the same primitive. `t_limit` bounds the test (usually best t)."""
+    t, prim, b1, b2 = best
+    hit, tk, u, v = intersect_row(rc, row, gid >= n_triangles, t_limit, has_triangles, has_spheres)
+    better = valid & hit & ((tk < t) | ((tk == t) & (gid < prim)))
+    return jnp.where(better, tk, t), jnp.where(better, gid, prim), jnp.where(better, u, b1), jnp.where(better, v, b2)
+
+
 class AbstractAccel(eqx.Module):
     """Interface of every acceleration structure: per-ray searches (vmap them for batches).
 
