@@ -5,21 +5,22 @@
 >>> image = jaxrt.render(compiled.arrays, compiled.camera, jax.random.key(0), jaxrt.RenderOptions(spp=1))
 """
 
-from jaxrt.camera import PinholeCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.io.image import read_exr, write_exr, write_png
-from jaxrt.render import RenderOptions, RenderResult, render, render_pixels, render_tiles
+from jaxrt.camera import ThinLensCamera
+from jaxrt.options import RenderOptions
+from jaxrt.render import AdaptiveOptions, RenderResult, options_from_settings, render, render_pixels, render_tiles
 from jaxrt.scene import (
-    Camera, CompiledScene, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, RenderSettings,
-    Scene, SceneArrays, Sphere, compile_scene, load_scene,
+    Camera, CompiledScene, DiskLight, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight,
+    RenderSettings, Scene, SceneArrays, Sphere, SphereLight, compile_scene, load_scene,
 )
 from jaxrt.scene.default import default_scene
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
-    "PinholeCamera", "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
+    "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
+    "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "write_exr", "write_png",
 ]

@@ -35,6 +35,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
     r.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
     r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
+    r.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
+    r.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
+    r.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
+    r.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")
+    r.add_argument("--adaptive-error", type=float, help="adaptive sampling: target relative error of a pixel "
+                   "(0 = off, the default); pixels get --spp samples first, then more up to --max-spp")
+    r.add_argument("--max-spp", type=int, help="adaptive sampling: most samples per pixel (default 64)")
+    r.add_argument("--aperture", type=float, help="thin lens radius in world units (0 = pinhole)")
+    r.add_argument("--focus-distance", type=float, help="distance of the plane in focus along the view direction")
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -55,10 +64,8 @@ def _render(args) -> int:
     import jaxrt
     from jaxrt.errors import JaxrtError
 
-    for name in ("spp", "width", "height", "max-depth", "tile-size"):
-        _positive(name, getattr(args, name.replace("-", "_")))
-    if args.min_throughput is not None and not (args.min_throughput >= 0):
-        raise JaxrtError(f"--min-throughput: expected a number >= 0, got {args.min_throughput}")
+    for name in ("width", "height"):
+        _positive(name, getattr(args, name))
     out = args.output
     if not out.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {out!r}")
@@ -68,31 +75,34 @@ def _render(args) -> int:
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
 
     scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
-    overrides = {k: getattr(args, k) for k in ("accel", "bvh_split", "bvh_leaf_size", "grid_density")
-                 if getattr(args, k) is not None}
-    if overrides:  # validated like the scene file's [render] table
+    # command-line settings are validated like the scene file's tables, and named "command line"
+    overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
+                                                "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
+                                                "glossy_samples", "adaptive_error", "max_spp") if getattr(args, k) is not None}
+    if overrides:
         scene = scene.replace(render=jaxrt.RenderSettings.from_dict(
             {**{k: getattr(scene.render, k) for k in scene.render._SPEC}, **overrides}, "command line"))
-    settings = scene.render
+    lens = {k: getattr(args, k) for k in ("aperture", "focus_distance") if getattr(args, k) is not None}
+    if lens:
+        cam_fields = {k: getattr(scene.camera, k) for k in scene.camera._SPEC}
+        if "aperture" in lens:
+            cam_fields.update(f_number=None, focal_length=None)
+        scene = scene.replace(camera=jaxrt.Camera.from_dict({k: v for k, v in {**cam_fields, **lens}.items() if v is not None},
+                                                            "command line"))
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
-    options = jaxrt.RenderOptions(
-        spp=args.spp or settings.spp,
-        max_depth=args.max_depth or settings.max_depth,
-        min_throughput=settings.min_throughput if args.min_throughput is None else args.min_throughput,
-        tile_size=args.tile_size or settings.tile_size,
-    )
+    options, adaptive = jaxrt.options_from_settings(scene.render)
     cam = compiled.camera
     key = jax.random.key(args.seed)
-    result = jaxrt.render_tiles(compiled.arrays, cam, key, options, progress=not args.no_progress)
+    result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress)
     attributes = {
         "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
-        "jaxrt_spp": options.spp, "jaxrt_partial": int(not result.complete),
-        "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}",
+        "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_partial": int(not result.complete),
+        "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}", "jaxrt_adaptive_rounds": result.rounds,
     }
-    jaxrt.write_exr(out, result.image, attributes=attributes)
+    jaxrt.write_exr(out, result.image, extra_channels=result.exr_channels(), attributes=attributes)
     if png:
         jaxrt.write_png(png, result.image, args.exposure)
-    samples = int(result.done.sum()) * options.spp
+    samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
     written = out + (f" and {png}" if png else "")
     if result.interrupted:
@@ -100,7 +110,8 @@ def _render(args) -> int:
               f"wrote the finished tiles to {written} (marked partial)", file=sys.stderr)
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
-    print(f"{cam.width}x{cam.height}, {options.spp} spp, accel {compiled.arrays.accel.__class__.__name__}: "
+    spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
+    print(f"{cam.width}x{cam.height}, {spp}, accel {compiled.arrays.accel.__class__.__name__}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))

@@ -1,9 +1,20 @@
-"""Whitted-style ray tracing as a bounded loop over an explicit ray stack (no Python recursion).
+"""Distributed ray tracing (Cook 1984) as a bounded loop over an explicit ray stack.
 
-A camera ray is traced; at each hit the emitted radiance and the direct light of the point lights
-(any-hit shadow rays) are added, and the mirror / Fresnel children are pushed onto a fixed-size
-stack. Adaptive depth control: a child is traced only if its throughput exceeds `min_throughput`
+A camera ray is traced; at each hit the emitted radiance and the direct light are added: point
+lights with one any-hit shadow ray each (hard shadows), area lights with `light_samples` shadow
+rays each (soft shadows). Then the children are pushed onto a fixed-size stack: the mirror and
+Fresnel reflection / refraction rays, and `glossy_samples` rays drawn from the glossy lobe.
+Adaptive depth control: a child is traced only if its throughput exceeds `min_throughput`
 (max over channels) and the path is shorter than `max_depth` surface interactions.
+
+Every random decision draws from the sampler with the identity of its ray: a node of the ray
+tree is (depth, point index, point count, dimension seed). The camera ray of sample s is point s
+of spp; the j-th glossy child of point p of n is point p*G + j of n*G, so the children of all the
+pixel's samples form one stratified / low-discrepancy set; the shadow rays likewise.
+
+Diffuse and Phong-highlight light comes only from the lights (direct lighting, no indirect
+diffuse); mirror, glass and glossy light comes only from their rays, which also see emitters.
+So nothing is counted twice.
 """
 
 from __future__ import annotations
@@ -13,14 +24,41 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxrt.geometry.ray import normalize, offset_origin
+from jaxrt.geometry.ray import normalize, offset_origin, reflect
 from jaxrt.geometry.sphere import evaluate_sphere
 from jaxrt.geometry.triangle import evaluate_triangle
 from jaxrt.materials import brdf_times_cos, specular_children
-from jaxrt.scene.compile import SceneArrays
+from jaxrt.options import RenderOptions
+from jaxrt.sampling.hashing import combine
+from jaxrt.sampling.samplers import sample_2d
+from jaxrt.sampling.warps import concentric_disk, sample_phong_direction, to_world, uniform_cone
+from jaxrt.scene.compile import AREA_LIGHT_KINDS, SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
 SHADOW_SHORTEN = 1e-4
+# Dimension codes mixed into a node's seed (see `Node`).
+_MIRROR, _REFRACT, _GLOSSY_DIRECTION, _GLOSSY_CHILD, _AREA_LIGHT = 1, 2, 3, 4, 1000
+ROOT_DIMENSION = 4  # the dimension seed of a camera ray (render.py draws film, lens, time from 1, 2, 3)
+
+
+class Node(NamedTuple):
+    """The identity of one ray of a sample's ray tree, for the sampler (all uint32 scalars)."""
+
+    depth: jnp.ndarray
+    point: jnp.ndarray
+    count: jnp.ndarray
+    dim: jnp.ndarray
+
+    def child(self, code, branching: int = 1, j=0) -> "Node":
+        return Node(self.depth + 1, self.point * branching + j, self.count * branching, combine(self.dim, code))
+
+
+class Context(NamedTuple):
+    """What every sampling decision of one camera sample shares."""
+
+    key: jax.Array
+    pixel: jnp.ndarray
+    time: jnp.ndarray
 
 
 class Surface(NamedTuple):
@@ -32,7 +70,11 @@ class Surface(NamedTuple):
     material: jnp.ndarray
 
 
-def evaluate_hit(scene: SceneArrays, o, d, prim, t_search) -> Surface:
+def _at_time(start, end, time, moving: bool):
+    return start + time * (end - start) if moving else start
+
+
+def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     """Re-evaluate the found primitive loop-free, so derivatives reach rays, lights and materials."""
     feats = scene.features
     n_tri = scene.accel.n_triangles
@@ -41,8 +83,9 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search) -> Surface:
     p, n_g, n_s, mat = zero3, zero3 + jnp.array([0, 0, 1.0]), zero3 + jnp.array([0, 0, 1.0]), jnp.int32(0)
     if feats.has_triangles:
         k = jnp.clip(prim, 0, scene.triangles.shape[0] - 1)
-        v = scene.triangles[k].reshape(3, 3)
-        vn = scene.triangle_normals[k].reshape(3, 3)
+        kk = jnp.minimum(k, scene.triangles_end.shape[0] - 1)
+        v = _at_time(scene.triangles[k], scene.triangles_end[kk], time, feats.has_motion).reshape(3, 3)
+        vn = _at_time(scene.triangle_normals[k], scene.triangle_normals_end[kk], time, feats.has_motion).reshape(3, 3)
         _, b1, b2, n = evaluate_triangle(o, d, v[0], v[1], v[2])
         b0 = 1.0 - b1 - b2
         p = b0 * v[0] + b1 * v[1] + b2 * v[2]
@@ -52,7 +95,8 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search) -> Surface:
         mat = scene.triangle_material[k]
     if feats.has_spheres:
         k = jnp.clip(prim - n_tri, 0, scene.spheres.shape[0] - 1)
-        sph = scene.spheres[k]
+        kk = jnp.minimum(k, scene.spheres_end.shape[0] - 1)
+        sph = _at_time(scene.spheres[k], scene.spheres_end[kk], time, feats.has_motion)
         _, n_sph = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
         p_s = sph[:3] + sph[3] * n_sph  # on the surface exactly, not o + t d
         is_sph = prim >= n_tri
@@ -65,73 +109,169 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search) -> Surface:
     return Surface(hit, p, n_g * flip, n_s * flip, entering, mat)
 
 
-def direct_light(scene: SceneArrays, s: Surface, wo, kd, ks, exponent):
-    """Radiance reflected from all point lights, with any-hit shadow rays (first blocker stops them)."""
+def sample_area_light(kinds: tuple, row, kind, x, u):
+    """A direction from `x` towards area light `row`, drawn with `u`: (wi, distance to the light
+    point, factor, valid). The reflected radiance estimate is ``f cos_i * radiance * factor``
+    (factor = cos_light * area / dist^2 for area sampling, 1 / pdf_solid_angle for the sphere cone)."""
+    p, eu, ev, n, area, radius = row[:3], row[3:6], row[6:9], row[9:12], row[12], row[13]
+    results = []
+    for name in kinds:
+        if name in ("quad", "disk"):
+            ab = u if name == "quad" else concentric_disk(u)
+            w = p + ab[0] * eu + ab[1] * ev - x
+            dist2 = jnp.dot(w, w)
+            dist = jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
+            wi = w / dist
+            cos_l = -jnp.dot(n, wi)
+            results.append((wi, dist, jnp.where(cos_l > 0, cos_l * area / jnp.where(dist2 > 0, dist2, 1.0), 0.0),
+                            (cos_l > 0) & (dist2 > 0)))
+        else:  # sphere: uniform in the cone it subtends (a point inside gets nothing)
+            dc = p - x
+            d2 = jnp.dot(dc, dc)
+            outside = d2 > radius * radius
+            sin2 = jnp.where(outside, radius * radius / jnp.where(d2 > 0, d2, 1.0), 1.0)
+            cos_max = jnp.sqrt(jnp.maximum(1.0 - sin2, 0.0))
+            one_minus = sin2 / (1.0 + cos_max)
+            axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
+            wi = normalize(to_world(uniform_cone(u, one_minus), axis))
+            b = jnp.dot(wi, dc)
+            dist = b - jnp.sqrt(jnp.maximum(radius * radius - (d2 - b * b), 0.0))
+            results.append((wi, dist, 2.0 * jnp.pi * one_minus, outside))
+    wi, dist, factor, ok = results[0]
+    for i, (w2, d2_, f2, ok2) in enumerate(results[1:], start=1):
+        sel = kind == AREA_LIGHT_KINDS.index(kinds[i])
+        wi, dist, factor, ok = (jnp.where(sel, w2, wi), jnp.where(sel, d2_, dist), jnp.where(sel, f2, factor),
+                                jnp.where(sel, ok2, ok))
+    return wi, dist, factor, ok
+
+
+def _unblocked(scene, s: Surface, wi, dist, lit, time):
+    """Any-hit shadow ray towards a light point at `dist`; lanes that need none end in one trip."""
+    t_max = jnp.where(lit, dist * (1.0 - SHADOW_SHORTEN), -1.0)
+    return ~scene.accel.any_hit(offset_origin(s.p, s.n_geom, wi), wi, t_max, time)
+
+
+def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, node: Node, options: RenderOptions):
+    """Radiance reflected (diffuse + Phong highlight) from point lights and area lights."""
+    feats, m = scene.features, scene.materials
+    kd, ks, exponent = m.diffuse[material], m.specular[material], m.exponent[material]
     needs = s.hit & ((jnp.max(kd) > 0) | (jnp.max(ks) > 0))
+    total = jnp.zeros(3, jnp.float32)
+    if feats.has_point_lights:
+        def one_point_light(acc, light):
+            pos, intensity = light
+            to_light = pos - s.p
+            dist2 = jnp.dot(to_light, to_light)
+            dist = jnp.sqrt(dist2)
+            wi = to_light / jnp.where(dist > 0, dist, 1.0)
+            fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
+            lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+            seen = lit & _unblocked(scene, s, wi, dist, lit, ctx.time)
+            return acc + jnp.where(seen, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0), 0.0), None
 
-    def one_light(acc, light):
-        pos, intensity = light
-        to_light = pos - s.p
-        dist2 = jnp.dot(to_light, to_light)
-        dist = jnp.sqrt(dist2)
-        wi = to_light / jnp.where(dist > 0, dist, 1.0)
-        fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-        lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-        origin = offset_origin(s.p, s.n_geom, wi)
-        # Lanes that need no shadow ray get t_max < 0: their search ends in one trip.
-        t_max = jnp.where(lit, dist * (1.0 - SHADOW_SHORTEN), -1.0)
-        blocked = scene.accel.any_hit(origin, wi, t_max)
-        contrib = jnp.where(lit & ~blocked, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0), 0.0)
-        return acc + contrib, None
+        total, _ = jax.lax.scan(one_point_light, total, (scene.light_position, scene.light_intensity))
+    if feats.has_area_lights:
+        n_samples = options.light_samples
 
-    acc, _ = jax.lax.scan(one_light, jnp.zeros(3, jnp.float32), (scene.light_position, scene.light_intensity))
-    return acc
+        def one_area_light(acc, light):
+            row, kind, radiance, index = light
+            seed = combine(node.dim, _AREA_LIGHT + index)
+
+            def one_sample(acc_l, j):
+                u = sample_2d(options.sampler, ctx.key, ctx.pixel, node.point * n_samples + j, node.count * n_samples, seed)
+                wi, dist, factor, ok = sample_area_light(feats.area_light_kinds, row, kind, s.p, u)
+                fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
+                lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+                seen = lit & _unblocked(scene, s, wi, dist, lit, ctx.time)
+                return acc_l + jnp.where(seen, fcos * radiance * factor, 0.0), None
+
+            acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), jnp.arange(n_samples, dtype=jnp.uint32))
+            return acc + acc_l / n_samples, None
+
+        lights = (scene.area_lights, scene.area_light_kind, scene.area_light_radiance,
+                  jnp.arange(scene.area_lights.shape[0], dtype=jnp.uint32))
+        total, _ = jax.lax.scan(one_area_light, total, lights)
+    return total
 
 
-def shade(scene: SceneArrays, o, d):
-    """Trace one ray: (radiance at this hit, Surface, material id)."""
-    h = scene.accel.closest_hit(o, d, jnp.inf)
-    s = evaluate_hit(scene, o, d, h.prim, h.t)
+def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
+    """Trace one ray: (radiance at this hit, Surface)."""
+    h = scene.accel.closest_hit(o, d, jnp.inf, ctx.time)
+    s = evaluate_hit(scene, o, d, h.prim, h.t, ctx.time)
     m = scene.materials
     feats = scene.features
     radiance = jnp.where(s.hit, 0.0, scene.background)
     if feats.has_emission:
         radiance = radiance + jnp.where(s.hit & s.entering, m.emission[s.material], 0.0)
-    if feats.has_point_lights:
-        radiance = radiance + direct_light(scene, s, -d, m.diffuse[s.material], m.specular[s.material], m.exponent[s.material])
+    if feats.has_point_lights or feats.has_area_lights:
+        radiance = radiance + direct_light(scene, s, -d, s.material, ctx, node, options)
     return radiance, s
 
 
 class _Stack(NamedTuple):
-    rays: jnp.ndarray  # (S, 10): origin, direction, throughput, depth
+    rays: jnp.ndarray  # (S, 9): origin, direction, throughput
+    nodes: jnp.ndarray  # (S, 4) uint32: the ray's Node
     size: jnp.ndarray
     radiance: jnp.ndarray
 
 
-def trace(scene: SceneArrays, o, d, *, max_depth: int, min_throughput: float):
-    """Radiance along the camera ray (o, d), with Whitted recursion as a loop over a ray stack."""
+def _children(scene: SceneArrays, d, s: Surface, node: Node, ctx: Context, options: RenderOptions):
+    """The rays a hit spawns: [(direction, weight, node)], mirror / Fresnel first, then glossy."""
+    feats, m = scene.features, scene.materials
+    out = []
+    if feats.has_mirror or feats.has_dielectric:
+        d_refl, w_refl, d_refr, w_refr = specular_children(
+            d, s.n_shade, s.entering, m.mirror[s.material], m.transmission[s.material], m.ior[s.material])
+        out.append((d_refl, w_refl, node.child(_MIRROR)))
+        if feats.has_dielectric:
+            out.append((d_refr, w_refr, node.child(_REFRACT)))
+    if feats.has_glossy:
+        g = options.glossy_samples
+        glossy, exponent = m.glossy[s.material], m.exponent[s.material]
+        axis = reflect(d, s.n_shade)
+        seed = combine(node.dim, _GLOSSY_DIRECTION)
+        for j in range(g):
+            u = sample_2d(options.sampler, ctx.key, ctx.pixel, node.point * g + j, node.count * g, seed)
+            wi = sample_phong_direction(u, axis, exponent)
+            w = jnp.where(jnp.dot(wi, s.n_geom) > 0, glossy / g, 0.0)
+            out.append((wi, w, node.child(_GLOSSY_CHILD, g, j)))
+    return out
+
+
+def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
+    """Radiance along the camera ray (o, d): the ray tree as a loop over a ray stack."""
     feats = scene.features
-    if max_depth <= 1 or not (feats.has_mirror or feats.has_dielectric):
-        return shade(scene, o, d)[0]
-    capacity = max_depth + 1  # depth-first with two children per node never holds more
+    branching = int(feats.has_mirror or feats.has_dielectric) + int(feats.has_dielectric)
+    branching += options.glossy_samples if feats.has_glossy else 0
+    if options.max_depth <= 1 or branching == 0:
+        return shade(scene, o, d, ctx, node, options)[0]
+    capacity = options.max_depth * branching + 1  # depth first: each level leaves < branching rays
 
     def body(st: _Stack):
         top = st.size - 1
-        ray = st.rays[top]
-        o_, d_, thr, depth = ray[:3], ray[3:6], ray[6:9], ray[9]
-        radiance, s = shade(scene, o_, d_)
-        m = scene.materials
-        d_refl, w_refl, d_refr, w_refr = specular_children(
-            d_, s.n_shade, s.entering, m.mirror[s.material], m.transmission[s.material], m.ior[s.material])
-        rays, size = st.rays, top
-        for dir_, w in ((d_refl, w_refl), (d_refr, w_refr)):
+        ray, nd = st.rays[top], st.nodes[top]
+        o_, d_, thr = ray[:3], ray[3:6], ray[6:9]
+        here = Node(*(nd[k] for k in range(4)))
+        radiance, s = shade(scene, o_, d_, ctx, here, options)
+        rays, nodes, size = st.rays, st.nodes, top
+        for dir_, w, child in _children(scene, d_, s, here, ctx, options):
             child_thr = thr * w
-            push = s.hit & (depth + 1 < max_depth) & (jnp.max(child_thr) > min_throughput) & (size < capacity)
-            row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_), dir_, child_thr, (depth + 1)[None]])
-            rays = jnp.where(push, rays.at[jnp.minimum(size, capacity - 1)].set(row), rays)
+            push = s.hit & (child.depth < options.max_depth) & (jnp.max(child_thr) > options.min_throughput) & (size < capacity)
+            slot = jnp.minimum(size, capacity - 1)
+            row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_), dir_, child_thr])
+            rays = jnp.where(push, rays.at[slot].set(row), rays)
+            nodes = jnp.where(push, nodes.at[slot].set(jnp.stack(child)), nodes)
             size = size + push.astype(jnp.int32)
-        return _Stack(rays, size, st.radiance + thr * radiance)
+        return _Stack(rays, nodes, size, st.radiance + thr * radiance)
 
-    first = jnp.concatenate([o, d, jnp.ones(3, jnp.float32), jnp.zeros(1, jnp.float32)])
-    init = _Stack(jnp.zeros((capacity, 10), jnp.float32).at[0].set(first), jnp.int32(1), jnp.zeros(3, jnp.float32))
+    first = jnp.concatenate([o, d, jnp.ones(3, jnp.float32)])
+    init = _Stack(jnp.zeros((capacity, 9), jnp.float32).at[0].set(first),
+                  jnp.zeros((capacity, 4), jnp.uint32).at[0].set(jnp.stack(node)), jnp.int32(1), jnp.zeros(3, jnp.float32))
     return jax.lax.while_loop(lambda st: st.size > 0, body, init).radiance
+
+
+def trace_ray(scene: SceneArrays, o, d, options: RenderOptions = RenderOptions(), key=None, *, pixel=0, sample=0, time=0.0):
+    """Radiance along one ray as the root of a ray tree (point `sample` of `options.spp` of `pixel`)."""
+    key = jax.random.key(0) if key is None else key
+    node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.uint32(options.spp), jnp.uint32(ROOT_DIMENSION))
+    return trace(scene, o, d, Context(key, jnp.asarray(pixel, jnp.int32), jnp.asarray(time, jnp.float32)), node, options)

@@ -1,6 +1,7 @@
 """Rendering: pixels -> radiance, as a pure function (`render`) and as a tiled host loop
 (`render_tiles`) with progress, timing and interrupt handling. Both compute each pixel with the
-same function of (key, pixel index, sample index), so they agree bit for bit.
+same function of (key, pixel index, sample index), so they agree bit for bit. `render_adaptive`
+adds samples where a pixel's own variance says its mean is not yet good enough.
 """
 
 from __future__ import annotations
@@ -13,49 +14,63 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.camera import PinholeCamera
-from jaxrt.integrator import trace
-from jaxrt.sampling.keys import sample_uniforms
+from jaxrt.camera import ThinLensCamera
+from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
+from jaxrt.options import GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, RenderOptions
+from jaxrt.sampling.samplers import sample_2d
+from jaxrt.sampling.warps import tent, truncated_gaussian
 from jaxrt.scene.compile import SceneArrays
 
 
-@dataclass(frozen=True)
-class RenderOptions:
-    """Static render settings (they decide what is compiled).
-
-    spp: samples per pixel (box filter: a pixel is the mean of its samples, jittered uniformly
-    over the pixel's area). max_depth: surface interactions per path (1 = direct light only).
-    min_throughput: adaptive depth control threshold. tile_size: tiles are tile_size^2 pixels.
-    """
-
-    spp: int = 4
-    max_depth: int = 5
-    min_throughput: float = 1e-3
-    tile_size: int = 32
-
-    def __post_init__(self):
-        for name in ("spp", "max_depth", "tile_size"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+# Dimensions of the camera decisions; every later decision hangs off ROOT (see integrator.Node).
+DIM_FILM, DIM_LENS, DIM_TIME = 1, 2, 3
 
 
-def render_pixels(scene: SceneArrays, camera: PinholeCamera, key, pixel_ids, options: RenderOptions):
-    """Mean radiance `(P, 3)` of the pixels `pixel_ids` (row-major indices; negative = padding)."""
+def film_offset(filter_name: str, u):
+    """Offset from the pixel center (pixels) drawn from the reconstruction filter."""
+    if filter_name == "box":
+        return u - 0.5
+    if filter_name == "tent":
+        return TENT_RADIUS * jnp.stack([tent(u[0]), tent(u[1])])
+    return jnp.stack([truncated_gaussian(u[k], GAUSSIAN_SIGMA, GAUSSIAN_RADIUS) for k in range(2)])
 
-    def pixel(pid):
+
+def camera_sample(scene: SceneArrays, camera: ThinLensCamera, key, pid, sample, n_points, options: RenderOptions):
+    """Radiance of camera sample `sample` (of `n_points`) of pixel `pid`: film, lens and time, then trace."""
+    col = (pid % camera.width).astype(jnp.float32)
+    row = (pid // camera.width).astype(jnp.float32)
+    draw = lambda dim: sample_2d(options.sampler, key, pid, sample, n_points, jnp.uint32(dim))
+    offset = film_offset(options.filter, draw(DIM_FILM))
+    lens = draw(DIM_LENS) if camera.thin_lens else None
+    time = camera.sample_time(draw(DIM_TIME)[0]) if scene.features.has_motion else jnp.float32(0.0)
+    o, d = camera.generate_ray(col + 0.5 + offset[0], row + 0.5 + offset[1], lens)
+    node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.asarray(n_points, jnp.uint32), jnp.uint32(ROOT_DIMENSION))
+    return trace(scene, o, d, Context(key, pid, time), node, options)
+
+
+def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int, n_points,
+                  options: RenderOptions):
+    """Sum and sum of squares `(P, 3)` of samples ``first_sample .. first_sample + n_samples - 1``
+    of each pixel (row-major ids; negative = padding). `first_sample` is (P,) or a scalar."""
+    first_sample = jnp.broadcast_to(jnp.asarray(first_sample, jnp.uint32), pixel_ids.shape)
+
+    def pixel(pid, first):
         pid = jnp.maximum(pid, 0)
-        col = (pid % camera.width).astype(jnp.float32)
-        row = (pid // camera.width).astype(jnp.float32)
 
-        def sample(acc, s):
-            u = sample_uniforms(key, pid, s, 2)
-            o, d = camera.generate_ray(col + u[0], row + u[1])
-            return acc + trace(scene, o, d, max_depth=options.max_depth, min_throughput=options.min_throughput), None
+        def one(acc, k):
+            value = camera_sample(scene, camera, key, pid, first + k, n_points, options)
+            return (acc[0] + value, acc[1] + value * value), None
 
-        total, _ = jax.lax.scan(sample, jnp.zeros(3, jnp.float32), jnp.arange(options.spp))
-        return total / options.spp
+        zero = jnp.zeros(3, jnp.float32)
+        return jax.lax.scan(one, (zero, zero), jnp.arange(n_samples, dtype=jnp.uint32))[0]
 
-    return jax.vmap(pixel)(pixel_ids)
+    return jax.vmap(pixel)(pixel_ids, first_sample)
+
+
+def render_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions):
+    """Mean radiance `(P, 3)` of the pixels `pixel_ids` (row-major indices; negative = padding)."""
+    total, _ = pixel_moments(scene, camera, key, pixel_ids, 0, options.spp, options.spp, options)
+    return total / options.spp
 
 
 def tile_layout(width: int, height: int, tile_size: int) -> np.ndarray:
@@ -70,7 +85,7 @@ def tile_layout(width: int, height: int, tile_size: int) -> np.ndarray:
     return np.asarray(tiles, np.int32)
 
 
-def render(scene: SceneArrays, camera: PinholeCamera, key, options: RenderOptions = RenderOptions()) -> jax.Array:
+def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions()) -> jax.Array:
     """Linear radiance image `(height, width, 3)` float32: a pure function of its inputs, jittable.
 
     >>> img = jax.jit(render, static_argnums=3)(compiled.arrays, compiled.camera, jax.random.key(0), RenderOptions())
@@ -84,9 +99,28 @@ def render(scene: SceneArrays, camera: PinholeCamera, key, options: RenderOption
     return image.reshape(camera.height, camera.width, 3)
 
 
+@dataclass(frozen=True)
+class AdaptiveOptions:
+    """Adaptive sampling: after `RenderOptions.spp` samples everywhere, pixels whose estimated
+    relative standard error ``stderr / (mean + floor)`` (worst channel) exceeds `error` get `spp`
+    more samples per round, until they meet it or reach `max_spp` (rounded down to a multiple of
+    spp). Only those pixels are traced (compacted into full tiles), so converged regions cost nothing.
+    `floor` (radiance) keeps near-black pixels from demanding samples for a meaningless relative error."""
+
+    error: float = 0.05
+    max_spp: int = 64
+    floor: float = 1e-2
+
+    def __post_init__(self):
+        if not self.error > 0:
+            raise ValueError(f"AdaptiveOptions.error must be > 0, got {self.error!r}")
+        if not isinstance(self.max_spp, int) or self.max_spp < 1:
+            raise ValueError(f"AdaptiveOptions.max_spp must be an integer >= 1, got {self.max_spp!r}")
+
+
 @dataclass
 class RenderResult:
-    """A tiled render: the image, which pixels are done, and the timings."""
+    """A tiled render: the image, which pixels are done, per-pixel statistics and the timings."""
 
     image: np.ndarray  # (H, W, 3) float32; unfinished pixels are 0
     done: np.ndarray  # (H, W) bool
@@ -95,45 +129,95 @@ class RenderResult:
     tiles_done: int
     tiles_total: int
     interrupted: bool = False
+    sample_count: np.ndarray | None = None  # (H, W) samples per pixel
+    variance: np.ndarray | None = None  # (H, W, 3) variance of each pixel's mean (sample variance / n)
+    rounds: int = 0  # adaptive refinement rounds run
 
     @property
     def complete(self) -> bool:
         return self.tiles_done == self.tiles_total
 
+    def exr_channels(self) -> dict:
+        """Extra EXR channels: samples per pixel and the variance of the mean per channel."""
+        out = {"spp": self.sample_count.astype(np.float32)}
+        for i, c in enumerate("RGB"):
+            out[f"variance.{c}"] = self.variance[..., i].astype(np.float32)
+        return out
 
 
-def render_tiles(scene: SceneArrays, camera: PinholeCamera, key, options: RenderOptions = RenderOptions(), *,
-                 progress: bool = False, on_tile: Callable[[int, int], None] | None = None) -> RenderResult:
-    """Render tile by tile on the host: one compile, a progress bar, and Ctrl-C keeps finished tiles.
+def _relative_error(total, total_sq, n, floor):
+    """Worst-channel stderr / (mean + floor) per pixel from running sums (host, float64)."""
+    n = np.maximum(n, 1)[:, None]
+    mean = total / n
+    var = np.maximum(total_sq / n - mean * mean, 0.0) * n / np.maximum(n - 1, 1)
+    return np.max(np.sqrt(var / n) / (np.abs(mean) + floor), axis=1)
+
+
+def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(), *,
+                 adaptive: AdaptiveOptions | None = None, progress: bool = False,
+                 on_tile: Callable[[int, int], None] | None = None) -> RenderResult:
+    """Render tile by tile on the host: one compile, a progress bar, and Ctrl-C keeps finished work.
 
     Compile time is measured apart (ahead-of-time `lower().compile()`). `on_tile(done, total)` is
-    called after each tile (tests use it to simulate an interrupt).
+    called after each tile of the first pass (tests use it to simulate an interrupt). With
+    `adaptive`, refinement rounds follow (see `AdaptiveOptions`); the same compiled program runs
+    them on compacted tiles of the pixels that need more samples.
     """
     tiles = tile_layout(camera.width, camera.height, options.tile_size)
-    fn = jax.jit(render_pixels, static_argnums=4)
+    n_points = jnp.uint32(adaptive.max_spp if adaptive else options.spp)
+    fn = jax.jit(pixel_moments, static_argnums=(5, 7))
     t0 = time.perf_counter()
-    compiled = fn.lower(scene, camera, key, jnp.asarray(tiles[0]), options).compile()
+    tile0 = jnp.asarray(tiles[0])
+    compiled = fn.lower(scene, camera, key, tile0, jnp.zeros(tile0.shape, jnp.uint32), options.spp, n_points,
+                        options).compile()
     compile_seconds = time.perf_counter() - t0
-    image = np.zeros((camera.width * camera.height, 3), np.float32)
-    done = np.zeros(camera.width * camera.height, bool)
+    n_pix = camera.width * camera.height
+    total = np.zeros((n_pix, 3), np.float64)
+    total_sq = np.zeros((n_pix, 3), np.float64)
+    last = np.zeros((n_pix, 3), np.float32)  # the float32 sum of a single pass, for an exact mean
+    count = np.zeros(n_pix, np.int64)
+
+    def run(ids, first):
+        s, s2 = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32), n_points)
+        s, s2 = np.asarray(s), np.asarray(s2)
+        keep = ids >= 0
+        total[ids[keep]] += s[keep]
+        total_sq[ids[keep]] += s2[keep]
+        last[ids[keep]] = s[keep]
+        count[ids[keep]] += options.spp
+
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(tiles), unit="tile", desc="render", leave=False)
-    n_done, interrupted = 0, False
+    n_done, rounds, interrupted = 0, 0, False
     t1 = time.perf_counter()
     try:
         for ids in tiles:
-            values = np.asarray(compiled(scene, camera, key, jnp.asarray(ids)))
-            keep = ids >= 0
-            image[ids[keep]] = values[keep]
-            done[ids[keep]] = True
+            run(ids, np.zeros(ids.shape, np.uint32))
             n_done += 1
             if bar is not None:
                 bar.update(1)
             if on_tile is not None:
                 on_tile(n_done, len(tiles))
+        limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
+        while adaptive is not None:
+            need = np.nonzero((_relative_error(total, total_sq, count, adaptive.floor) > adaptive.error)
+                              & (count + options.spp <= limit))[0].astype(np.int32)
+            if len(need) == 0:
+                break
+            rounds += 1
+            size = len(tiles[0])
+            chunks = np.full(-(-len(need) // size) * size, -1, np.int32)
+            chunks[: len(need)] = need
+            if bar is not None:
+                bar.reset(total=len(chunks) // size)
+                bar.set_description(f"adaptive round {rounds}: {len(need)} px")
+            for ids in chunks.reshape(-1, size):
+                run(ids, np.where(ids >= 0, count[np.maximum(ids, 0)], 0).astype(np.uint32))
+                if bar is not None:
+                    bar.update(1)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -141,5 +225,22 @@ def render_tiles(scene: SceneArrays, camera: PinholeCamera, key, options: Render
             bar.close()
     render_seconds = time.perf_counter() - t1
     h, w = camera.height, camera.width
-    return RenderResult(image.reshape(h, w, 3), done.reshape(h, w), compile_seconds, render_seconds,
-                        n_done, len(tiles), interrupted)
+    done = count > 0
+    one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit
+    mean = np.where(one_pass[:, None], last / np.float32(options.spp),
+                    (total / np.maximum(count, 1)[:, None]).astype(np.float32)).astype(np.float32)
+    mean[~done] = 0.0
+    n = np.maximum(count, 1)[:, None]
+    m64 = total / n
+    variance = (np.maximum(total_sq / n - m64 * m64, 0.0) / np.maximum(n - 1, 1)).astype(np.float32)
+    return RenderResult(mean.reshape(h, w, 3), done.reshape(h, w), compile_seconds, render_seconds, n_done, len(tiles),
+                        interrupted, count.reshape(h, w), variance.reshape(h, w, 3), rounds)
+
+
+def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | None]:
+    """A scene's [render] settings as (RenderOptions, AdaptiveOptions or None)."""
+    options = RenderOptions(spp=settings.spp, max_depth=settings.max_depth, min_throughput=settings.min_throughput,
+                            tile_size=settings.tile_size, sampler=settings.sampler, filter=settings.filter,
+                            light_samples=settings.light_samples, glossy_samples=settings.glossy_samples)
+    adaptive = AdaptiveOptions(settings.adaptive_error, settings.max_spp) if settings.adaptive_error > 0 else None
+    return options, adaptive

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import jaxrt
-from jaxrt.integrator import trace
-from jaxrt.sampling.keys import sample_uniforms
+from jaxrt.integrator import trace_ray
+from jaxrt.render import DIM_FILM
+from jaxrt.sampling.samplers import sample_2d
 
 from conftest import REPO
 
@@ -81,9 +82,10 @@ def test_diffuse_quad_under_point_light_matches_closed_form(key):
     # (1) the same film samples the renderer used (documented key derivation): float32 vs float64 only
     h, w = cam.height, cam.width
     pid = np.arange(h * w)
-    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_uniforms(key, p, s, 2))(jnp.arange(spp)))(pid))
-    xs = (pid % w)[:, None] + u[..., 0]
-    ys = (pid // w)[:, None] + u[..., 1]
+    film = lambda p, s: sample_2d("sobol", key, p, s, spp, jnp.uint32(DIM_FILM))
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: film(p, s))(jnp.arange(spp, dtype=jnp.uint32)))(pid))
+    xs = (pid % w)[:, None] + 0.5 + (u[..., 0] - 0.5)
+    ys = (pid // w)[:, None] + 0.5 + (u[..., 1] - 0.5)
     same = radiance(xs, ys).mean(axis=1).reshape(h, w)
     interior = same > 0.05 * same.max()
     np.testing.assert_allclose(img[..., 0][interior], same[interior], rtol=1e-3)
@@ -137,7 +139,7 @@ def test_transform_hierarchy_places_object_at_predicted_position(key):
 def _center_ray_radiance(scene, **kw):
     c = jaxrt.compile_scene(scene)
     o, d = jnp.array([0.0, 0.0, 0.0]), jnp.array([0.0, 0.0, -1.0])
-    return float(jax.jit(lambda s: trace(s, o, d, **kw))(c.arrays)[0])
+    return float(jax.jit(lambda s: trace_ray(s, o, d, jaxrt.RenderOptions(**kw)))(c.arrays)[0])
 
 
 @pytest.mark.parametrize("max_depth,min_throughput", [(5, 0.0), (64, 0.01), (64, 0.2), (1, 0.0)])
@@ -265,8 +267,7 @@ def test_forward_mode_derivatives_match_finite_differences(key):
     opts = small_options(spp=2)
 
     def image_at(cam_y, intensity_scale):
-        cam = jaxrt.PinholeCamera(c.camera.position.at[1].set(cam_y), c.camera.look_at, c.camera.up, c.camera.fov,
-                                  c.camera.width, c.camera.height, c.camera.fov_axis)
+        cam = eqx.tree_at(lambda k: k.position, c.camera, c.camera.position.at[1].set(cam_y))
         arrays = eqx.tree_at(lambda a: a.light_intensity, c.arrays, c.arrays.light_intensity * intensity_scale)
         return jaxrt.render(arrays, cam, key, opts)
 
@@ -294,7 +295,7 @@ def test_vmapped_sweep_equals_loop_of_renders(key):
     fovs = jnp.array([30.0, 50.0, 70.0])
 
     def with_fov(fov):
-        cam = jaxrt.PinholeCamera(c.camera.position, c.camera.look_at, c.camera.up, fov, 12, 12, "y")
+        cam = eqx.tree_at(lambda k: k.fov, c.camera, jnp.asarray(fov, jnp.float32))
         return jaxrt.render(c.arrays, cam, key, opts)
 
     batch = np.asarray(jax.jit(jax.vmap(with_fov))(fovs))

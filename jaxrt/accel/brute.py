@@ -13,7 +13,7 @@ from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, 
 class BruteForce(AbstractAccel, strict=True):
     """Tests primitives in chunks of `chunk` rows (padding rows never hit)."""
 
-    rows: jax.Array  # (n_chunks, chunk, 9)
+    rows: jax.Array  # (n_chunks, chunk, 9 or 18)
     ids: jax.Array  # (n_chunks, chunk) global ids, -1 for padding
     n_triangles: int = eqx.field(static=True)
     n_primitives: int = eqx.field(static=True)
@@ -33,8 +33,8 @@ class BruteForce(AbstractAccel, strict=True):
         pick = lambda x: jnp.sum(jnp.where(sel, x, 0.0))
         return t_min, jnp.where(best == big, -1, best), pick(b1), pick(b2)
 
-    def closest_hit_counted(self, o, d, t_max):
-        rc = ray_constants(o, d)
+    def closest_hit_counted(self, o, d, t_max, time=0.0):
+        rc = ray_constants(o, d, time)
 
         def step(carry, chunk):
             t_best, prim, b1, b2 = carry
@@ -47,8 +47,8 @@ class BruteForce(AbstractAccel, strict=True):
         n = jnp.int32(self.n_primitives)
         return Hit(t, prim, b1, b2), Counters(jnp.int32(self.rows.shape[0]), jnp.int32(0), n)
 
-    def any_hit(self, o, d, t_max):
-        rc = ray_constants(o, d)
+    def any_hit(self, o, d, t_max, time=0.0):
+        rc = ray_constants(o, d, time)
         n_chunks = self.rows.shape[0]
 
         def cond(s):

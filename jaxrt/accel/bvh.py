@@ -38,6 +38,7 @@ class _Lane(NamedTuple):
     d: tuple  # direction x, y, z (for spheres)
     inv: tuple  # safe 1 / direction
     wt: WatertightRay  # per-ray constants of the watertight triangle test, computed once
+    time: jax.Array  # for moving primitives
     base: jax.Array  # first row of this ray's octant layout
     node: jax.Array  # next node to visit; n_nodes when done
     t: jax.Array
@@ -50,7 +51,7 @@ class _Lane(NamedTuple):
 
 class BVH(AbstractQueuedAccel, strict=True):
     nodes: jax.Array  # (8 * n_nodes, 8) float32 rows; columns 6, 7 hold int32 bits
-    rows: jax.Array  # (max(n_prims, 1), 10) primitive rows in leaf order; column 9 = global id bits
+    rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows in leaf order; last column = global id bits
     packets: PacketTraversal  # the same tree in the two-child layout, for packets of coherent rays
     n_nodes: int = eqx.field(static=True)
     n_triangles: int = eqx.field(static=True)
@@ -61,12 +62,12 @@ class BVH(AbstractQueuedAccel, strict=True):
 
     # ---------------------------------------------------------------- one lane
 
-    def _init(self, o, d, t_max) -> _Lane:
+    def _init(self, o, d, t_max, time) -> _Lane:
         neg = (d < 0).astype(jnp.int32)
         octant = neg[0] | (neg[1] << 1) | (neg[2] << 2)
         z = jnp.int32(0)
         inv = safe_inverse(d)
-        return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), (inv[0], inv[1], inv[2]), watertight_ray(o, d),
+        return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), (inv[0], inv[1], inv[2]), watertight_ray(o, d), time,
                      octant * self.n_nodes, z, jnp.asarray(t_max, jnp.float32), jnp.int32(-1), jnp.float32(0),
                      jnp.float32(0), z, z)
 
@@ -79,11 +80,11 @@ class BVH(AbstractQueuedAccel, strict=True):
         is_leaf = info >= 0
         count = jnp.where(enter & is_leaf, info & ((1 << LEAF_COUNT_BITS) - 1), 0)
         first = info >> LEAF_COUNT_BITS
-        rc = RayConstants(s.o, s.d, s.wt)
+        rc = RayConstants(s.o, s.d, s.wt, s.time)
         t, prim, b1, b2 = s.t, s.prim, s.b1, s.b2
         for k in range(self.max_leaf_size):
             r = self.rows[jnp.minimum(first + k, self.rows.shape[0] - 1)]
-            t, prim, b1, b2 = keep_closer(rc, r, _bits(r[9]), k < count, t, (t, prim, b1, b2), self.n_triangles,
+            t, prim, b1, b2 = keep_closer(rc, r, _bits(r[-1]), k < count, t, (t, prim, b1, b2), self.n_triangles,
                                           self.has_triangles, self.has_spheres)
         node = jnp.where(done, s.node, jnp.where(enter & ~is_leaf, s.node + 1, skip))
         if any_hit:
@@ -100,23 +101,23 @@ class BVH(AbstractQueuedAccel, strict=True):
 
     # Coherent rays: consecutive groups of `packet` rays (e.g. 8x8 pixel blocks) share a traversal.
 
-    def closest_hit_packets(self, o, d, t_max, packet: int = 64, lanes: int = 128, refill_every: int = 4) -> Hit:
-        return trace_packets(self, o, d, t_max, packet=packet, any_hit=False, lanes=lanes, refill_every=refill_every)
+    def closest_hit_packets(self, o, d, t_max, time=0.0, packet: int = 64, lanes: int = 128, refill_every: int = 4) -> Hit:
+        return trace_packets(self, o, d, t_max, time, packet=packet, any_hit=False, lanes=lanes, refill_every=refill_every)
 
-    def any_hit_packets(self, o, d, t_max, packet: int = 64, lanes: int = 128, refill_every: int = 4):
-        return trace_packets(self, o, d, t_max, packet=packet, any_hit=True, lanes=lanes, refill_every=refill_every)
+    def any_hit_packets(self, o, d, t_max, time=0.0, packet: int = 64, lanes: int = 128, refill_every: int = 4):
+        return trace_packets(self, o, d, t_max, time, packet=packet, any_hit=True, lanes=lanes, refill_every=refill_every)
 
 
 def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str = "sah", lanes: int = 1024,
                     refill_every: int = 4) -> BVH:
     """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order."""
     tree = make_tree(prims.lo, prims.hi, method=method, max_leaf_size=max_leaf_size, hierarchy=prims.hierarchy)
-    rows = np.zeros((max(prims.count, 1), 10), np.float32)
+    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
     if prims.count:
-        rows[:, :9] = prims.rows[tree.order]
-        rows[:, 9] = tree.order.astype(np.int32).view(np.float32)
+        rows[:, :-1] = prims.rows[tree.order]
+        rows[:, -1] = tree.order.astype(np.int32).view(np.float32)
     else:
-        rows[:, 9] = np.array([-1], np.int32).view(np.float32)
+        rows[:, -1] = np.array([-1], np.int32).view(np.float32)
     return BVH(nodes=jnp.asarray(octant_layout(tree)), rows=jnp.asarray(rows), packets=packet_layout(tree), n_nodes=tree.n_nodes,
                n_triangles=prims.n_triangles, n_primitives=prims.count, max_leaf_size=tree.max_leaf_size,
                lanes=lanes, refill_every=refill_every)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import BVHTree, two_child_layout
-from jaxrt.accel.primitives import Hit, RayConstants, keep_closer
+from jaxrt.accel.primitives import Hit, RayConstants, _batch_args, keep_closer
 from jaxrt.accel.queue import run_queue
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import watertight_ray
@@ -32,6 +32,7 @@ class _Packet(NamedTuple):
     d: tuple
     inv: tuple
     wt: tuple
+    time: jax.Array  # (P,)
     cur: jax.Array  # current node code for the whole packet
     sp: jax.Array
     stack: jax.Array
@@ -49,13 +50,13 @@ class PacketTraversal(eqx.Module, strict=True):
     leaves: jax.Array  # (n_leaves, 2)
     stack_size: int = eqx.field(static=True)
 
-    def init(self, o, d, t_max) -> _Packet:
-        """`o`, `d` (P, 3), `t_max` (P,)."""
+    def init(self, o, d, t_max, time) -> _Packet:
+        """`o`, `d` (P, 3), `t_max` and `time` (P,)."""
         inv = safe_inverse(d)
         wt = jax.vmap(watertight_ray)(o, d)
         cols = lambda a: (a[:, 0], a[:, 1], a[:, 2])
         p = o.shape[0]
-        return _Packet(cols(o), cols(d), cols(inv), wt, jnp.int32(0), jnp.int32(0), jnp.zeros(self.stack_size, jnp.int32),
+        return _Packet(cols(o), cols(d), cols(inv), wt, time, jnp.int32(0), jnp.int32(0), jnp.zeros(self.stack_size, jnp.int32),
                        jnp.asarray(t_max, jnp.float32), jnp.full(p, -1, jnp.int32), jnp.zeros(p), jnp.zeros(p))
 
     def step(self, s: _Packet, rows, n_triangles: int, has_triangles: bool, has_spheres: bool, max_leaf: int,
@@ -72,12 +73,12 @@ class PacketTraversal(eqx.Module, strict=True):
         go_l = inner & jnp.any(l_hit)
         go_r = inner & jnp.any(r_hit)
         leaf = self.leaves[jnp.clip(~s.cur, 0, self.leaves.shape[0] - 1)]
-        rc = RayConstants(s.o, s.d, s.wt)
+        rc = RayConstants(s.o, s.d, s.wt, s.time)
         t, prim, b1, b2 = s.t, s.prim, s.b1, s.b2
         count = jnp.where(is_leaf & ~done, leaf[1], 0)
         for k in range(max_leaf):
             r = rows[jnp.minimum(leaf[0] + k, rows.shape[0] - 1)]
-            gid = jax.lax.bitcast_convert_type(r[9], jnp.int32)
+            gid = jax.lax.bitcast_convert_type(r[-1], jnp.int32)
             t, prim, b1, b2 = keep_closer(rc, r, gid, k < count, t_live, (t, prim, b1, b2), n_triangles, has_triangles,
                                           has_spheres)
         inf = jnp.float32(jnp.inf)
@@ -101,14 +102,13 @@ def packet_layout(tree: BVHTree) -> PacketTraversal:
     return PacketTraversal(jnp.asarray(boxes), jnp.asarray(children), jnp.asarray(leaves), tree.depth + 1)
 
 
-def trace_packets(accel, o, d, t_max, *, packet: int, any_hit: bool, lanes: int, refill_every: int):
+def trace_packets(accel, o, d, t_max, time, *, packet: int, any_hit: bool, lanes: int, refill_every: int):
     """All rays (N, 3) in consecutive packets of `packet` rays (N a multiple of `packet`)."""
     n = o.shape[0]
     if n % packet:
         raise ValueError(f"packet traversal needs a multiple of {packet} rays, got {n}")
-    o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
-    t_max = jnp.broadcast_to(t_max, (n,))
-    po, pd, pt = o.reshape(-1, packet, 3), d.reshape(-1, packet, 3), t_max.reshape(-1, packet)
+    o, d, t_max, time = _batch_args(o, d, t_max, time)
+    po, pd, pt, ptime = o.reshape(-1, packet, 3), d.reshape(-1, packet, 3), t_max.reshape(-1, packet), time.reshape(-1, packet)
     pk = accel.packets
 
     def step(s):
@@ -118,6 +118,6 @@ def trace_packets(accel, o, d, t_max, *, packet: int, any_hit: bool, lanes: int,
         emit = lambda s: s.prim >= 0
     else:
         emit = lambda s: Hit(jnp.where(s.prim >= 0, s.t, jnp.inf), s.prim, s.b1, s.b2)
-    out = run_queue(lambda i: pk.init(po[i], pd[i], pt[i]), step, lambda s: s.cur == _DONE, emit, po.shape[0],
+    out = run_queue(lambda i: pk.init(po[i], pd[i], pt[i], ptime[i]), step, lambda s: s.cur == _DONE, emit, po.shape[0],
                     lanes=lanes, refill_every=refill_every)
     return jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), out)

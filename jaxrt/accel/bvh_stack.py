@@ -25,15 +25,15 @@ class StackBVH(AbstractAccel, strict=True):
     node_boxes: jax.Array  # (n_inner, 12)
     node_children: jax.Array  # (n_inner, 2)
     leaves: jax.Array  # (n_leaves, 2)
-    rows: jax.Array  # (n_prims (>= 1), 9) primitive rows in leaf order
+    rows: jax.Array  # (n_prims (>= 1), 9 or 18) primitive rows in leaf order
     ids: jax.Array  # (n_prims (>= 1),) global primitive id of each row
     n_triangles: int = eqx.field(static=True)
     n_primitives: int = eqx.field(static=True)
     stack_size: int = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
 
-    def _search(self, o, d, t_max, any_hit: bool):
-        rc = ray_constants(o, d)
+    def _search(self, o, d, t_max, time, any_hit: bool):
+        rc = ray_constants(o, d, time)
         inv = safe_inverse(d)
         n_rows = self.rows.shape[0]
 
@@ -96,11 +96,11 @@ class StackBVH(AbstractAccel, strict=True):
         t = jnp.where(s["prim"] >= 0, s["t"], jnp.inf)
         return Hit(t, s["prim"], s["b1"], s["b2"]), Counters(s["steps"], s["boxes"], s["tests"])
 
-    def closest_hit_counted(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=False)
+    def closest_hit_counted(self, o, d, t_max, time=0.0):
+        return self._search(o, d, t_max, time, any_hit=False)
 
-    def any_hit(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=True)[0].prim >= 0
+    def any_hit(self, o, d, t_max, time=0.0):
+        return self._search(o, d, t_max, time, any_hit=True)[0].prim >= 0
 
 
 def build_stack_bvh(prims: PrimitiveRows, *, max_leaf_size: int = 4, method: str = "sah") -> StackBVH:

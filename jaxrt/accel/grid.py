@@ -33,6 +33,7 @@ class _Lane(NamedTuple):
     o: tuple
     d: tuple
     wt: WatertightRay
+    time: jax.Array
     cell: jax.Array  # (3,) int32 current cell
     step: jax.Array  # (3,) +1 / -1
     t_next: jax.Array  # (3,) t where the ray crosses the current cell's next boundary per axis
@@ -56,7 +57,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
     cell_size: jax.Array  # (3,)
     cell_start: jax.Array  # (n_cells + 1,)
     cell_prims: jax.Array  # (max(n_refs, 1),)
-    rows: jax.Array  # (max(n_prims, 1), 10) primitive rows by global id; column 9 = id bits
+    rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows by global id; last column = id bits
     resolution: tuple = eqx.field(static=True)
     n_triangles: int = eqx.field(static=True)
     n_primitives: int = eqx.field(static=True)
@@ -68,7 +69,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
         c = cell[0] + res[0] * (cell[1] + res[1] * cell[2])
         return self.cell_start[c], self.cell_start[c + 1]
 
-    def _init(self, o, d, t_max) -> _Lane:
+    def _init(self, o, d, t_max, time) -> _Lane:
         inv = safe_inverse(d)
         hi = self.lo + self.cell_size * jnp.asarray(self.resolution, jnp.float32)
         t_enter, enters = slab_entry(o[0], o[1], o[2], inv[0], inv[1], inv[2], self.lo[0], self.lo[1], self.lo[2],
@@ -83,7 +84,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
         t_delta = self.cell_size * jnp.abs(inv)
         k, k_end = self._list(cell)
         z = jnp.int32(0)
-        return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), watertight_ray(o, d), cell, step, t_next, t_delta, k, k_end,
+        return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), watertight_ray(o, d), time, cell, step, t_next, t_delta, k, k_end,
                      jnp.asarray(t_max, jnp.float32), ~enters, jnp.full(MAILBOX, -1, jnp.int32), jnp.asarray(t_max, jnp.float32),
                      jnp.int32(-1), jnp.float32(0), jnp.float32(0), z, z, z)
 
@@ -93,7 +94,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
         pid = self.cell_prims[jnp.clip(s.k, 0, self.cell_prims.shape[0] - 1)]
         row = self.rows[jnp.clip(pid, 0, self.rows.shape[0] - 1)]
         fresh = in_list & ~jnp.any(s.mailbox == pid)
-        t, prim, b1, b2 = keep_closer(RayConstants(s.o, s.d, s.wt), row, pid, fresh, s.t, (s.t, s.prim, s.b1, s.b2),
+        t, prim, b1, b2 = keep_closer(RayConstants(s.o, s.d, s.wt, s.time), row, pid, fresh, s.t, (s.t, s.prim, s.b1, s.b2),
                                       self.n_triangles, self.has_triangles, self.has_spheres)
         mailbox = jnp.where(fresh, jnp.roll(s.mailbox, 1).at[0].set(pid), s.mailbox)
         # (b) the list is done: finish if the best hit is inside this cell, else step to the next cell
@@ -131,9 +132,9 @@ def build_grid_accel(prims: PrimitiveRows, *, density: float = 2.0, max_resoluti
                      refill_every: int = 4) -> UniformGrid:
     """Host build of the uniform grid over the packed primitives."""
     g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
-    rows = np.zeros((max(prims.count, 1), 10), np.float32)
-    rows[: prims.count, :9] = prims.rows
-    rows[:, 9] = np.arange(len(rows), dtype=np.int32).view(np.float32)
+    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
+    rows[: prims.count, :-1] = prims.rows
+    rows[:, -1] = np.arange(len(rows), dtype=np.int32).view(np.float32)
     refs = g.cell_prims if len(g.cell_prims) else np.full(1, -1, np.int32)
     size = ((g.hi.astype(np.float64) - g.lo) / g.resolution).astype(np.float32)
     size = np.where(size > 0, size, np.float32(1.0))

@@ -79,6 +79,7 @@ def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarra
     cells, prims = [], []
     # candidate (primitive, cell) pairs from the bounding box ranges, tested in chunks
     starts = np.cumsum(np.r_[0, count])
+    moving = np.any(rows[:, :9] != rows[:, 9:18], axis=1) if rows.shape[1] >= 18 else np.zeros(len(rows), bool)
     for c0 in range(0, int(starts[-1]), chunk):
         c1 = min(c0 + chunk, int(starts[-1]))
         k = np.arange(c0, c1)
@@ -89,14 +90,16 @@ def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarra
         center = g_lo + (ijk + 0.5) * size
         half = 0.5 * size * (1 + 1e-5) + 1e-7 * np.abs(center).max(axis=1, keepdims=True)
         keep = np.ones(len(p), bool)
-        is_tri = p < n_triangles
+        # a moving primitive is kept in every cell its whole-motion box overlaps; static ones are tested exactly
+        is_tri = (p < n_triangles) & ~moving[p]
+        is_sph = (p >= n_triangles) & ~moving[p]
         if is_tri.any():
             tri = rows[p[is_tri], :9].astype(np.float64).reshape(-1, 3, 3)
             keep[is_tri] = _triangle_box_overlap(tri, center[is_tri], half[is_tri])
-        if (~is_tri).any():
-            s = rows[p[~is_tri], :4].astype(np.float64)
-            q = np.clip(s[:, :3], center[~is_tri] - half[~is_tri], center[~is_tri] + half[~is_tri])
-            keep[~is_tri] = np.sum((q - s[:, :3]) ** 2, axis=1) <= (s[:, 3] * (1 + 1e-6)) ** 2
+        if is_sph.any():
+            s = rows[p[is_sph], :4].astype(np.float64)
+            q = np.clip(s[:, :3], center[is_sph] - half[is_sph], center[is_sph] + half[is_sph])
+            keep[is_sph] = np.sum((q - s[:, :3]) ** 2, axis=1) <= (s[:, 3] * (1 + 1e-6)) ** 2
         cells.append(ijk[keep, 0] + res[0] * (ijk[keep, 1] + res[1] * ijk[keep, 2]))
         prims.append(p[keep])
     cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)

@@ -2,6 +2,11 @@
 
 Global primitive ids: triangles first (``0 .. n_triangles-1``), then spheres. Quads are stored as
 two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
+
+Moving primitives (motion blur) have rows of 18 floats: the 9 of their pose at time 0, then the 9
+at time 1; a ray at time tau meets the linear interpolation (`row_at_time`), and the bounds given
+to the builds are the union of both poses' boxes, which contains every pose in between.
+Whether rows move is a static property of their width, so static scenes pay nothing.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from jaxrt.geometry.sphere import intersect_sphere
 from jaxrt.geometry.triangle import WatertightRay, intersect_triangle, watertight_ray
 
 ROW_WIDTH = 9  # a triangle's three vertices; a sphere uses the first four floats
+MOTION_ROW_WIDTH = 2 * ROW_WIDTH  # pose at time 0, then at time 1
 
 
 class Hit(NamedTuple):
@@ -40,7 +46,7 @@ class Counters(NamedTuple):
 class PrimitiveRows(NamedTuple):
     """Host-side primitives as packed float32 rows, with their bounds (for the builds)."""
 
-    rows: np.ndarray  # (N, 9)
+    rows: np.ndarray  # (N, 9), or (N, 18) for moving primitives
     n_triangles: int
     lo: np.ndarray  # (N, 3) float32, rounded outward
     hi: np.ndarray
@@ -51,18 +57,35 @@ class PrimitiveRows(NamedTuple):
         return len(self.rows)
 
 
-def pack_primitives(triangles: np.ndarray, spheres: np.ndarray) -> PrimitiveRows:
-    """Pack triangles `(T, 3, 3)` and spheres `(S, 4)` into rows with global ids and bounds."""
-    triangles = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
+def _static_rows(triangles, spheres):
     rows = np.zeros((len(triangles) + len(spheres), ROW_WIDTH), np.float32)
     rows[: len(triangles)] = triangles.reshape(-1, 9)
     rows[len(triangles) :, :4] = spheres
-    # Bounds of the float32 rows as traced, rounded outward so a float32 box always contains them.
+    # Bounds of the float32 rows as traced.
     t_lo, t_hi = triangle_bounds(rows[: len(triangles)].reshape(-1, 3, 3).astype(np.float64))
     s32 = rows[len(triangles) :, :4].astype(np.float64)
     s_lo, s_hi = sphere_bounds(s32[:, :3], s32[:, 3])
-    lo, hi = round_outward(np.concatenate([t_lo, s_lo]), np.concatenate([t_hi, s_hi]))
+    return rows, np.concatenate([t_lo, s_lo]), np.concatenate([t_hi, s_hi])
+
+
+def pack_primitives(triangles: np.ndarray, spheres: np.ndarray, triangles_end: np.ndarray | None = None,
+                    spheres_end: np.ndarray | None = None) -> PrimitiveRows:
+    """Pack triangles `(T, 3, 3)` and spheres `(S, 4)` into rows with global ids and bounds.
+
+    With `triangles_end` / `spheres_end` (the poses at time 1) that differ from the start, the rows
+    are moving (18 wide) and the bounds cover the whole motion."""
+    triangles = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
+    rows, lo, hi = _static_rows(triangles, spheres)
+    t_end = triangles if triangles_end is None else np.asarray(triangles_end, np.float64).reshape(-1, 3, 3)
+    s_end = spheres if spheres_end is None else np.asarray(spheres_end, np.float64).reshape(-1, 4)
+    if t_end.shape != triangles.shape or s_end.shape != spheres.shape:
+        raise ValueError("the end poses must have the same shapes as the start poses")
+    if np.any(t_end != triangles) or np.any(s_end != spheres):
+        rows_end, lo_end, hi_end = _static_rows(t_end, s_end)
+        rows = np.concatenate([rows, rows_end], axis=1)
+        lo, hi = np.minimum(lo, lo_end), np.maximum(hi, hi_end)
+    lo, hi = round_outward(lo, hi)  # so that a float32 box always contains the float32 rows
     return PrimitiveRows(rows, len(triangles), lo, hi)
 
 
@@ -70,14 +93,24 @@ class RayConstants(NamedTuple):
     o: jnp.ndarray
     d: jnp.ndarray
     wt: WatertightRay
+    time: jnp.ndarray  # in [0, 1], for moving primitives
 
 
-def ray_constants(o, d) -> RayConstants:
-    return RayConstants(o, d, watertight_ray(o, d))
+def ray_constants(o, d, time=0.0) -> RayConstants:
+    return RayConstants(o, d, watertight_ray(o, d), jnp.asarray(time, jnp.float32))
+
+
+def row_at_time(row, time):
+    """A row's geometry at `time`: moving rows (start then end pose) are interpolated; static rows
+    (and the id column the structures append) are returned as they are."""
+    if row.shape[-1] < MOTION_ROW_WIDTH:
+        return row
+    return [row[k] + time * (row[ROW_WIDTH + k] - row[k]) for k in range(ROW_WIDTH)]
 
 
 def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, has_spheres: bool):
     """Test one packed row. Types absent from the scene are skipped at trace time (static flags)."""
+    row = row_at_time(row, rc.time)
     if not (has_triangles or has_spheres):  # empty scene: nothing to hit
         f = jnp.zeros_like(row[0])
         return jnp.zeros(f.shape, bool), f + jnp.inf, f, f
@@ -115,31 +148,29 @@ class AbstractAccel(eqx.Module):
     n_triangles: eqx.AbstractVar[int]
     n_primitives: eqx.AbstractVar[int]
 
-    def closest_hit(self, o, d, t_max) -> Hit:
-        """Nearest hit with 0 < t < t_max of the ray `o + t d` (`o`, `d` of shape (3,), `d` unit)."""
-        return self.closest_hit_counted(o, d, t_max)[0]
+    def closest_hit(self, o, d, t_max, time=0.0) -> Hit:
+        """Nearest hit with 0 < t < t_max of the ray `o + t d` (`o`, `d` of shape (3,), `d` unit) at
+        `time` in [0, 1] (moving primitives are where they are at that time)."""
+        return self.closest_hit_counted(o, d, t_max, time)[0]
 
-    def closest_hit_counted(self, o, d, t_max) -> tuple[Hit, Counters]:
+    def closest_hit_counted(self, o, d, t_max, time=0.0) -> tuple[Hit, Counters]:
         raise NotImplementedError
 
-    def any_hit(self, o, d, t_max) -> jnp.ndarray:
+    def any_hit(self, o, d, t_max, time=0.0) -> jnp.ndarray:
         """Whether anything is hit with 0 < t < t_max; stops at the first blocker."""
         raise NotImplementedError
 
-    # Batches: `o`, `d` of shape (N, 3), `t_max` (N,) or scalar. Structures with a faster batched
-    # formulation (the BVH's work queue) override these; the default vmaps the per-ray search.
+    # Batches: `o`, `d` of shape (N, 3), `t_max` and `time` (N,) or scalar. Structures with a
+    # faster batched formulation (the work queue) override these; the default vmaps the per-ray search.
 
-    def closest_hit_batch(self, o, d, t_max) -> Hit:
-        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
-        return jax.vmap(self.closest_hit)(o, d, jnp.broadcast_to(t_max, o.shape[:1]))
+    def closest_hit_batch(self, o, d, t_max, time=0.0) -> Hit:
+        return jax.vmap(self.closest_hit)(*_batch_args(o, d, t_max, time))
 
-    def closest_hit_batch_counted(self, o, d, t_max) -> tuple[Hit, Counters]:
-        t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), o.shape[:1])
-        return jax.vmap(self.closest_hit_counted)(o, d, t_max)
+    def closest_hit_batch_counted(self, o, d, t_max, time=0.0) -> tuple[Hit, Counters]:
+        return jax.vmap(self.closest_hit_counted)(*_batch_args(o, d, t_max, time))
 
-    def any_hit_batch(self, o, d, t_max) -> jnp.ndarray:
-        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
-        return jax.vmap(self.any_hit)(o, d, jnp.broadcast_to(t_max, o.shape[:1]))
+    def any_hit_batch(self, o, d, t_max, time=0.0) -> jnp.ndarray:
+        return jax.vmap(self.any_hit)(*_batch_args(o, d, t_max, time))
 
     @property
     def has_triangles(self) -> bool:
@@ -148,3 +179,10 @@ class AbstractAccel(eqx.Module):
     @property
     def has_spheres(self) -> bool:
         return self.n_primitives > self.n_triangles
+
+
+def _batch_args(o, d, t_max, time):
+    """Batched search inputs as float32 (N, 3), (N, 3), (N,), (N,); searches are not differentiated."""
+    o, d, t_max, time = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max, time))
+    n = o.shape[:1]
+    return o, d, jnp.broadcast_to(t_max, n), jnp.broadcast_to(time, n)

@@ -7,7 +7,7 @@ the queue, and the loop condition is checked only then. Measured here (experimen
 bunny): 1.3x for primary and 2.1x for incoherent rays over vmap of per-ray loops.
 
 A traversal plugs in as four per-lane functions (batched by `vmap` here):
-``init(ray_index) -> state``, ``step(state) -> state`` (must leave a finished state unchanged),
+```init(ray_index) -> state``, ``step(state) -> state`` (must leave a finished state unchanged),
 ``finished(state) -> bool`` and ``emit(state) -> result pytree``. Each ray's result depends only
 on its own inputs, so it is the same bit for bit whatever the lane count or the order of rays.
 """
@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, _batch_args
 
 
 def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, refill_every: int = 4):
@@ -51,13 +51,13 @@ def run_queue(init, step, finished, emit, n_rays: int, *, lanes: int = 1024, ref
 
 
 class AbstractQueuedAccel(AbstractAccel):
-    """A structure traversed one step per loop trip. Subclasses give `_init(o, d, t_max)`,
+    """A structure traversed one step per loop trip. Subclasses give `_init(o, d, t_max, time)`,
     `_step(state, any_hit)` and `_finished(state)`; the state has fields t, prim, b1, b2 (the best
     hit so far), steps (trips) and tests (primitive tests); and static fields `lanes` and
     `refill_every` for the queue. This class runs them per ray (a plain while_loop, vmappable)
     and in batches (the work queue)."""
 
-    def _init(self, o, d, t_max):
+    def _init(self, o, d, t_max, time):
         raise NotImplementedError
 
     def _step(self, s, any_hit: bool):
@@ -74,30 +74,30 @@ class AbstractQueuedAccel(AbstractAccel):
     def _counters(s) -> Counters:
         raise NotImplementedError
 
-    def _search(self, o, d, t_max, any_hit: bool):
-        return jax.lax.while_loop(lambda s: ~self._finished(s), lambda s: self._step(s, any_hit), self._init(o, d, t_max))
+    def _search(self, o, d, t_max, time, any_hit: bool):
+        init = self._init(o, d, t_max, jnp.asarray(time, jnp.float32))
+        return jax.lax.while_loop(lambda s: ~self._finished(s), lambda s: self._step(s, any_hit), init)
 
-    def closest_hit_counted(self, o, d, t_max):
-        s = self._search(o, d, t_max, any_hit=False)
+    def closest_hit_counted(self, o, d, t_max, time=0.0):
+        s = self._search(o, d, t_max, time, any_hit=False)
         return self._hit(s), self._counters(s)
 
-    def any_hit(self, o, d, t_max):
-        return self._search(o, d, t_max, any_hit=True).prim >= 0
+    def any_hit(self, o, d, t_max, time=0.0):
+        return self._search(o, d, t_max, time, any_hit=True).prim >= 0
 
-    def _batch(self, o, d, t_max, any_hit: bool, emit):
-        o, d, t_max = (jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in (o, d, t_max))
+    def _batch(self, o, d, t_max, time, any_hit: bool, emit):
+        o, d, t_max, time = _batch_args(o, d, t_max, time)
         if o.shape[0] == 0:  # trace one dummy ray for the result's structure, return none of it
-            one = self._batch(jnp.zeros((1, 3)), jnp.array([[1.0, 0.0, 0.0]]), jnp.zeros(1), any_hit, emit)
+            one = self._batch(jnp.zeros((1, 3)), jnp.array([[1.0, 0.0, 0.0]]), jnp.zeros(1), 0.0, any_hit, emit)
             return jax.tree.map(lambda x: x[:0], one)
-        t_max = jnp.broadcast_to(t_max, o.shape[:1])
-        return run_queue(lambda i: self._init(o[i], d[i], t_max[i]), lambda s: self._step(s, any_hit),
+        return run_queue(lambda i: self._init(o[i], d[i], t_max[i], time[i]), lambda s: self._step(s, any_hit),
                          self._finished, emit, o.shape[0], lanes=self.lanes, refill_every=self.refill_every)
 
-    def closest_hit_batch(self, o, d, t_max):
-        return self._batch(o, d, t_max, False, self._hit)
+    def closest_hit_batch(self, o, d, t_max, time=0.0):
+        return self._batch(o, d, t_max, time, False, self._hit)
 
-    def closest_hit_batch_counted(self, o, d, t_max):
-        return self._batch(o, d, t_max, False, lambda s: (self._hit(s), self._counters(s)))
+    def closest_hit_batch_counted(self, o, d, t_max, time=0.0):
+        return self._batch(o, d, t_max, time, False, lambda s: (self._hit(s), self._counters(s)))
 
-    def any_hit_batch(self, o, d, t_max):
-        return self._batch(o, d, t_max, True, lambda s: s.prim >= 0)
+    def any_hit_batch(self, o, d, t_max, time=0.0):
+        return self._batch(o, d, t_max, time, True, lambda s: s.prim >= 0)

@@ -2,11 +2,12 @@
 
 from jaxrt.scene.compile import CompiledScene, Features, SceneArrays, compile_scene
 from jaxrt.scene.description import (
-    Camera, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, RenderSettings, Scene, Sphere,
+    Camera, DiskLight, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight, RenderSettings, Scene,
+    Sphere, SphereLight,
 )
 from jaxrt.scene.load import load_scene
 
 __all__ = [
-    "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
+    "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
     "Quad", "RenderSettings", "Scene", "SceneArrays", "Sphere", "compile_scene", "load_scene",
 ]

@@ -1,5 +1,10 @@
 """The one host -> device step: a `Scene` becomes `SceneArrays` (a pytree of jax arrays with static
-`Features`) and a `PinholeCamera`."""
+`Features`) and a `ThinLensCamera`.
+
+`Features` is decided here, on the host, from what the scene contains: a program is compiled
+only with the code paths it needs (no lens sampling without an aperture, no time sampling
+without motion, no area-light loop without area lights, no glossy rays without glossy materials).
+"""
 
 from __future__ import annotations
 
@@ -12,9 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel import AbstractAccel, build_accel, pack_primitives
-from jaxrt.camera import PinholeCamera
-from jaxrt.scene.description import Scene
+from jaxrt.camera import ThinLensCamera
+from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight
 from jaxrt.scene.flatten import FlatScene, flatten
+
+AREA_LIGHT_KINDS = ("quad", "disk", "sphere")
 
 
 @dataclass(frozen=True)
@@ -27,6 +34,13 @@ class Features:
     has_mirror: bool
     has_dielectric: bool
     has_emission: bool
+    has_glossy: bool = False
+    has_motion: bool = False
+    area_light_kinds: tuple = ()  # which of AREA_LIGHT_KINDS the scene has
+
+    @property
+    def has_area_lights(self) -> bool:
+        return bool(self.area_light_kinds)
 
 
 class Materials(eqx.Module):
@@ -36,6 +50,7 @@ class Materials(eqx.Module):
     specular: jax.Array  # (M, 3)
     exponent: jax.Array  # (M,)
     mirror: jax.Array  # (M, 3)
+    glossy: jax.Array  # (M, 3)
     transmission: jax.Array  # (M, 3)
     ior: jax.Array  # (M,)
     emission: jax.Array  # (M, 3)
@@ -47,12 +62,18 @@ class SceneArrays(eqx.Module):
     accel: AbstractAccel
     triangles: jax.Array  # (T, 9) world-space vertices (original order, for re-evaluating hits)
     triangle_normals: jax.Array  # (T, 9) shading normals at the corners
+    triangles_end: jax.Array  # (T, 9) vertices at time 1 (a copy of `triangles` is not kept when static: (1, 9))
+    triangle_normals_end: jax.Array
     triangle_material: jax.Array  # (T,)
     spheres: jax.Array  # (S, 4)
+    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
     sphere_material: jax.Array  # (S,)
     materials: Materials
     light_position: jax.Array  # (L, 3)
     light_intensity: jax.Array  # (L, 3)
+    area_lights: jax.Array  # (A, 14): point, u, v, unit normal, area, radius (see `area_light_rows`)
+    area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
+    area_light_radiance: jax.Array  # (A, 3)
     background: jax.Array  # (3,)
     features: Features = eqx.field(static=True)
 
@@ -60,7 +81,7 @@ class SceneArrays(eqx.Module):
 @dataclass(frozen=True)
 class CompiledScene:
     arrays: SceneArrays
-    camera: PinholeCamera
+    camera: ThinLensCamera
     scene: Scene
     build_seconds: float
 
@@ -70,10 +91,39 @@ def _nonempty(a: np.ndarray, shape) -> jax.Array:
     return jnp.asarray(a if len(a) else np.zeros(shape, a.dtype))
 
 
-def make_camera(scene: Scene, width: int | None = None, height: int | None = None) -> PinholeCamera:
+def make_camera(scene: Scene, width: int | None = None, height: int | None = None) -> ThinLensCamera:
     c = scene.camera
-    return PinholeCamera.create(c.position, c.look_at, c.up, c.fov, width=width or c.width,
-                                height=height or c.height, fov_axis=c.fov_axis)
+    return ThinLensCamera.create(c.position, c.look_at, c.up, c.fov, width=width or c.width, height=height or c.height,
+                                 fov_axis=c.fov_axis, aperture=c.lens_radius, focus_distance=c.focus, shutter=c.shutter)
+
+
+def area_light_rows(lights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area lights as rows: a point on it is ``p + a u + b v`` with (a, b) in the unit square (quad)
+    or the unit disk (disk); a sphere uses p (center) and radius."""
+    rows, kinds, radiance = [], [], []
+    for light in lights:
+        row = np.zeros(14)
+        if isinstance(light, QuadLight):
+            u, v = np.asarray(light.edge_u, float), np.asarray(light.edge_v, float)
+            cross = np.cross(u, v)
+            row[:3], row[3:6], row[6:9] = light.corner, u, v
+            row[9:12], row[12] = cross / np.linalg.norm(cross), np.linalg.norm(cross)
+        elif isinstance(light, DiskLight):
+            n = np.asarray(light.normal, float)
+            n /= np.linalg.norm(n)
+            t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+            t /= np.linalg.norm(t)
+            row[:3], row[3:6], row[6:9] = light.center, light.radius * t, light.radius * np.cross(n, t)
+            row[9:12], row[12], row[13] = n, np.pi * light.radius**2, light.radius
+        elif isinstance(light, SphereLight):
+            row[:3], row[12], row[13] = light.center, 4 * np.pi * light.radius**2, light.radius
+        else:
+            continue
+        rows.append(row)
+        kinds.append(AREA_LIGHT_KINDS.index({QuadLight: "quad", DiskLight: "disk", SphereLight: "sphere"}[type(light)]))
+        radiance.append(light.radiance)
+    return (np.asarray(rows, np.float32).reshape(-1, 14), np.asarray(kinds, np.int32),
+            np.asarray(radiance, np.float32).reshape(-1, 3))
 
 
 def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None = None, height: int | None = None,
@@ -87,33 +137,46 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         accel_params = dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size)
     if name == "grid" and not accel_params:
         accel_params = dict(density=r.grid_density)
-    prims = pack_primitives(flat.triangles, flat.spheres)._replace(hierarchy=flat.hierarchy)
-    structure = build_accel(name, prims, **accel_params)
-    mats = [scene.materials[n] for n in flat.material_names]
+    moving = flat.moving
+    prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
+    structure = build_accel(name, prims._replace(hierarchy=flat.hierarchy), **accel_params)
+    mats = list(flat.materials)
     arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))
-    materials = Materials(arr("diffuse"), arr("specular"), arr("exponent", ()), arr("mirror"),
+    materials = Materials(arr("diffuse"), arr("specular"), arr("exponent", ()), arr("mirror"), arr("glossy"),
                           arr("transmission"), arr("ior", ()), arr("emission"))
+    point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
+    area_rows, area_kinds, area_radiance = area_light_rows(scene.lights)
     used = set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
     used_mats = [mats[i] for i in sorted(used)]
     features = Features(
         has_triangles=len(flat.triangles) > 0,
         has_spheres=len(flat.spheres) > 0,
-        has_point_lights=len(scene.lights) > 0,
+        has_point_lights=len(point_lights) > 0,
         has_mirror=any(max(m.mirror) > 0 for m in used_mats),
         has_dielectric=any(m.is_dielectric for m in used_mats),
         has_emission=any(max(m.emission) > 0 for m in used_mats),
+        has_glossy=any(max(m.glossy) > 0 for m in used_mats),
+        has_motion=moving,
+        area_light_kinds=tuple(k for i, k in enumerate(AREA_LIGHT_KINDS) if i in set(area_kinds.tolist())),
     )
+    static_end = lambda a, shape: a if moving else np.zeros(shape, np.float32)
     f32 = np.float32
     arrays = SceneArrays(
         accel=structure,
         triangles=_nonempty(flat.triangles.reshape(-1, 9).astype(f32), (1, 9)),
         triangle_normals=_nonempty(flat.triangle_normals.reshape(-1, 9).astype(f32), (1, 9)),
+        triangles_end=_nonempty(static_end(flat.triangles_end.reshape(-1, 9).astype(f32), (0, 9)), (1, 9)),
+        triangle_normals_end=_nonempty(static_end(flat.triangle_normals_end.reshape(-1, 9).astype(f32), (0, 9)), (1, 9)),
         triangle_material=_nonempty(flat.triangle_material, (1,)),
         spheres=_nonempty(flat.spheres.astype(f32), (1, 4)),
+        spheres_end=_nonempty(static_end(flat.spheres_end.astype(f32), (0, 4)), (1, 4)),
         sphere_material=_nonempty(flat.sphere_material, (1,)),
         materials=materials,
-        light_position=_nonempty(np.array([l.position for l in scene.lights], f32).reshape(-1, 3), (1, 3)),
-        light_intensity=_nonempty(np.array([l.intensity for l in scene.lights], f32).reshape(-1, 3), (1, 3)),
+        light_position=_nonempty(np.array([l.position for l in point_lights], f32).reshape(-1, 3), (1, 3)),
+        light_intensity=_nonempty(np.array([l.intensity for l in point_lights], f32).reshape(-1, 3), (1, 3)),
+        area_lights=_nonempty(area_rows, (1, 14)),
+        area_light_kind=_nonempty(area_kinds, (1,)),
+        area_light_radiance=_nonempty(area_radiance, (1, 3)),
         background=jnp.asarray(scene.background, jnp.float32),
         features=features,
     )

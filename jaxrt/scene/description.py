@@ -69,7 +69,13 @@ class _Validated:
 
 @dataclass(frozen=True)
 class Camera(_Validated):
-    """Pinhole camera. `fov` is the full field of view in degrees along image axis `fov_axis`."""
+    """Thin-lens camera. `fov` is the full field of view in degrees along image axis `fov_axis`.
+
+    The lens is either `aperture` (radius, world units) or `f_number` with `focal_length` (radius
+    = focal_length / (2 f_number)); 0 is a pinhole. `focus_distance` (along the view direction)
+    defaults to the distance to `look_at`. `shutter` = (open, close) within the motion interval
+    [0, 1] over which shapes move from `transform` to `transform_end`.
+    """
 
     position: tuple = (0.0, 0.0, 5.0)
     look_at: tuple = (0.0, 0.0, 0.0)
@@ -78,8 +84,18 @@ class Camera(_Validated):
     fov_axis: str = "y"
     width: int = 320
     height: int = 240
+    aperture: float | None = None
+    f_number: float | None = None
+    focal_length: float | None = None
+    focus_distance: float | None = None
+    shutter: tuple = (0.0, 1.0)
 
     _SPEC: ClassVar = dict(
+        aperture=v.optional(lambda x, w: v.number(x, w, minimum=0.0)),
+        f_number=v.optional(lambda x, w: v.number(x, w, positive=True)),
+        focal_length=v.optional(lambda x, w: v.number(x, w, positive=True)),
+        focus_distance=v.optional(lambda x, w: v.number(x, w, positive=True)),
+        shutter=lambda x, w: v.vector(2)(x, w),
         position=v.vec3, look_at=v.vec3, up=v.direction3,
         fov=lambda x, w: v.number(x, w, positive=True, maximum=179.0),
         fov_axis=v.choice(FOV_AXES),
@@ -94,6 +110,26 @@ class Camera(_Validated):
         cross = (f[1] * self.up[2] - f[2] * self.up[1], f[2] * self.up[0] - f[0] * self.up[2], f[0] * self.up[1] - f[1] * self.up[0])
         if math.sqrt(sum(c * c for c in cross)) <= 1e-9 * math.sqrt(sum(c * c for c in f)) * math.sqrt(sum(c * c for c in self.up)):
             raise SceneError(f"{where}.up", "must not be parallel to the viewing direction (look_at - position)")
+        if self.aperture is not None and (self.f_number is not None or self.focal_length is not None):
+            raise SceneError(f"{where}.aperture", "give either aperture or f_number with focal_length, not both")
+        if (self.f_number is None) != (self.focal_length is None):
+            raise SceneError(f"{where}.{'focal_length' if self.focal_length is None else 'f_number'}",
+                             "f_number and focal_length go together")
+        lo, hi = self.shutter
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise SceneError(f"{where}.shutter", f"expected [open, close] with 0 <= open <= close <= 1, got {list(self.shutter)}")
+
+    @property
+    def lens_radius(self) -> float:
+        if self.f_number is not None:
+            return self.focal_length / (2.0 * self.f_number)
+        return self.aperture or 0.0
+
+    @property
+    def focus(self) -> float:
+        if self.focus_distance is not None:
+            return self.focus_distance
+        return math.sqrt(sum((b - a) ** 2 for a, b in zip(self.position, self.look_at)))
 
 
 @dataclass(frozen=True)
@@ -105,6 +141,10 @@ class Material(_Validated):
       BRDF ``specular * (exponent + 2) / (2 pi) * cos^exponent(alpha)``, alpha the angle to
       the mirror direction (energy conserving: albedo <= specular).
     * ``mirror``: perfect mirror reflectance (a reflected ray).
+    * ``glossy``: blurred mirror reflectance: reflected rays drawn from the Phong lobe
+      ``(exponent + 1) / (2 pi) cos^exponent(alpha)`` about the mirror direction, each carrying
+      ``glossy`` (directions below the surface carry nothing). The mirror is its limit as
+      exponent -> infinity. It reflects what the rays see (emitters and area lights included).
     * ``transmission`` and ``ior``: dielectric; Fresnel-weighted reflected and refracted rays.
     * ``emission``: emitted radiance, seen by camera and secondary rays.
     """
@@ -116,20 +156,21 @@ class Material(_Validated):
     transmission: tuple = (0.0, 0.0, 0.0)
     ior: float = 1.5
     emission: tuple = (0.0, 0.0, 0.0)
+    glossy: tuple = (0.0, 0.0, 0.0)
 
     _SPEC: ClassVar = dict(
         diffuse=v.color, specular=v.color,
         exponent=lambda x, w: v.number(x, w, minimum=0.0),
-        mirror=v.color, transmission=v.color,
+        mirror=v.color, transmission=v.color, glossy=v.color,
         ior=lambda x, w: v.number(x, w, positive=True),
         emission=v.color,
     )
 
     def _check(self, where):
         for c, name in enumerate("RGB"):
-            total = self.diffuse[c] + self.specular[c] + self.mirror[c] + self.transmission[c]
+            total = self.diffuse[c] + self.specular[c] + self.mirror[c] + self.glossy[c] + self.transmission[c]
             if total > 1.0 + 1e-6:
-                raise SceneError(where, f"diffuse + specular + mirror + transmission is {total:g} in channel {name}; "
+                raise SceneError(where, f"diffuse + specular + mirror + glossy + transmission is {total:g} in channel {name}; "
                                  "it must be <= 1 or the material creates energy")
 
     @property
@@ -144,6 +185,48 @@ class PointLight(_Validated):
     position: tuple = (0.0, 5.0, 0.0)
     intensity: tuple = (10.0, 10.0, 10.0)
     _SPEC: ClassVar = dict(position=v.vec3, intensity=v.color)
+
+
+@dataclass(frozen=True)
+class QuadLight(_Validated):
+    """Parallelogram area light ``corner + s edge_u + t edge_v``, emitting `radiance` (W/(sr m^2) per
+    channel) from its front side, the side edge_u x edge_v points to. Visible to all rays."""
+
+    corner: tuple = (-0.5, 2.0, -0.5)
+    edge_u: tuple = (1.0, 0.0, 0.0)
+    edge_v: tuple = (0.0, 0.0, 1.0)
+    radiance: tuple = (5.0, 5.0, 5.0)
+    _SPEC: ClassVar = dict(corner=v.vec3, edge_u=v.direction3, edge_v=v.direction3, radiance=v.color)
+
+    def _check(self, where):
+        Quad._check(self, where)
+
+
+@dataclass(frozen=True)
+class DiskLight(_Validated):
+    """Disk area light emitting `radiance` from the side `normal` points to. Sampled exactly (by
+    area); seen by rays as an inscribed 128-gon (0.04% less area)."""
+
+    center: tuple = (0.0, 2.0, 0.0)
+    normal: tuple = (0.0, -1.0, 0.0)
+    radius: float = 0.5
+    radiance: tuple = (5.0, 5.0, 5.0)
+    _SPEC: ClassVar = dict(center=v.vec3, normal=v.direction3, radius=lambda x, w: v.number(x, w, positive=True),
+                           radiance=v.color)
+
+
+@dataclass(frozen=True)
+class SphereLight(_Validated):
+    """Spherical area light emitting `radiance` outward; sampled uniformly in the cone it subtends."""
+
+    center: tuple = (0.0, 2.0, 0.0)
+    radius: float = 0.25
+    radiance: tuple = (5.0, 5.0, 5.0)
+    _SPEC: ClassVar = dict(center=v.vec3, radius=lambda x, w: v.number(x, w, positive=True), radiance=v.color)
+
+
+LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight}
+AREA_LIGHTS = (QuadLight, DiskLight, SphereLight)
 
 
 def _transform_step(step, where):
@@ -196,8 +279,9 @@ class Sphere(_Validated):
     radius: float = 1.0
     material: str | None = None
     transform: tuple = ()
+    transform_end: tuple | None = None
     _SPEC: ClassVar = dict(center=v.vec3, radius=lambda x, w: v.number(x, w, positive=True), material=_material_ref,
-                           transform=transform_list)
+                           transform=transform_list, transform_end=v.optional(transform_list))
 
 
 @dataclass(frozen=True)
@@ -209,8 +293,9 @@ class Quad(_Validated):
     edge_v: tuple = (0.0, 0.0, 1.0)
     material: str | None = None
     transform: tuple = ()
+    transform_end: tuple | None = None
     _SPEC: ClassVar = dict(corner=v.vec3, edge_u=v.direction3, edge_v=v.direction3, material=_material_ref,
-                           transform=transform_list)
+                           transform=transform_list, transform_end=v.optional(transform_list))
 
     def _check(self, where):
         u, w = self.edge_u, self.edge_v
@@ -265,7 +350,9 @@ class MeshInstance(_Validated):
     mesh: str = ""
     material: str | None = None
     transform: tuple = ()
-    _SPEC: ClassVar = dict(mesh=v.string, material=_material_ref, transform=transform_list)
+    transform_end: tuple | None = None
+    _SPEC: ClassVar = dict(mesh=v.string, material=_material_ref, transform=transform_list,
+                           transform_end=v.optional(transform_list))
 
 
 @dataclass(frozen=True)
@@ -275,7 +362,9 @@ class Group(_Validated):
     children: tuple = ()
     material: str | None = None
     transform: tuple = ()
-    _SPEC: ClassVar = dict(children=lambda x, w: _shapes(x, w), material=_material_ref, transform=transform_list)
+    transform_end: tuple | None = None
+    _SPEC: ClassVar = dict(children=lambda x, w: _shapes(x, w), material=_material_ref, transform=transform_list,
+                           transform_end=v.optional(transform_list))
 
 
 Shape = Union[Sphere, Quad, MeshInstance, Group]
@@ -305,14 +394,13 @@ def _lights(value, where):
     out = []
     for i, d in enumerate(value):
         w = f"{where}[{i}]"
-        if isinstance(d, PointLight):
+        if isinstance(d, tuple(LIGHT_TYPES.values())):
             out.append(d)
             continue
         if not isinstance(d, dict):
             raise SceneError(w, "expected a light table")
-        kind = v.choice(("point",))(d.get("type", "point"), f"{w}.type")
-        del kind
-        out.append(PointLight.from_dict({k: x for k, x in d.items() if k != "type"}, w))
+        kind = v.choice(tuple(LIGHT_TYPES))(d.get("type", "point"), f"{w}.type")
+        out.append(LIGHT_TYPES[kind].from_dict({k: x for k, x in d.items() if k != "type"}, w))
     return tuple(out)
 
 
@@ -326,12 +414,17 @@ def _table_of(cls):
 
 
 ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "brute")
+SAMPLER_NAMES = ("independent", "stratified", "sobol")
+FILTER_NAMES = ("box", "tent", "gaussian")
 BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 
 
 @dataclass(frozen=True)
 class RenderSettings(_Validated):
-    """How to render: samples per pixel, recursion limits, the acceleration structure."""
+    """How to render: samples per pixel, sampler and filter, ray counts, recursion limits, the
+    acceleration structure, and adaptive sampling (`adaptive_error` > 0 turns it on: pixels get
+    `spp` samples first, then more in rounds, up to `max_spp`, until the estimated relative error
+    of their mean is below `adaptive_error`)."""
 
     spp: int = 4
     max_depth: int = 5
@@ -341,7 +434,19 @@ class RenderSettings(_Validated):
     bvh_leaf_size: int = 2
     grid_density: float = 2.0
     tile_size: int = 32
+    sampler: str = "sobol"
+    filter: str = "box"
+    light_samples: int = 1
+    glossy_samples: int = 1
+    adaptive_error: float = 0.0
+    max_spp: int = 64
     _SPEC: ClassVar = dict(
+        sampler=v.choice(SAMPLER_NAMES),
+        filter=v.choice(FILTER_NAMES),
+        light_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
+        glossy_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=64),
+        adaptive_error=lambda x, w: v.number(x, w, minimum=0.0),
+        max_spp=lambda x, w: v.integer(x, w, minimum=1),
         spp=lambda x, w: v.integer(x, w, minimum=1),
         max_depth=lambda x, w: v.integer(x, w, minimum=1),
         min_throughput=lambda x, w: v.number(x, w, minimum=0.0),
@@ -351,6 +456,10 @@ class RenderSettings(_Validated):
         grid_density=lambda x, w: v.number(x, w, positive=True),
         tile_size=lambda x, w: v.integer(x, w, minimum=1),
     )
+
+    def _check(self, where):
+        if self.adaptive_error > 0 and self.max_spp < self.spp:
+            raise SceneError(f"{where}.max_spp", f"must be >= spp ({self.spp}) for adaptive sampling, got {self.max_spp}")
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,10 @@
-"""Flatten the transformation hierarchy: a `Scene` -> world-space numpy arrays (host side)."""
+"""Flatten the transformation hierarchy: a `Scene` -> world-space numpy arrays (host side).
+
+Motion: every shape has a pose at time 0 (`transform`, composed with its groups') and at time 1
+(`transform_end`, default the same). Vertices and sphere centers move linearly between the two
+world-space poses (as in Embree's linear motion blur), so the union of the two bounding boxes
+bounds the primitive over the whole interval. Area lights become emissive geometry (one
+material per light) so that rays see them; they do not move."""
 
 from __future__ import annotations
 
@@ -9,7 +15,9 @@ import numpy as np
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
 from jaxrt.io.mesh import load_mesh, vertex_normals
-from jaxrt.scene.description import Group, MeshInstance, Quad, Scene, Sphere
+from jaxrt.scene.description import DiskLight, Group, Material, MeshInstance, Quad, QuadLight, Scene, Sphere, SphereLight
+
+DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
 
 
 @dataclass(frozen=True)
@@ -19,8 +27,15 @@ class FlatScene:
     triangle_material: np.ndarray  # (T,) int32
     spheres: np.ndarray  # (S, 4) center, radius
     sphere_material: np.ndarray  # (S,) int32
-    material_names: tuple
+    materials: tuple  # Material objects by id: the scene's, then one emitter per area light
     hierarchy: list  # the scene tree: a shape is an array of global primitive ids, a group a list
+    triangles_end: np.ndarray  # (T, 3, 3) vertices at time 1 (equal to `triangles` where static)
+    triangle_normals_end: np.ndarray
+    spheres_end: np.ndarray  # (S, 4)
+
+    @property
+    def moving(self) -> bool:
+        return bool(np.any(self.triangles_end != self.triangles) or np.any(self.spheres_end != self.spheres))
 
 
 def step_matrix(step: dict) -> np.ndarray:
@@ -40,10 +55,23 @@ def local_matrix(steps) -> np.ndarray:
     return tf.compose([step_matrix(s) for s in steps])
 
 
+def _disk_polygon(light: DiskLight) -> np.ndarray:
+    c, n = np.asarray(light.center, np.float64), np.asarray(light.normal, np.float64)
+    n = n / np.linalg.norm(n)
+    t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    b = np.cross(n, t)
+    a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
+    rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
+    return np.concatenate([c[None], rim])
+
+
 def flatten(scene: Scene) -> FlatScene:
     names = tuple(scene.materials)
     index = {n: i for i, n in enumerate(names)}
+    materials = [scene.materials[n] for n in names]
     tris, tri_n, tri_m, sph, sph_m = [], [], [], [], []
+    tris_end, tri_n_end, sph_end = [], [], []
     cache = {}
 
     def mesh_data(name, where):
@@ -58,53 +86,79 @@ def flatten(scene: Scene) -> FlatScene:
 
     n_tris = [0]
 
-    def add_triangles(v, f, vn, m, mat):
-        start = n_tris[0]
-        n_tris[0] += len(f)
-        wv = tf.apply_points(m, v)
-        t = wv[f]
+    def world_triangles(v, f, vn, m):
+        t = tf.apply_points(m, v)[f]
         if vn is None:
             fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
             length = np.linalg.norm(fn, axis=1, keepdims=True)
             fn = np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
-            n = np.repeat(fn[:, None, :], 3, axis=1)
-        else:
-            n = tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
-        tris.append(t)
-        tri_n.append(n)
-        tri_m.append(np.full(len(f), index[mat], np.int32))
+            return t, np.repeat(fn[:, None, :], 3, axis=1)
+        return t, tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
+
+    def add_triangles(v, f, vn, m, m_end, mat_id):
+        start = n_tris[0]
+        n_tris[0] += len(f)
+        for out, out_n, matrix in ((tris, tri_n, m), (tris_end, tri_n_end, m_end)):
+            t, n = world_triangles(v, f, vn, matrix)
+            out.append(t)
+            out_n.append(n)
+        tri_m.append(np.full(len(f), mat_id, np.int32))
         return ("tri", start, start + len(f))
 
-    def walk(shapes, path, m_parent, inherited):
+    def world_sphere(s, m, where):
+        k = tf.similarity_scale(m)
+        if k is None:
+            raise SceneError(where, "a sphere (with its enclosing groups) may only be rotated, translated and scaled "
+                             "uniformly; use a mesh for an ellipsoid")
+        return np.r_[tf.apply_points(m, np.asarray(s.center, np.float64)[None])[0], s.radius * k]
+
+    def walk(shapes, path, m_parent, m_parent_end, inherited):
         nodes = []
         for i, s in enumerate(shapes):
             p = f"{path}[{i}]"
             m = m_parent @ local_matrix(s.transform)
+            m_end = m_parent_end @ local_matrix(s.transform if s.transform_end is None else s.transform_end)
             mat = s.material if s.material is not None else inherited
             if isinstance(s, Group):
-                nodes.append(walk(s.children, f"{p}.children", m, mat))
+                nodes.append(walk(s.children, f"{p}.children", m, m_end, mat))
             elif isinstance(s, Sphere):
-                k = tf.similarity_scale(m)
-                if k is None:
-                    raise SceneError(f"{scene.source}: {p}.transform",
-                                     "a sphere (with its enclosing groups) may only be rotated, translated and scaled "
-                                     "uniformly; use a mesh for an ellipsoid")
-                c = tf.apply_points(m, np.asarray(s.center, np.float64)[None])[0]
                 nodes.append(("sphere", len(sph)))
-                sph.append(np.r_[c, s.radius * k])
+                sph.append(world_sphere(s, m, f"{scene.source}: {p}.transform"))
+                sph_end.append(world_sphere(s, m_end, f"{scene.source}: {p}.transform_end"))
                 sph_m.append(index[mat])
             elif isinstance(s, Quad):
                 c, u, w = (np.asarray(x, np.float64) for x in (s.corner, s.edge_u, s.edge_v))
                 v = np.stack([c, c + u, c + u + w, c + w])
-                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, mat))
+                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, m_end, index[mat]))
             elif isinstance(s, MeshInstance):
                 v, f, vn = mesh_data(s.mesh, f"{scene.source}: {p}.mesh")
-                nodes.append(add_triangles(v, f, vn, m, mat))
+                nodes.append(add_triangles(v, f, vn, m, m_end, index[mat]))
             else:  # pragma: no cover - the description only makes the four types
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
         return nodes
 
-    tree = walk(scene.shapes, "shapes", np.eye(4), None)
+    tree = walk(scene.shapes, "shapes", np.eye(4), np.eye(4), None)
+    # Area lights: emissive, non-reflecting geometry, one material each (static, world space).
+    for light in scene.lights:
+        if not isinstance(light, (QuadLight, DiskLight, SphereLight)):
+            continue
+        materials.append(Material(diffuse=0.0, emission=light.radiance))
+        mat_id = len(materials) - 1
+        if isinstance(light, SphereLight):
+            tree.append(("sphere", len(sph)))
+            row = np.r_[np.asarray(light.center, np.float64), light.radius]
+            sph.append(row)
+            sph_end.append(row)
+            sph_m.append(mat_id)
+            continue
+        if isinstance(light, QuadLight):
+            c, u, w = (np.asarray(x, np.float64) for x in (light.corner, light.edge_u, light.edge_v))
+            v, f = np.stack([c, c + u, c + u + w, c + w]), np.array([[0, 1, 2], [0, 2, 3]])
+        else:  # a fan around the center, oriented so that its normal is the light's
+            v = _disk_polygon(light)
+            k = np.arange(1, DISK_SEGMENTS + 1)
+            f = np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
+        tree.append(add_triangles(v, f, None, np.eye(4), np.eye(4), mat_id))
 
     def ids(node):  # global primitive ids: triangles first, then spheres
         if isinstance(node, list):
@@ -120,10 +174,14 @@ def flatten(scene: Scene) -> FlatScene:
         triangle_material=cat(tri_m, (0,), np.int32),
         spheres=np.asarray(sph, np.float64).reshape(-1, 4),
         sphere_material=np.asarray(sph_m, np.int32),
-        material_names=names,
+        materials=tuple(materials),
         hierarchy=ids(tree),
+        triangles_end=cat(tris_end, (0, 3, 3), np.float64),
+        triangle_normals_end=cat(tri_n_end, (0, 3, 3), np.float64),
+        spheres_end=np.asarray(sph_end, np.float64).reshape(-1, 4),
     )
-    for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres)):
+    for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres),
+                      ("triangle vertices at transform_end", flat.triangles_end), ("spheres at transform_end", flat.spheres_end)):
         if not np.isfinite(arr).all() or np.abs(arr).max(initial=0) > 1e30:
             raise SceneError(scene.source, f"{name} are not finite in float32 after applying the transforms")
     return flat

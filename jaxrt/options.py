@@ -1,0 +1,50 @@
+"""Static render settings: they decide what is compiled (change one, and the program recompiles)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from jaxrt.sampling.samplers import SAMPLERS
+
+FILTERS = ("box", "tent", "gaussian")
+GAUSSIAN_SIGMA, GAUSSIAN_RADIUS = 0.5, 1.5  # pixels
+TENT_RADIUS = 1.0  # pixels
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How a pixel is computed.
+
+    * spp: samples per pixel (camera rays); a pixel is the mean of its samples.
+    * sampler: "independent", "stratified" or "sobol" (see `jaxrt.sampling.samplers`).
+    * filter: pixel reconstruction by filter importance sampling: film positions are drawn from
+      the filter ("box": the pixel's square; "tent": radius 1 px; "gaussian": sigma 0.5 px
+      truncated at 1.5 px), so every sample has weight 1.
+    * light_samples: shadow rays per area light per shading point (soft shadows).
+    * glossy_samples: rays drawn from the glossy lobe per glossy hit (each carries 1/N).
+    * max_depth: surface interactions per path (1 = direct light only); min_throughput: adaptive
+      depth control, a child ray is traced only if its throughput (max channel) exceeds it.
+    * tile_size: tiles are tile_size^2 pixels (work granularity only; the image does not depend on it).
+    """
+
+    spp: int = 4
+    max_depth: int = 5
+    min_throughput: float = 1e-3
+    tile_size: int = 32
+    sampler: str = "sobol"
+    filter: str = "box"
+    light_samples: int = 1
+    glossy_samples: int = 1
+
+    def __post_init__(self):
+        for name in ("spp", "max_depth", "tile_size", "light_samples", "glossy_samples"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"RenderOptions.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        if self.filter not in FILTERS:
+            raise ValueError(f"RenderOptions.filter must be one of {', '.join(FILTERS)}, got {self.filter!r}")
+        # Point indices of deep glossy trees must fit in 32 bits (stratified / sobol index them).
+        if self.spp * self.glossy_samples ** (self.max_depth - 1) * self.light_samples >= 2**32 and self.sampler != "independent":
+            raise ValueError("spp * glossy_samples^(max_depth - 1) * light_samples must stay below 2^32 for the "
+                             f"{self.sampler} sampler; use sampler='independent' or fewer samples")
