@@ -135,7 +135,8 @@ def sample_area_light(kinds: tuple, row, kind, x, u):
             axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
             wi = normalize(to_world(uniform_cone(u, one_minus), axis))
             b = jnp.dot(wi, dc)
-            dist = b - jnp.sqrt(jnp.maximum(radius * radius - (d2 - b * b), 0.0))
+            perp = dc - b * wi  # not d2 - b^2, which cancels catastrophically for small, far spheres
+            dist = b - jnp.sqrt(jnp.maximum(radius * radius - jnp.dot(perp, perp), 0.0))
             results.append((wi, dist, 2.0 * jnp.pi * one_minus, outside))
     wi, dist, factor, ok = results[0]
     for i, (w2, d2_, f2, ok2) in enumerate(results[1:], start=1):
@@ -145,10 +146,17 @@ def sample_area_light(kinds: tuple, row, kind, x, u):
     return wi, dist, factor, ok
 
 
-def _unblocked(scene, s: Surface, wi, dist, lit, time):
-    """Any-hit shadow ray towards a light point at `dist`; lanes that need none end in one trip."""
-    t_max = jnp.where(lit, dist * (1.0 - SHADOW_SHORTEN), -1.0)
-    return ~scene.accel.any_hit(offset_origin(s.p, s.n_geom, wi), wi, t_max, time)
+def _unblocked(scene, s: Surface, target, lit, time):
+    """Any-hit shadow ray from the offset hit point to the light point `target`, stopping just short
+    of it. The ray is aimed from the offset origin: aimed from the hit point, the offset would carry
+    it into an area light's surface before its end (measured: blocked at grazing offsets).
+    Lanes that need no shadow ray get t_max < 0 and end in one trip."""
+    origin = offset_origin(s.p, s.n_geom, target - s.p)
+    w = target - origin
+    dist = jnp.sqrt(jnp.dot(w, w))
+    direction = w / jnp.where(dist > 0, dist, 1.0)
+    t_max = jnp.where(lit & (dist > 0), dist * (1.0 - SHADOW_SHORTEN), -1.0)
+    return ~scene.accel.any_hit(origin, direction, t_max, time)
 
 
 def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, node: Node, options: RenderOptions):
@@ -166,7 +174,7 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
             wi = to_light / jnp.where(dist > 0, dist, 1.0)
             fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
             lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-            seen = lit & _unblocked(scene, s, wi, dist, lit, ctx.time)
+            seen = lit & _unblocked(scene, s, pos, lit, ctx.time)
             return acc + jnp.where(seen, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0), 0.0), None
 
         total, _ = jax.lax.scan(one_point_light, total, (scene.light_position, scene.light_intensity))
@@ -182,7 +190,7 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
                 wi, dist, factor, ok = sample_area_light(feats.area_light_kinds, row, kind, s.p, u)
                 fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
                 lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-                seen = lit & _unblocked(scene, s, wi, dist, lit, ctx.time)
+                seen = lit & _unblocked(scene, s, s.p + dist * wi, lit, ctx.time)
                 return acc_l + jnp.where(seen, fcos * radiance * factor, 0.0), None
 
             acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), jnp.arange(n_samples, dtype=jnp.uint32))

@@ -24,20 +24,24 @@ class RenderOptions:
     * glossy_samples: rays drawn from the glossy lobe per glossy hit (each carries 1/N).
     * max_depth: surface interactions per path (1 = direct light only); min_throughput: adaptive
       depth control, a child ray is traced only if its throughput (max channel) exceeds it.
-    * tile_size: tiles are tile_size^2 pixels (work granularity only; the image does not depend on it).
+    * tile_size: pixels are traced in square blocks of tile_size^2 (ray coherence), `batch` pixels
+      per call of the compiled program (the progress and interrupt granularity). The image does
+      not depend on tile_size, tile order or device count; `batch` is part of the compiled
+      program, and a different batch may differ in the last bit.
     """
 
     spp: int = 4
     max_depth: int = 5
     min_throughput: float = 1e-3
-    tile_size: int = 32
+    tile_size: int = 16
+    batch: int = 256
     sampler: str = "sobol"
     filter: str = "box"
     light_samples: int = 1
     glossy_samples: int = 1
 
     def __post_init__(self):
-        for name in ("spp", "max_depth", "tile_size", "light_samples", "glossy_samples"):
+        for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if self.sampler not in SAMPLERS:

@@ -175,7 +175,10 @@ def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, name, text,
 
 def test_cli_rejects_bad_arguments(tmp_path):
     path = write(tmp_path, MINIMAL)
-    for args, fragment in ((["--spp", "0"], "--spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
+    for args, fragment in ((["--spp", "0"], "command line.spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
+                           (["--light-samples", "0"], "command line.light_samples"),
+                           (["--aperture", "-1"], "command line.aperture"),
+                           (["--adaptive-error", "0.1", "--max-spp", "2", "--spp", "4"], "command line.max_spp"),
                            (["--accel", "grid", "--grid-density", "0"], "command line.grid_density"),
                            (["--bvh-leaf-size", "0"], "command line.bvh_leaf_size"),
                            (["--bvh-leaf-size", "8"], "<= 7"),

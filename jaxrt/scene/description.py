@@ -433,7 +433,7 @@ class RenderSettings(_Validated):
     bvh_split: str = "sah"
     bvh_leaf_size: int = 2
     grid_density: float = 2.0
-    tile_size: int = 32
+    tile_size: int = 16
     sampler: str = "sobol"
     filter: str = "box"
     light_samples: int = 1
