@@ -332,3 +332,39 @@ def test_bvh_from_the_modeling_hierarchy(rng):
     assert (ref.prim >= 0).mean() > 0.05  # a sparse scene; still hundreds of hits
     for name in ("bvh", "bvh_stack"):
         _assert_same(ref, _closest(build_accel(name, prims, method="hierarchy"), o, d))
+
+
+@pytest.mark.parametrize("name,params", [("bvh", dict(lanes=64)), ("bvh_stack", {}), ("grid", dict(density=2.0)),
+                                         ("brute", dict(chunk=128))])
+def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name, params):
+    """Rows carry both poses; at time tau every structure finds what brute force finds in a static
+    scene built (independently, in numpy) from the poses interpolated to tau."""
+    n_tri, n_sph = 300, 20
+    tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
+    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
+    moving = rng.random(n_tri) < 0.7
+    tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
+    sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
+    prims = pack_primitives(tri, sph, tri_end, sph_end)
+    assert prims.rows.shape[1] == 18
+    # the bounds cover both poses (and so every pose in between, the motion being linear)
+    start, end = pack_primitives(tri, sph), pack_primitives(tri_end, sph_end)
+    assert np.all(prims.lo <= np.minimum(start.lo, end.lo)) and np.all(prims.hi >= np.maximum(start.hi, end.hi))
+    accel = build_accel(name, prims, **params)
+    o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the 64-ray packets
+    for tau in (0.0, 0.37, 1.0):
+        r32 = prims.rows.astype(np.float32)
+        at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
+        static = pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4])
+        ref = _closest(build_accel("brute", static, chunk=128), o, d)
+        time = np.full(len(o), tau, np.float32)
+        got = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_batch(o, d, np.inf, t))(accel, o, d, time))
+        single = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda o, d, t: accel.closest_hit(o, d, np.inf, t)))(o, d, time))
+        _assert_same(ref, got)
+        np.testing.assert_array_equal(got.prim, single.prim)
+        t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
+        blocked = np.asarray(jax.jit(lambda a, o, d, tm, t: a.any_hit_batch(o, d, tm, t))(accel, o, d, t_max, time))
+        np.testing.assert_array_equal(blocked, _any(build_accel("brute", static, chunk=128), o, d, t_max))
+        if name == "bvh":  # packets of coherent rays carry per-ray times too
+            pk = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))(accel, o, d, time))
+            _assert_same(ref, pk)
