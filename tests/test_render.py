@@ -334,3 +334,22 @@ def test_every_structure_renders_the_brute_force_image(key):
     for name in ("bvh", "bvh_stack", "grid"):
         np.testing.assert_allclose(images[name], images["brute"], rtol=1e-5, atol=1e-6, err_msg=name)
     assert images["brute"].max() > 0.1
+
+
+def test_cli_adaptive_render_writes_sample_count_and_variance_channels(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "cb.exr"
+    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", os.path.join(REPO, "scenes", "cornell_area_light.toml"),
+                        "-o", str(out), "--width", "16", "--height", "16", "--spp", "2", "--adaptive-error", "0.05",
+                        "--max-spp", "8", "--sampler", "stratified", "--filter", "tent", "--light-samples", "2",
+                        "--no-progress", "--no-png"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    image, header = jaxrt.read_exr(str(out))
+    spp = header["channels_data"]["spp"]
+    assert spp.min() == 2 and spp.max() == 8 and int(header["jaxrt_adaptive_rounds"]) >= 1
+    var = header["channels_data"]["variance.G"]
+    assert np.isfinite(var).all() and (var >= 0).all() and var.max() > 0
+    assert header["jaxrt_sampler"] == "stratified" and "adaptive" in r.stdout
+    assert not (tmp_path / "cb.png").exists()

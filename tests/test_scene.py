@@ -94,6 +94,21 @@ BAD = [
      .replace("radius = 1.0", "radius = 0.0"), "shapes[0].children[0].radius", "positive"),
     ("ellipsoid", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform = [{ scale = [1, 2, 1] }]"), "shapes[0].transform",
      "uniformly"),
+    ("ellipsoid at shutter close", MINIMAL.replace("radius = 1.0", "radius = 1.0\ntransform_end = [{ scale = [1, 2, 1] }]"),
+     "shapes[0].transform_end", "uniformly"),
+    ("aperture and f-number", MINIMAL.replace("[camera]", "[camera]\naperture = 0.1\nf_number = 2.0\nfocal_length = 0.05"),
+     "camera.aperture", "either"),
+    ("f-number alone", MINIMAL.replace("[camera]", "[camera]\nf_number = 2.0"), "camera.focal_length", "go together"),
+    ("negative aperture", MINIMAL.replace("[camera]", "[camera]\naperture = -0.1"), "camera.aperture", ">= 0"),
+    ("shutter order", MINIMAL.replace("[camera]", "[camera]\nshutter = [0.8, 0.2]"), "camera.shutter", "open <= close"),
+    ("unknown light type", MINIMAL + '\n[[lights]]\ntype = "laser"\n', "lights[1].type", "expected one of"),
+    ("disk light radius", MINIMAL + '\n[[lights]]\ntype = "disk"\nradius = 0.0\n', "lights[1].radius", "positive"),
+    ("degenerate quad light", MINIMAL + '\n[[lights]]\ntype = "quad"\nedge_u = [1, 0, 0]\nedge_v = [2, 0, 0]\n',
+     "lights[1].edge_v", "parallel"),
+    ("glossy energy", MINIMAL.replace("diffuse = 0.5", "diffuse = 0.5\nglossy = 0.6"), "materials.m", "creates energy"),
+    ("bad sampler", MINIMAL + '\n[render]\nsampler = "halton"\n', "render.sampler", "expected one of"),
+    ("bad filter", MINIMAL + '\n[render]\nfilter = "mitchell"\n', "render.filter", "expected one of"),
+    ("max_spp below spp", MINIMAL + '\n[render]\nspp = 8\nadaptive_error = 0.05\nmax_spp = 4\n', "render.max_spp", ">= spp"),
 ]
 
 
