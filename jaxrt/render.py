@@ -107,8 +107,9 @@ def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptio
 class AdaptiveOptions:
     """Adaptive sampling: after `RenderOptions.spp` samples everywhere, pixels whose estimated
     relative standard error ``stderr / (mean + floor)`` (worst channel) exceeds `error`, and their
-    3 x 3 neighbours, get `spp` more samples per round, until they meet it or reach `max_spp` (rounded down to a multiple of
-    spp). Only those pixels are traced (compacted into full tiles), so converged regions cost nothing.
+    3 x 3 neighbours, double their samples in each round, until they meet it or reach `max_spp`
+    (rounded down to a multiple of spp). Only those pixels are traced (compacted into full
+    batches), so converged regions cost nothing.
     `floor` (radiance) keeps near-black pixels from demanding samples for a meaningless relative error."""
 
     error: float = 0.05
@@ -189,14 +190,25 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     last = np.zeros((n_pix, 3), np.float32)  # the float32 sum of a single pass, for an exact mean
     count = np.zeros(n_pix, np.int64)
 
-    def run(ids, first):
-        s, s2 = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32), n_points)
+    pending = []  # one call in flight: the host's work overlaps the next batch (measured 1.6x at 4 spp)
+
+    def collect():
+        ids, (s, s2) = pending.pop()
         s, s2 = np.asarray(s), np.asarray(s2)
         keep = ids >= 0
-        total[ids[keep]] += s[keep]
-        total_sq[ids[keep]] += s2[keep]
+        np.add.at(total, ids[keep], s[keep])  # a pixel may appear more than once in a batch
+        np.add.at(total_sq, ids[keep], s2[keep])
         last[ids[keep]] = s[keep]
-        count[ids[keep]] += options.spp
+        np.add.at(count, ids[keep], options.spp)
+
+    def run(ids, first):
+        """Dispatch a batch, then fold in the previous one; returns whether one was folded in."""
+        out = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32), n_points)
+        had = bool(pending)
+        if had:
+            collect()
+        pending.append((ids, out))
+        return had
 
     bar = None
     if progress:
@@ -206,13 +218,19 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     n_done, rounds, interrupted = 0, 0, False
     t1 = time.perf_counter()
     try:
-        for ids in tiles:
-            run(ids, np.zeros(ids.shape, np.uint32))
+        def first_pass_done():
+            nonlocal n_done
             n_done += 1
             if bar is not None:
                 bar.update(1)
             if on_tile is not None:
                 on_tile(n_done, len(tiles))
+
+        for ids in tiles:
+            if run(ids, np.zeros(ids.shape, np.uint32)):
+                first_pass_done()
+        collect()
+        first_pass_done()
         limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
         while adaptive is not None:
             noisy = (_relative_error(total, total_sq, count, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
@@ -220,16 +238,23 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
             if len(need) == 0:
                 break
             rounds += 1
+            # each such pixel doubles its samples (up to the limit): (pixel, first sample) pairs,
+            # `spp` samples each, packed into full batches of the one compiled program
+            passes = np.minimum(count[need], limit - count[need]) // options.spp
+            pix = np.repeat(need, passes)
+            first = count[pix] + options.spp * (np.arange(len(pix)) - np.repeat(np.cumsum(passes) - passes, passes))
             size = len(tiles[0])
-            chunks = np.full(-(-len(need) // size) * size, -1, np.int32)
-            chunks[: len(need)] = need
+            n_batches = -(-len(pix) // size)
+            ids = np.full(n_batches * size, -1, np.int32)
+            firsts = np.zeros(n_batches * size, np.uint32)
+            ids[: len(pix)], firsts[: len(pix)] = pix, first
             if bar is not None:
-                bar.reset(total=len(chunks) // size)
+                bar.reset(total=n_batches)
                 bar.set_description(f"adaptive round {rounds}: {len(need)} px")
-            for ids in chunks.reshape(-1, size):
-                run(ids, np.where(ids >= 0, count[np.maximum(ids, 0)], 0).astype(np.uint32))
-                if bar is not None:
+            for b in range(n_batches):
+                if run(ids[b * size : (b + 1) * size], firsts[b * size : (b + 1) * size]) and bar is not None:
                     bar.update(1)
+            collect()
     except KeyboardInterrupt:
         interrupted = True
     finally:

@@ -340,3 +340,25 @@ def test_forward_mode_derivatives_of_focus_and_aperture_match_finite_differences
         jvp, fd = np.asarray(jvp), np.asarray(fd)
         assert np.abs(jvp).max() > 1e-3
         assert np.abs(jvp - fd).mean() / np.abs(fd).mean() < 0.05
+
+
+def test_absent_features_are_not_compiled(key):
+    """The program of a scene without a feature is strictly smaller than with it (Features are static)."""
+    base = penumbra_scene().replace(lights=(jaxrt.PointLight(position=(1, 3, 1), intensity=5.0),))
+    ids = jnp.arange(16, dtype=jnp.int32)
+    opts = jaxrt.RenderOptions(spp=1, max_depth=2)
+
+    def size(scene):
+        c = jaxrt.compile_scene(scene)
+        text = jax.jit(jaxrt.render_pixels, static_argnums=4).lower(c.arrays, c.camera, key, ids, opts).as_text()
+        return len(text.splitlines())
+
+    n = size(base)
+    variants = {
+        "area light": base.replace(lights=penumbra_scene().lights),
+        "glossy": base.replace(materials={**base.materials, "floor": jaxrt.Material(diffuse=0.3, glossy=0.5)}),
+        "thin lens": base.replace(camera=dataclasses.replace(base.camera, aperture=0.1)),
+        "motion": base.replace(shapes=(base.shapes[0], dataclasses.replace(base.shapes[1], transform_end=({"translate": (0.1, 0, 0)},)))),
+    }
+    for name, scene in variants.items():
+        assert size(scene) > n, name

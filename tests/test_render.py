@@ -203,7 +203,7 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
 
 def test_interrupt_keeps_finished_tiles(materials_scene, key):
     c = materials_scene
-    opts = small_options(spp=1, tile_size=8)
+    opts = small_options(spp=1, tile_size=8, batch=64)  # a batch is one 8 x 8 tile
     full = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
 
     def stop_after_two(done, total):
@@ -231,11 +231,12 @@ def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(jaxrt, "render_tiles", interrupted)
     out = tmp_path / "part.exr"
     code = jaxrt.cli.main(["render", os.path.join(REPO, "scenes", "hall_of_mirrors.toml"), "-o", str(out),
-                           "--width", "16", "--height", "16", "--tile-size", "8", "--no-progress"])
+                           "--width", "32", "--height", "32", "--tile-size", "16", "--no-progress"])
     assert code == 130
     image, header = jaxrt.read_exr(str(out))
+    # a batch of 256 pixels is one 16 x 16 tile: the first is written, the rest are 0
     assert header["jaxrt_partial"] == "1" and header["jaxrt_tiles_done"] == "1/4"
-    assert (image[:8, :8] > 0).all() and (image[8:, :] == 0).all()
+    assert (image[:16, :16] > 0).all() and (image[16:, :] == 0).all() and (image[:16, 16:] == 0).all()
     assert (tmp_path / "part.png").exists()
     assert "interrupted" in capsys.readouterr().err
 
