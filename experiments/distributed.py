@@ -125,6 +125,26 @@ def feature_costs(jaxrt, jax, quick: bool):
     return out
 
 
+def time_to_rmse(record):
+    """Render time at which uniform and adaptive sampling reach given RMSEs (log-log interpolation)."""
+    a = record["adaptive"]
+    out = []
+
+    def at(points, target):
+        t = np.log([p["seconds"] for p in points])
+        e = np.log([p["rmse"] for p in points])
+        order = np.argsort(e)
+        if not e.min() <= np.log(target) <= e.max():
+            return None
+        return float(np.exp(np.interp(np.log(target), e[order], t[order])))
+
+    for target in (3.5e-3, 3e-3, 2.5e-3, 2.1e-3):
+        u, v = at(a["uniform"], target), at(a["adaptive"], target)
+        if u and v:
+            out.append({"rmse": target, "uniform_seconds": u, "adaptive_seconds": v, "speedup": u / v})
+    return out
+
+
 def chart(record, path):
     import matplotlib
 
@@ -155,7 +175,18 @@ def chart(record, path):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller images and fewer samples")
+    p.add_argument("--replot", action="store_true", help="recompute the derived numbers and the chart from the JSON")
     args = p.parse_args(argv)
+    if args.replot:
+        import json
+
+        path = os.path.join(RESULTS, "distributed.json")
+        record = json.load(open(path))
+        record["time_to_rmse"] = time_to_rmse(record)
+        write_results("distributed", record)
+        chart(record, os.path.join(RESULTS, "distributed.png"))
+        print(json.dumps(record["time_to_rmse"], indent=1))
+        return
     import jax
 
     import jaxrt
@@ -165,6 +196,7 @@ def main(argv=None):
     record["convergence"] = convergence(jaxrt, jax, args.quick)
     record["adaptive"] = adaptive_study(jaxrt, jax, args.quick)
     record["features"] = feature_costs(jaxrt, jax, args.quick)
+    record["time_to_rmse"] = time_to_rmse(record)
     record["total_seconds"] = time.perf_counter() - t0
     path = write_results("distributed", record)
     chart(record, os.path.join(RESULTS, "distributed.png"))
