@@ -20,6 +20,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene file (or the built-in default scene) to EXR + PNG")
     r.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
+    r.add_argument("--manifest", help="re-render exactly what this manifest (written beside every output) records")
     r.add_argument("-o", "--output", default="render.exr", help="output EXR path (default: render.exr); "
                    "a PNG preview is written beside it")
     r.add_argument("--spp", type=int, help="samples per pixel (default: the scene's [render] spp)")
@@ -74,7 +75,20 @@ def _render(args) -> int:
         raise JaxrtError(f"-o/--output: the folder {folder} does not exist")
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
 
-    scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
+    if args.manifest:
+        from jaxrt.manifest import read_manifest, scene_from_manifest, version_mismatch
+
+        if args.scene:
+            raise JaxrtError("--manifest: give either a scene file or a manifest, not both")
+        record = read_manifest(args.manifest)
+        scene = scene_from_manifest(args.manifest, record)
+        args.scene, args.seed, args.width, args.height = record["scene"], record["seed"], record["width"], record["height"]
+        mismatch = version_mismatch(record)
+        if mismatch:
+            print(f"jaxrt: warning: {args.manifest}: versions differ ({mismatch}); the image may differ in the last bits",
+                  file=sys.stderr)
+    else:
+        scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
     # command-line settings are validated like the scene file's tables, and named "command line"
     overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
                                                 "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
@@ -102,9 +116,19 @@ def _render(args) -> int:
     jaxrt.write_exr(out, result.image, extra_channels=result.exr_channels(), attributes=attributes)
     if png:
         jaxrt.write_png(png, result.image, args.exposure)
+    from jaxrt.manifest import make_manifest, write_manifest
+
+    manifest_path = os.path.splitext(out)[0] + ".json"
+    write_manifest(manifest_path, make_manifest(
+        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
+        outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
+        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
+               "render_seconds": result.render_seconds},
+        extra={"accel": compiled.arrays.accel.__class__.__name__, "complete": result.complete,
+               "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())}))
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
-    written = out + (f" and {png}" if png else "")
+    written = out + (f", {png}" if png else "") + f" and {manifest_path}"
     if result.interrupted:
         print(f"jaxrt: interrupted after {result.tiles_done}/{result.tiles_total} tiles; "
               f"wrote the finished tiles to {written} (marked partial)", file=sys.stderr)

@@ -30,7 +30,8 @@ from jaxrt.geometry.triangle import evaluate_triangle
 from jaxrt.materials import brdf_times_cos, specular_children
 from jaxrt.options import RenderOptions
 from jaxrt.sampling.hashing import combine
-from jaxrt.sampling.samplers import sample_2d
+from jaxrt.sampling.keys import pixel_seed
+from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import concentric_disk, sample_phong_direction, to_world, uniform_cone
 from jaxrt.scene.compile import AREA_LIGHT_KINDS, SceneArrays
 
@@ -56,7 +57,7 @@ class Node(NamedTuple):
 class Context(NamedTuple):
     """What every sampling decision of one camera sample shares."""
 
-    key: jax.Array
+    seed: jax.Array  # the pixel's seed (`keys.pixel_seed`)
     pixel: jnp.ndarray
     time: jnp.ndarray
 
@@ -186,7 +187,7 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
             seed = combine(node.dim, _AREA_LIGHT + index)
 
             def one_sample(acc_l, j):
-                u = sample_2d(options.sampler, ctx.key, ctx.pixel, node.point * n_samples + j, node.count * n_samples, seed)
+                u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples, seed)
                 wi, dist, factor, ok = sample_area_light(feats.area_light_kinds, row, kind, s.p, u)
                 fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
                 lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
@@ -239,7 +240,7 @@ def _children(scene: SceneArrays, d, s: Surface, node: Node, ctx: Context, optio
         axis = reflect(d, s.n_shade)
         seed = combine(node.dim, _GLOSSY_DIRECTION)
         for j in range(g):
-            u = sample_2d(options.sampler, ctx.key, ctx.pixel, node.point * g + j, node.count * g, seed)
+            u = sample_2d_seeded(options.sampler, ctx.seed, node.point * g + j, node.count * g, seed)
             wi = sample_phong_direction(u, axis, exponent)
             w = jnp.where(jnp.dot(wi, s.n_geom) > 0, glossy / g, 0.0)
             out.append((wi, w, node.child(_GLOSSY_CHILD, g, j)))
@@ -282,4 +283,5 @@ def trace_ray(scene: SceneArrays, o, d, options: RenderOptions = RenderOptions()
     """Radiance along one ray as the root of a ray tree (point `sample` of `options.spp` of `pixel`)."""
     key = jax.random.key(0) if key is None else key
     node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.uint32(options.spp), jnp.uint32(ROOT_DIMENSION))
-    return trace(scene, o, d, Context(key, jnp.asarray(pixel, jnp.int32), jnp.asarray(time, jnp.float32)), node, options)
+    ctx = Context(pixel_seed(key, jnp.asarray(pixel, jnp.int32)), jnp.asarray(pixel, jnp.int32), jnp.asarray(time, jnp.float32))
+    return trace(scene, o, d, ctx, node, options)

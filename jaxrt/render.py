@@ -6,6 +6,7 @@ adds samples where a pixel's own variance says its mean is not yet good enough.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -17,7 +18,8 @@ import numpy as np
 from jaxrt.camera import ThinLensCamera
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.options import GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, RenderOptions
-from jaxrt.sampling.samplers import sample_2d
+from jaxrt.sampling.keys import pixel_seed
+from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
 from jaxrt.scene.compile import SceneArrays
 
@@ -39,13 +41,14 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, key, pid, sample, 
     """Radiance of camera sample `sample` (of `n_points`) of pixel `pid`: film, lens and time, then trace."""
     col = (pid % camera.width).astype(jnp.float32)
     row = (pid // camera.width).astype(jnp.float32)
-    draw = lambda dim: sample_2d(options.sampler, key, pid, sample, n_points, jnp.uint32(dim))
+    seed = pixel_seed(key, pid)
+    draw = lambda dim: sample_2d_seeded(options.sampler, seed, sample, n_points, jnp.uint32(dim))
     offset = film_offset(options.filter, draw(DIM_FILM))
     lens = draw(DIM_LENS) if camera.thin_lens else None
     time = camera.sample_time(draw(DIM_TIME)[0]) if scene.features.has_motion else jnp.float32(0.0)
     o, d = camera.generate_ray(col + 0.5 + offset[0], row + 0.5 + offset[1], lens)
     node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.asarray(n_points, jnp.uint32), jnp.uint32(ROOT_DIMENSION))
-    return trace(scene, o, d, Context(key, pid, time), node, options)
+    return trace(scene, o, d, Context(seed, pid, time), node, options)
 
 
 def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int, n_points,
@@ -158,6 +161,26 @@ def _relative_error(total, total_sq, n, floor):
     return np.max(np.sqrt(var / n) / (np.abs(mean) + floor), axis=1)
 
 
+_PROGRAMS: dict = {}  # compiled batch programs by argument structure, shapes and options (most recent few)
+
+
+def _compiled_batch_program(scene, camera, key, options: RenderOptions):
+    """`pixel_moments` compiled ahead of time for one batch; a later render of a scene with the same
+    structure, array shapes and options reuses it (a sweep of parameter values compiles once)."""
+    options = dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program
+    ids = jnp.zeros(options.batch, jnp.int32)
+    first = jnp.zeros(options.batch, jnp.uint32)
+    args = (scene, camera, key, ids, first, jnp.uint32(0))
+    leaves, tree = jax.tree.flatten(args)
+    signature = (tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), options)
+    if signature not in _PROGRAMS:
+        fn = jax.jit(pixel_moments, static_argnums=(5, 7))
+        _PROGRAMS[signature] = fn.lower(scene, camera, key, ids, first, options.spp, jnp.uint32(0), options).compile()
+        while len(_PROGRAMS) > 8:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    return _PROGRAMS[signature]
+
+
 def _dilate(mask):
     """A pixel also counts as noisy when a neighbour (3 x 3) does: a variance estimated from a few
     samples is sometimes small by chance (measured here: 10% of early stops missed the target)."""
@@ -171,18 +194,16 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
                  on_tile: Callable[[int, int], None] | None = None) -> RenderResult:
     """Render tile by tile on the host: one compile, a progress bar, and Ctrl-C keeps finished work.
 
-    Compile time is measured apart (ahead-of-time `lower().compile()`). `on_tile(done, total)` is
+    Compile time is measured apart (ahead-of-time `lower().compile()`; 0 when a program compiled for
+    the same structure, shapes and options is reused). `on_tile(done, total)` is
     called after each tile of the first pass (tests use it to simulate an interrupt). With
     `adaptive`, refinement rounds follow (see `AdaptiveOptions`); the same compiled program runs
     them on compacted tiles of the pixels that need more samples.
     """
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
     n_points = jnp.uint32(adaptive.max_spp if adaptive else options.spp)
-    fn = jax.jit(pixel_moments, static_argnums=(5, 7))
     t0 = time.perf_counter()
-    tile0 = jnp.asarray(tiles[0])
-    compiled = fn.lower(scene, camera, key, tile0, jnp.zeros(tile0.shape, jnp.uint32), options.spp, n_points,
-                        options).compile()
+    compiled = _compiled_batch_program(scene, camera, key, options)
     compile_seconds = time.perf_counter() - t0
     n_pix = camera.width * camera.height
     total = np.zeros((n_pix, 3), np.float64)

@@ -12,19 +12,34 @@ from jaxrt.io.mesh import load_mesh
 from conftest import shared_mesh
 
 
-def _closest(accel, o, d, t_max=np.inf):
+# Jitted once per module with the structure as an argument (not a closure constant), so a
+# structure of the same type and sizes reuses the compiled program.
+_closest_batch = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch(o, d, t_max, time))
+_closest_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.closest_hit)(o, d, t_max, time))
+_any_batch = jax.jit(lambda a, o, d, t_max, time: a.any_hit_batch(o, d, t_max, time))
+_any_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.any_hit)(o, d, t_max, time))
+
+
+def _rays_args(o, t_max, time):
+    n = len(o)
+    return np.broadcast_to(np.float32(t_max), (n,)), np.broadcast_to(np.float32(time), (n,))
+
+
+def _closest(accel, o, d, t_max=np.inf, time=0.0):
     """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search."""
-    batch = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch(o, d, t_max))(accel, o, d))
-    single = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda o, d: accel.closest_hit(o, d, t_max)))(o, d))
+    t_max, time = _rays_args(o, t_max, time)
+    batch = jax.tree.map(np.asarray, _closest_batch(accel, o, d, t_max, time))
+    single = jax.tree.map(np.asarray, _closest_single(accel, o, d, t_max, time))
     np.testing.assert_array_equal(batch.prim, single.prim)
     # two separately compiled programs may contract FMAs differently: t agrees to an ULP or so
     np.testing.assert_allclose(batch.t, single.t, rtol=1e-6)
     return batch
 
 
-def _any(accel, o, d, t_max):
-    batch = np.asarray(jax.jit(lambda a, o, d, t: a.any_hit_batch(o, d, t))(accel, o, d, t_max))
-    single = np.asarray(jax.jit(jax.vmap(lambda o, d, t: accel.any_hit(o, d, t)))(o, d, t_max))
+def _any(accel, o, d, t_max, time=0.0):
+    t_max, time = _rays_args(o, t_max, time)
+    batch = np.asarray(_any_batch(accel, o, d, t_max, time))
+    single = np.asarray(_any_single(accel, o, d, t_max, time))
     np.testing.assert_array_equal(batch, single)
     return batch
 
@@ -352,19 +367,17 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
     assert np.all(prims.lo <= np.minimum(start.lo, end.lo)) and np.all(prims.hi >= np.maximum(start.hi, end.hi))
     accel = build_accel(name, prims, **params)
     o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the 64-ray packets
+    packets = jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))
     for tau in (0.0, 0.37, 1.0):
         r32 = prims.rows.astype(np.float32)
         at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
         static = pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4])
         ref = _closest(build_accel("brute", static, chunk=128), o, d)
-        time = np.full(len(o), tau, np.float32)
-        got = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_batch(o, d, np.inf, t))(accel, o, d, time))
-        single = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda o, d, t: accel.closest_hit(o, d, np.inf, t)))(o, d, time))
+        got = _closest(accel, o, d, np.inf, tau)
         _assert_same(ref, got)
-        np.testing.assert_array_equal(got.prim, single.prim)
         t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
-        blocked = np.asarray(jax.jit(lambda a, o, d, tm, t: a.any_hit_batch(o, d, tm, t))(accel, o, d, t_max, time))
-        np.testing.assert_array_equal(blocked, _any(build_accel("brute", static, chunk=128), o, d, t_max))
+        np.testing.assert_array_equal(_any(accel, o, d, t_max, tau), _any(build_accel("brute", static, chunk=128), o, d, t_max))
+        time = np.full(len(o), tau, np.float32)
         if name == "bvh":  # packets of coherent rays carry per-ray times too
-            pk = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))(accel, o, d, time))
+            pk = jax.tree.map(np.asarray, packets(accel, o, d, time))
             _assert_same(ref, pk)

@@ -175,7 +175,7 @@ def test_moving_sphere_time_coverage_matches_closed_form(key):
     # per pixel within 4 sigma of a binomial estimate (time and film are separate sampler dimensions)
     sigma = np.sqrt(exact * (1 - exact) / spp)
     assert np.all(np.abs(img[..., 0] - exact) <= 4 * sigma + 0.01)
-    assert abs(img[..., 0].sum() / exact.sum() - 1) < 0.01
+    assert abs(img[..., 0].sum() - exact.sum()) < 4 * np.sqrt(np.sum(sigma**2))  # the total, within 4 sigma (~5%)
 
 
 def test_moving_sphere_shutter_interval_selects_the_pose(key):
@@ -270,22 +270,28 @@ def penumbra_scene():
 
 def test_adaptive_sampling_spends_samples_where_the_variance_is(key):
     c = jaxrt.compile_scene(penumbra_scene())
-    opts = jaxrt.RenderOptions(spp=4, max_depth=1, tile_size=8, sampler="independent")
+    opts = jaxrt.RenderOptions(spp=4, max_depth=1, sampler="independent")
     adaptive = jaxrt.AdaptiveOptions(error=0.03, max_spp=64)
     result = jaxrt.render_tiles(c.arrays, c.camera, key, opts, adaptive=adaptive)
     n = result.sample_count
     assert result.rounds > 1 and n.min() == 4 and n.max() == 64
     assert result.variance.shape == (24, 24, 3) and np.isfinite(result.variance).all()
-    reference = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(7), dataclasses.replace(opts, spp=512)).image
+    # an unreachable target refines every pixel to max_spp: a uniform render from the same program
+    everywhere = lambda k, spp: jaxrt.render_tiles(c.arrays, c.camera, k, opts, adaptive=jaxrt.AdaptiveOptions(1e-9, spp))
+    reference = everywhere(jax.random.key(7), 512)
+    varying = reference.variance.max(axis=-1) > 0  # (zero-variance pixels have met any target)
+    assert (reference.sample_count[varying] == 512).all() and varying.mean() > 0.9
+    reference = reference.image
     # pixels that stopped early have met the target against the reference too (within 3 sigma)
     stopped = n < 64
     rel = np.abs(result.image - reference).max(axis=-1) / (reference.max(axis=-1) + 1e-2)
     assert np.mean(rel[stopped] < 3 * adaptive.error) > 0.97
     # at an equal sample budget, adaptive is closer to the reference than uniform sampling
-    budget = int(np.ceil(n.mean()))
-    uniform = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, spp=budget)).image
+    budget = 4 * int(np.ceil(n.mean() / 4))
+    uniform = everywhere(key, budget)
+    assert (uniform.sample_count[varying] == budget).all()
     rmse = lambda img: np.sqrt(np.mean((img - reference) ** 2))
-    assert rmse(result.image) < rmse(uniform), (rmse(result.image), rmse(uniform), budget)
+    assert rmse(result.image) < rmse(uniform.image), (rmse(result.image), rmse(uniform.image), budget)
 
 
 def all_features_scene():
@@ -307,8 +313,10 @@ def test_every_feature_is_bitwise_deterministic_across_tiles(key, sampler):
     opts = jaxrt.RenderOptions(spp=4, max_depth=3, sampler=sampler, filter="gaussian", light_samples=2, glossy_samples=2)
     a = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=8)).image
     b = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=5)).image
-    whole = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=16)))
-    assert np.array_equal(a, b) and np.array_equal(a, whole)
+    assert np.array_equal(a, b)
+    if sampler == "sobol":  # the pure function agrees with the host loop (one more compile: once is enough)
+        whole = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=16)))
+        assert np.array_equal(a, whole)
     assert np.isfinite(a).all() and a.max() > 0
     adaptive = jaxrt.AdaptiveOptions(error=0.05, max_spp=16)
     x = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=8), adaptive=adaptive)

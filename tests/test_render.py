@@ -354,3 +354,32 @@ def test_cli_adaptive_render_writes_sample_count_and_variance_channels(tmp_path)
     assert np.isfinite(var).all() and (var >= 0).all() and var.max() > 0
     assert header["jaxrt_sampler"] == "stratified" and "adaptive" in r.stdout
     assert not (tmp_path / "cb.png").exists()
+
+
+def test_manifest_re_renders_the_same_image_and_refuses_a_changed_scene(tmp_path):
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    scene = tmp_path / "scene.toml"
+    shutil.copy(os.path.join(REPO, "scenes", "soft_shadows.toml"), scene)
+    cli = lambda *a: subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", *a, "--no-progress", "--no-png"],
+                                    cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    first = tmp_path / "first.exr"
+    r = cli(str(scene), "-o", str(first), "--width", "12", "--height", "10", "--spp", "2", "--seed", "7",
+            "--aperture", "0.05", "--sampler", "stratified")
+    assert r.returncode == 0, r.stderr
+    record = json.loads((tmp_path / "first.json").read_text())
+    assert record["seed"] == 7 and record["render"]["spp"] == 2 and record["camera"]["aperture"] == 0.05
+    assert record["versions"]["jax"] == jax.__version__ and len(record["scene_sha256"]) == 64
+    again = tmp_path / "again.exr"
+    r = cli("--manifest", str(tmp_path / "first.json"), "-o", str(again))
+    assert r.returncode == 0, r.stderr
+    a, _ = jaxrt.read_exr(str(first))
+    b, _ = jaxrt.read_exr(str(again))
+    assert a.shape == (10, 12, 3) and np.array_equal(a, b)
+    scene.write_text(scene.read_text().replace("radius = 0.35", "radius = 0.36"))
+    r = cli("--manifest", str(tmp_path / "first.json"), "-o", str(tmp_path / "third.exr"))
+    assert r.returncode == 2 and "scene_sha256" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "third.exr").exists()

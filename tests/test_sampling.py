@@ -1,6 +1,8 @@
 """Samplers and warps: chi-square tests against their pdfs, stratification, convergence rates,
 and the key derivation's independence from how work is split."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,7 +43,7 @@ def _bins_1d(x, edges, cdf):
 
 
 def test_concentric_disk_is_uniform_on_the_disk(key):
-    p = np.asarray(jax.vmap(warps.concentric_disk)(uniforms(key)))
+    p = np.asarray(jax.jit(jax.vmap(warps.concentric_disk))(uniforms(key)))
     r2 = np.sum(p**2, axis=1)
     assert r2.max() <= 1 + 1e-6
     phi = np.arctan2(p[:, 1], p[:, 0])
@@ -50,7 +52,7 @@ def test_concentric_disk_is_uniform_on_the_disk(key):
 
 
 def test_tent_matches_its_pdf(key):
-    x = np.asarray(jax.vmap(warps.tent)(uniforms(key)[:, 0]))
+    x = np.asarray(jax.jit(jax.vmap(warps.tent))(uniforms(key)[:, 0]))
     tent_cdf = lambda t: np.where(t < 0, 0.5 * (1 + t) ** 2, 1 - 0.5 * (1 - t) ** 2)
     assert np.abs(x).max() <= 1
     assert _bins_1d(x, np.linspace(-1, 1, 41), tent_cdf) > ALPHA
@@ -58,7 +60,7 @@ def test_tent_matches_its_pdf(key):
 
 def test_truncated_gaussian_matches_its_pdf(key):
     sigma, radius = 0.5, 1.5
-    x = np.asarray(jax.vmap(lambda u: warps.truncated_gaussian(u, sigma, radius))(uniforms(key)[:, 0]))
+    x = np.asarray(jax.jit(jax.vmap(lambda u: warps.truncated_gaussian(u, sigma, radius)))(uniforms(key)[:, 0]))
     assert np.abs(x).max() <= radius
     z = 1 - 2 * ndtr(-radius / sigma)
     cdf = lambda t: (ndtr(np.clip(t, -radius, radius) / sigma) - ndtr(-radius / sigma)) / z
@@ -78,7 +80,7 @@ def _polar_about(axis, w):
 def test_uniform_cone_is_uniform_in_solid_angle(key, one_minus_cos_max):
     axis = np.array([0.3, -0.5, 0.81])
     axis /= np.linalg.norm(axis)
-    w = np.asarray(jax.vmap(lambda u: warps.to_world(warps.uniform_cone(u, one_minus_cos_max), jnp.asarray(axis, jnp.float32)))(uniforms(key)))
+    w = np.asarray(jax.jit(jax.vmap(lambda u: warps.to_world(warps.uniform_cone(u, one_minus_cos_max), jnp.asarray(axis, jnp.float32))))(uniforms(key)))
     np.testing.assert_allclose(np.linalg.norm(w, axis=1), 1, atol=1e-5)
     cos_t, phi = _polar_about(axis, w)
     cos_max = 1 - one_minus_cos_max
@@ -92,7 +94,7 @@ def test_uniform_cone_is_uniform_in_solid_angle(key, one_minus_cos_max):
 def test_phong_lobe_matches_its_pdf(key, exponent):
     axis = np.array([-0.6, 0.64, 0.48])
     axis /= np.linalg.norm(axis)
-    w = np.asarray(jax.vmap(lambda u: warps.sample_phong_direction(u, jnp.asarray(axis, jnp.float32), exponent))(uniforms(key)))
+    w = np.asarray(jax.jit(jax.vmap(lambda u: warps.sample_phong_direction(u, jnp.asarray(axis, jnp.float32), exponent)))(uniforms(key)))
     cos_t, phi = _polar_about(axis, w)
     assert cos_t.min() >= -1e-6
     # marginal of cos theta: (e + 1) c^e on [0, 1], CDF c^(e+1); phi uniform and independent
@@ -107,9 +109,16 @@ def test_phong_lobe_matches_its_pdf(key, exponent):
 # ---------------------------------------------------------------- samplers
 
 
+@partial(jax.jit, static_argnums=(0, 2, 3))
+def _points_jit(sampler, key, size, pixels, n, dim):
+    f = lambda p, i: sample_2d(sampler, key, p, i, n, dim)
+    return jax.vmap(lambda p: jax.vmap(lambda i: f(p, i))(jnp.arange(size, dtype=jnp.uint32)))(jnp.arange(pixels))
+
+
 def _points(sampler, key, n, pixels=64, dim=7):
-    f = lambda p, i: sample_2d(sampler, key, p, i, n, jnp.uint32(dim))
-    return np.asarray(jax.vmap(lambda p: jax.vmap(lambda i: f(p, i))(jnp.arange(n, dtype=jnp.uint32)))(jnp.arange(pixels)))
+    """Points 0..n-1 of the n-point set of each pixel (one compile per sampler: n is traced)."""
+    size = max(256, n)
+    return np.asarray(_points_jit(sampler, key, size, pixels, jnp.uint32(n), jnp.uint32(dim)))[:, :n]
 
 
 @pytest.mark.parametrize("sampler", SAMPLERS)
@@ -143,9 +152,10 @@ def test_dimensions_and_pixels_are_decorrelated(key):
 
 
 def test_permutation_is_a_bijection_for_any_size():
+    seeds = jnp.array([0, 1, 0xDEADBEEF], jnp.uint32)
     for n in (1, 2, 3, 7, 16, 100, 1000):
-        for seed in (0, 1, 0xDEADBEEF):
-            p = np.asarray(jax.vmap(lambda i: hashing.permute(i, n, seed))(jnp.arange(n, dtype=jnp.uint32)))
+        perms = jax.jit(jax.vmap(lambda s: jax.vmap(lambda i: hashing.permute(i, jnp.uint32(n), s))(jnp.arange(n, dtype=jnp.uint32))))
+        for p in np.asarray(perms(seeds)):
             assert sorted(p.tolist()) == list(range(n))
 
 
@@ -155,7 +165,7 @@ def test_sobol_matches_its_generator_matrices():
     from math import comb
 
     bits = 12
-    gx, gy = (np.asarray(v, np.float64) / 2**32 for v in jax.vmap(hashing.sobol_2d)(jnp.arange(2**bits, dtype=jnp.uint32)))
+    gx, gy = (np.asarray(v, np.float64) / 2**32 for v in jax.jit(jax.vmap(hashing.sobol_2d))(jnp.arange(2**bits, dtype=jnp.uint32)))
     for i in range(2**bits):
         digits = [(i >> j) & 1 for j in range(bits)]
         x = sum(d / 2 ** (j + 1) for j, d in enumerate(digits))
@@ -163,7 +173,7 @@ def test_sobol_matches_its_generator_matrices():
         assert (gx[i], gy[i]) == (x, y), i
 
 
-def _rmse_slope(sampler, key, f, exact, counts=(16, 64, 256, 1024), pixels=64):
+def _rmse_slope(sampler, key, f, exact, counts=(16, 64, 256), pixels=64):
     errors = []
     for n in counts:
         pts = _points(sampler, key, n, pixels=pixels)

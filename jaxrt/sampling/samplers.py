@@ -1,6 +1,6 @@
 """Samplers: 2D points in [0, 1)^2 for (pixel, point index, dimension), from the render key.
 
-* ``independent``: every number from its own key (`keys.point_key`). Error ~ N^-1/2.
+* ``independent``: every number hashed from its own (pixel, point, dimension) (`keys.point_bits`). Error ~ N^-1/2.
 * ``stratified``: multi-jittered sampling (Chiu, Shirley & Wang 1994) of the ``n_points`` points of
   a dimension: an m x n grid of strata (m = floor(sqrt(N)), n = ceil(N / m)) that is also
   stratified in each 1D projection, with per-pixel, per-dimension random permutations of the point
@@ -17,24 +17,29 @@ points the pixel uses in that dimension (spp for camera decisions; spp x branchi
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from jaxrt.sampling import hashing as h
-from jaxrt.sampling.keys import dimension_seed, point_key
+from jaxrt.sampling.keys import dimension_seed, pixel_seed, point_bits
 
 SAMPLERS = ("independent", "stratified", "sobol")
 
 
 def sample_2d(sampler: str, key, pixel, point, n_points, dimension):
     """Two uniforms in [0, 1) for point `point` of `n_points` in `dimension` of pixel `pixel`."""
+    return sample_2d_seeded(sampler, pixel_seed(key, pixel), point, n_points, dimension)
+
+
+def sample_2d_seeded(sampler: str, seed, point, n_points, dimension):
+    """`sample_2d` from the pixel's seed (`keys.pixel_seed`), computed once per camera sample."""
     if sampler == "independent":
-        return jax.random.uniform(point_key(key, pixel, point, dimension), (2,))
-    seed = dimension_seed(key, pixel, dimension)
+        bits = point_bits(seed, point, dimension)
+        return jnp.stack([h.to_unit(h.mix(bits)), h.to_unit(h.mix(bits ^ jnp.uint32(0x9E3779B9)))])
+    dim_seed = dimension_seed(seed, dimension)
     if sampler == "stratified":
-        return multi_jittered(point, n_points, seed)
+        return multi_jittered(point, n_points, dim_seed)
     if sampler == "sobol":
-        return shuffled_sobol(point, seed)
+        return shuffled_sobol(point, dim_seed)
     raise ValueError(f"unknown sampler {sampler!r}; expected one of {', '.join(SAMPLERS)}")
 
 
