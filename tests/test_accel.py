@@ -25,10 +25,13 @@ def _rays_args(o, t_max, time):
     return np.broadcast_to(np.float32(t_max), (n,)), np.broadcast_to(np.float32(time), (n,))
 
 
-def _closest(accel, o, d, t_max=np.inf, time=0.0):
-    """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search."""
+def _closest(accel, o, d, t_max=np.inf, time=0.0, cross_check=True):
+    """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search
+    (not for brute-force references: a compile saved; brute force's per-ray path is checked by the renders)."""
     t_max, time = _rays_args(o, t_max, time)
     batch = jax.tree.map(np.asarray, _closest_batch(accel, o, d, t_max, time))
+    if not cross_check:
+        return batch
     single = jax.tree.map(np.asarray, _closest_single(accel, o, d, t_max, time))
     np.testing.assert_array_equal(batch.prim, single.prim)
     # two separately compiled programs may contract FMAs differently: t agrees to an ULP or so
@@ -36,9 +39,11 @@ def _closest(accel, o, d, t_max=np.inf, time=0.0):
     return batch
 
 
-def _any(accel, o, d, t_max, time=0.0):
+def _any(accel, o, d, t_max, time=0.0, cross_check=True):
     t_max, time = _rays_args(o, t_max, time)
     batch = np.asarray(_any_batch(accel, o, d, t_max, time))
+    if not cross_check:
+        return batch
     single = np.asarray(_any_single(accel, o, d, t_max, time))
     np.testing.assert_array_equal(batch, single)
     return batch
@@ -102,11 +107,11 @@ def test_structure_matches_brute_on_random_soup(rng, name, params):
     brute = build_accel("brute", prims, chunk=128)
     bvh = build_accel(name, prims, **params)
     o, d = _random_rays(rng, 3000, -1.5, 1.5)
-    ref = _closest(brute, o, d)
+    ref = _closest(brute, o, d, cross_check=False)
     assert 0.2 < (ref.prim >= 0).mean() < 0.99
     _assert_same(ref, _closest(bvh, o, d))
     t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
-    np.testing.assert_array_equal(_any(bvh, o, d, t_max), _any(brute, o, d, t_max))
+    np.testing.assert_array_equal(_any(bvh, o, d, t_max), _any(brute, o, d, t_max, cross_check=False))
 
 
 def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
@@ -125,13 +130,15 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
     o1 = np.broadcast_to(eye, (1024, 3)).astype(np.float32)
     d1 = np.concatenate(dirs).astype(np.float32)
     o2, d2 = _random_rays(rng, 1024, -1.5, 1.5)
+    packets = jax.jit(lambda a, o, d: a.closest_hit_packets(o, d, np.inf, lanes=4))
+    packets_any = jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))
     for o, d in ((o1, d1), (o2, d2)):
-        ref = _closest(brute, o, d)
-        got = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_packets(o, d, np.inf, lanes=4))(bvh, o, d))
+        ref = _closest(brute, o, d, cross_check=False)
+        got = jax.tree.map(np.asarray, packets(bvh, o, d))
         _assert_same(ref, got, prims, o, d)
         t_max = rng.uniform(0.05, 3.0, len(o)).astype(np.float32)
-        occluded = np.asarray(jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))(bvh, o, d, t_max))
-        np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max))
+        occluded = np.asarray(packets_any(bvh, o, d, t_max))
+        np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max, cross_check=False))
 
 
 @pytest.mark.parametrize("name", ["bvh", "grid"])
@@ -142,14 +149,14 @@ def test_structure_matches_brute_on_real_mesh(rng, name):
     bvh = build_accel(name, prims)
     lo, hi = v.min(axis=0), v.max(axis=0)
     o, d = _random_rays(rng, 2000, lo - 0.2, hi + 0.2)
-    _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
+    _assert_same(_closest(brute, o, d, cross_check=False), _closest(bvh, o, d))
     # rays from far away aimed exactly at vertices: every triangle around the vertex is hit at the
     # same t, so either answer must be a triangle incident to that vertex, at the same t
     target = rng.integers(0, len(v), 1000)
     o2 = (v[target] + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
     d2 = v[target] - o2
     d2 = (d2 / np.linalg.norm(d2, axis=1, keepdims=True)).astype(np.float32)
-    ref, got = _closest(brute, o2, d2), _closest(bvh, o2, d2)
+    ref, got = _closest(brute, o2, d2, cross_check=False), _closest(bvh, o2, d2)
     np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
     hit = ref.prim >= 0
     np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5)
@@ -166,7 +173,7 @@ def test_empty_and_single_primitive_scenes(rng, name):
                   pack_primitives(np.array([[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]]), np.zeros((0, 4)))):
         brute = build_accel("brute", prims)
         bvh = build_accel(name, prims)
-        ref = _closest(brute, o, d)
+        ref = _closest(brute, o, d, cross_check=False)
         _assert_same(ref, _closest(bvh, o, d))
         np.testing.assert_array_equal(_any(bvh, o, d, np.full(len(o), 10.0, np.float32)), ref.prim >= 0)
 
@@ -230,7 +237,7 @@ def test_queue_handles_fewer_rays_than_lanes_and_no_rays(rng):
     bvh = build_accel("bvh", prims, lanes=1024)
     brute = build_accel("brute", prims)
     o, d = _random_rays(rng, 37, -1.5, 1.5)
-    _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
+    _assert_same(_closest(brute, o, d, cross_check=False), _closest(bvh, o, d))
     empty = jax.jit(lambda a: a.closest_hit_batch(jnp.zeros((0, 3)), jnp.zeros((0, 3)), np.inf))(bvh)
     assert empty.prim.shape == (0,)
 
@@ -247,7 +254,7 @@ def test_bvh_stack_never_overflows_on_deep_tree(rng):
     o = np.tile(np.array([[-1.0, 0.3, 0.3]], np.float32), (50, 1))
     o[:, 1:] += rng.uniform(-0.2, 0.2, (50, 2)).astype(np.float32)
     d = np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (50, 1))
-    _assert_same(_closest(brute, o, d), _closest(bvh, o, d))
+    _assert_same(_closest(brute, o, d, cross_check=False), _closest(bvh, o, d))
 
 
 def test_axis_parallel_rays_through_grid_aligned_vertices_and_edges():
@@ -266,7 +273,7 @@ def test_axis_parallel_rays_through_grid_aligned_vertices_and_edges():
             o += [[a, b, 2.0], [a, -1.0, b], [-1.0, a, b]]
             d += [[0, 0, -1], [0, 1, 0], [1, 0, 0]]
     o, d = np.asarray(o, np.float32), np.asarray(d, np.float32)
-    ref = _closest(brute, o, d)
+    ref = _closest(brute, o, d, cross_check=False)
     assert (ref.prim >= 0).mean() > 0.3
     for method in SPLIT_METHODS:
         _assert_same(ref, _closest(build_accel("bvh", prims, method=method, max_leaf_size=1), o, d), prims, o, d, 1.0)
@@ -284,7 +291,7 @@ def test_grid_with_many_primitives_in_one_cell_and_origins_inside(rng):
     assert np.diff(np.asarray(grid.cell_start)).max() > 100
     brute = build_accel("brute", prims)
     o, d = _random_rays(rng, 1500, -0.1, 0.1)
-    ref = _closest(brute, o, d)
+    ref = _closest(brute, o, d, cross_check=False)
     assert (ref.prim >= 0).mean() > 0.3  # the rays do exercise the clump
     _assert_same(ref, _closest(grid, o, d))
 
@@ -343,7 +350,7 @@ def test_bvh_from_the_modeling_hierarchy(rng):
     assert boxes == {tuple(map(tuple, group_box(left_ids))), tuple(map(tuple, group_box(right_ids)))}
     assert sorted(tree.order.tolist()) == list(range(prims.count))
     o, d = _random_rays(rng, 4000, np.array([-6.0, -1.0, -2.0]), np.array([6.0, 4.0, 3.0]))
-    ref = _closest(build_accel("brute", prims), o, d)
+    ref = _closest(build_accel("brute", prims), o, d, cross_check=False)
     assert (ref.prim >= 0).mean() > 0.05  # a sparse scene; still hundreds of hits
     for name in ("bvh", "bvh_stack"):
         _assert_same(ref, _closest(build_accel(name, prims, method="hierarchy"), o, d))
@@ -372,11 +379,11 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
         r32 = prims.rows.astype(np.float32)
         at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
         static = pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4])
-        ref = _closest(build_accel("brute", static, chunk=128), o, d)
+        ref = _closest(build_accel("brute", static, chunk=128), o, d, cross_check=False)
         got = _closest(accel, o, d, np.inf, tau)
         _assert_same(ref, got)
         t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
-        np.testing.assert_array_equal(_any(accel, o, d, t_max, tau), _any(build_accel("brute", static, chunk=128), o, d, t_max))
+        np.testing.assert_array_equal(_any(accel, o, d, t_max, tau), _any(build_accel("brute", static, chunk=128), o, d, t_max, cross_check=False))
         time = np.full(len(o), tau, np.float32)
         if name == "bvh":  # packets of coherent rays carry per-ray times too
             pk = jax.tree.map(np.asarray, packets(accel, o, d, time))
