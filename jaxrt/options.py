@@ -26,8 +26,9 @@ class RenderOptions:
       depth control, a child ray is traced only if its throughput (max channel) exceeds it.
     * tile_size: pixels are traced in square blocks of tile_size^2 (ray coherence), `batch` pixels
       per call of the compiled program (the progress and interrupt granularity). The image does
-      not depend on tile_size, tile order or device count; `batch` is part of the compiled
-      program, and a different batch may differ in the last bit.
+      not depend on tile_size, tile order, batch or device count. `batch` must be a multiple of
+      64: then no pixel falls in the scalar tail of a vector loop (a batch of 36 was measured to
+      round one pixel differently; 64, 128 and 256 give the same bits, tested).
     """
 
     spp: int = 4
@@ -44,6 +45,8 @@ class RenderOptions:
         for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.batch % 64:
+            raise ValueError(f"RenderOptions.batch must be a multiple of 64, got {self.batch!r}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"RenderOptions.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.filter not in FILTERS:

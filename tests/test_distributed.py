@@ -312,7 +312,9 @@ def test_every_feature_is_bitwise_deterministic_across_tiles(key, sampler):
     assert f.has_motion and f.has_glossy and f.area_light_kinds == ("quad", "disk") and c.camera.thin_lens
     opts = jaxrt.RenderOptions(spp=4, max_depth=3, sampler=sampler, filter="gaussian", light_samples=2, glossy_samples=2)
     a = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=8)).image
-    b = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=5)).image
+    # another tile size, and (sobol) another batch size, i.e. another compiled program
+    other = dict(tile_size=5, batch=128) if sampler == "sobol" else dict(tile_size=5)
+    b = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, **other)).image
     assert np.array_equal(a, b)
     if sampler == "sobol":  # the pure function agrees with the host loop (one more compile: once is enough)
         whole = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=16)))
