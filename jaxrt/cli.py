@@ -1,7 +1,7 @@
 """Command line: ``jaxrt render [SCENE] -o OUT.exr --spp N --seed S --width W --height H``.
 
 Errors in the input are printed as one line naming the file and key, with exit status 2 and no
-output written. Ctrl-C during a render writes the finished tiles as an EXR marked partial
+output written. Ctrl-C during a render writes the finished batches as an EXR marked partial
 (header attribute ``jaxrt_partial = 1``) and exits with status 130.
 """
 
@@ -130,8 +130,8 @@ def _render(args) -> int:
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
     written = out + (f", {png}" if png else "") + f" and {manifest_path}"
     if result.interrupted:
-        print(f"jaxrt: interrupted after {result.tiles_done}/{result.tiles_total} tiles; "
-              f"wrote the finished tiles to {written} (marked partial)", file=sys.stderr)
+        print(f"jaxrt: interrupted after {result.tiles_done}/{result.tiles_total} batches; "
+              f"wrote the finished batches to {written} (marked partial)", file=sys.stderr)
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
