@@ -94,8 +94,6 @@ def adaptive_study(jaxrt, jax, quick: bool):
 
 def feature_costs(jaxrt, jax, quick: bool):
     """One scene, features switched on one at a time."""
-    import jax.numpy as jnp
-
     cam = jaxrt.Camera(position=(0, 1.5, 3.0), look_at=(0, 0.4, 0), fov=40.0, width=32, height=32)
     mats = {"floor": jaxrt.Material(diffuse=0.6), "ball": jaxrt.Material(diffuse=0.5)}
     shapes = (jaxrt.Quad(corner=(-3, 0, 3), edge_u=(6, 0, 0), edge_v=(0, 0, -6), material="floor"),
@@ -121,7 +119,6 @@ def feature_costs(jaxrt, jax, quick: bool):
         out[name] = {"compile_seconds": r.compile_seconds, "render_seconds": r.render_seconds,
                      "msamples_per_second": samples / r.render_seconds / 1e6, "features": str(c.arrays.features)}
         print(f"{name:20s} compile {r.compile_seconds:5.2f} s, render {r.render_seconds:5.2f} s")
-    del jnp
     return out
 
 

@@ -30,7 +30,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def to_mitsuba(scene, width: int, height: int, spp: int, seed: int, folder: str) -> dict:
     import mitsuba as mi
 
-    from jaxrt.scene.description import DiskLight, PointLight, QuadLight, SphereLight
+    from jaxrt.scene.description import PointLight, SphereLight
     from jaxrt.scene.flatten import flatten
 
     flat = flatten(scene)
@@ -74,7 +74,6 @@ def to_mitsuba(scene, width: int, height: int, spp: int, seed: int, folder: str)
         if max(m.emission) > 0:
             shape["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": m.emission}}
         out[f"shape{mat_id}"] = shape
-    del DiskLight, QuadLight
     return out
 
 
