@@ -71,8 +71,11 @@ class Surface(NamedTuple):
     material: jnp.ndarray
 
 
-def _at_time(start, end, time, moving: bool):
-    return start + time * (end - start) if moving else start
+def _at_time(start_rows, end_rows, k, time, moving: bool):
+    """Row k of a primitive table at `time`; static scenes read (and keep) only the start rows."""
+    if not moving:
+        return start_rows[k]
+    return start_rows[k] + time * (end_rows[k] - start_rows[k])
 
 
 def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
@@ -84,9 +87,8 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     p, n_g, n_s, mat = zero3, zero3 + jnp.array([0, 0, 1.0]), zero3 + jnp.array([0, 0, 1.0]), jnp.int32(0)
     if feats.has_triangles:
         k = jnp.clip(prim, 0, scene.triangles.shape[0] - 1)
-        kk = jnp.minimum(k, scene.triangles_end.shape[0] - 1)
-        v = _at_time(scene.triangles[k], scene.triangles_end[kk], time, feats.has_motion).reshape(3, 3)
-        vn = _at_time(scene.triangle_normals[k], scene.triangle_normals_end[kk], time, feats.has_motion).reshape(3, 3)
+        v = _at_time(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
+        vn = _at_time(scene.triangle_normals, scene.triangle_normals_end, k, time, feats.has_motion).reshape(3, 3)
         _, b1, b2, n = evaluate_triangle(o, d, v[0], v[1], v[2])
         b0 = 1.0 - b1 - b2
         p = b0 * v[0] + b1 * v[1] + b2 * v[2]
@@ -96,8 +98,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         mat = scene.triangle_material[k]
     if feats.has_spheres:
         k = jnp.clip(prim - n_tri, 0, scene.spheres.shape[0] - 1)
-        kk = jnp.minimum(k, scene.spheres_end.shape[0] - 1)
-        sph = _at_time(scene.spheres[k], scene.spheres_end[kk], time, feats.has_motion)
+        sph = _at_time(scene.spheres, scene.spheres_end, k, time, feats.has_motion)
         _, n_sph = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
         p_s = sph[:3] + sph[3] * n_sph  # on the surface exactly, not o + t d
         is_sph = prim >= n_tri

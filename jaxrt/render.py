@@ -37,11 +37,11 @@ def film_offset(filter_name: str, u):
     return jnp.stack([truncated_gaussian(u[k], GAUSSIAN_SIGMA, GAUSSIAN_RADIUS) for k in range(2)])
 
 
-def camera_sample(scene: SceneArrays, camera: ThinLensCamera, key, pid, sample, n_points, options: RenderOptions):
-    """Radiance of camera sample `sample` (of `n_points`) of pixel `pid`: film, lens and time, then trace."""
+def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample, n_points, options: RenderOptions):
+    """Radiance of camera sample `sample` (of `n_points`) of pixel `pid` with the pixel's seed
+    (`keys.pixel_seed`): film, lens and time, then trace."""
     col = (pid % camera.width).astype(jnp.float32)
     row = (pid // camera.width).astype(jnp.float32)
-    seed = pixel_seed(key, pid)
     draw = lambda dim: sample_2d_seeded(options.sampler, seed, sample, n_points, jnp.uint32(dim))
     offset = film_offset(options.filter, draw(DIM_FILM))
     lens = draw(DIM_LENS) if camera.thin_lens else None
@@ -59,9 +59,10 @@ def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, fi
 
     def pixel(pid, first):
         pid = jnp.maximum(pid, 0)
+        seed = pixel_seed(key, pid)  # once per pixel, not per sample
 
         def one(acc, k):
-            value = camera_sample(scene, camera, key, pid, first + k, n_points, options)
+            value = camera_sample(scene, camera, seed, pid, first + k, n_points, options)
             return (acc[0] + value, acc[1] + value * value), None
 
         zero = jnp.zeros(3, jnp.float32)
@@ -153,12 +154,18 @@ class RenderResult:
         return out
 
 
-def _relative_error(total, total_sq, n, floor):
-    """Worst-channel stderr / (mean + floor) per pixel from running sums (host, float64)."""
-    n = np.maximum(n, 1)[:, None]
+def _mean_and_variance(total, total_sq, count):
+    """Per-pixel mean and variance of the mean from running sums (host, float64)."""
+    n = np.maximum(count, 1)[:, None]
     mean = total / n
-    var = np.maximum(total_sq / n - mean * mean, 0.0) * n / np.maximum(n - 1, 1)
-    return np.max(np.sqrt(var / n) / (np.abs(mean) + floor), axis=1)
+    sample_var = np.maximum(total_sq / n - mean * mean, 0.0) * n / np.maximum(n - 1, 1)
+    return mean, sample_var / n
+
+
+def _relative_error(total, total_sq, count, floor):
+    """Worst-channel stderr / (mean + floor) per pixel."""
+    mean, var_of_mean = _mean_and_variance(total, total_sq, count)
+    return np.max(np.sqrt(var_of_mean) / (np.abs(mean) + floor), axis=1)
 
 
 _PROGRAMS: dict = {}  # compiled batch programs by argument structure, shapes and options (most recent few)
@@ -285,12 +292,10 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit
-    mean = np.where(one_pass[:, None], last / np.float32(options.spp),
-                    (total / np.maximum(count, 1)[:, None]).astype(np.float32)).astype(np.float32)
+    m64, variance = _mean_and_variance(total, total_sq, count)
+    mean = np.where(one_pass[:, None], last / np.float32(options.spp), m64.astype(np.float32)).astype(np.float32)
     mean[~done] = 0.0
-    n = np.maximum(count, 1)[:, None]
-    m64 = total / n
-    variance = (np.maximum(total_sq / n - m64 * m64, 0.0) / np.maximum(n - 1, 1)).astype(np.float32)
+    variance = variance.astype(np.float32)
     return RenderResult(mean.reshape(h, w, 3), done.reshape(h, w), compile_seconds, render_seconds, n_done, len(tiles),
                         interrupted, count.reshape(h, w), variance.reshape(h, w, 3), rounds)
 
