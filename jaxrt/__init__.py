@@ -15,6 +15,9 @@ from jaxrt.scene import (
     RenderSettings, Scene, SceneArrays, Sphere, SphereLight, compile_scene, load_scene,
 )
 from jaxrt.scene.default import default_scene
+from jaxrt.devices import bitwise_mode, configure_host
+from jaxrt.params import Parameter, parameter, parameter_paths
+from jaxrt.sweep import SweepResult, sweep
 
 __version__ = "0.1.0"
 
@@ -22,5 +25,6 @@ __all__ = [
     "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
-    "render_pixels", "render_tiles", "write_exr", "write_png",
+    "render_pixels", "render_tiles", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
+    "SweepResult", "sweep", "bitwise_mode", "configure_host",
 ]

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.camera import ThinLensCamera
+from jaxrt.devices import resolve_devices
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.options import GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, RenderOptions
 from jaxrt.sampling.keys import pixel_seed
@@ -168,24 +169,39 @@ def _relative_error(total, total_sq, count, floor):
     return np.max(np.sqrt(var_of_mean) / (np.abs(mean) + floor), axis=1)
 
 
-_PROGRAMS: dict = {}  # compiled batch programs by argument structure, shapes and options (most recent few)
+_PROGRAMS: dict = {}  # compiled programs by function, argument structure, shapes and options (most recent few)
 
 
-def _compiled_batch_program(scene, camera, key, options: RenderOptions):
-    """`pixel_moments` compiled ahead of time for one batch; a later render of a scene with the same
-    structure, array shapes and options reuses it (a sweep of parameter values compiles once)."""
-    options = dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program
-    ids = jnp.zeros(options.batch, jnp.int32)
-    first = jnp.zeros(options.batch, jnp.uint32)
-    args = (scene, camera, key, ids, first, jnp.uint32(0))
+def compile_program(name, fn, args, sharded: tuple, devices: list, extra_key=()):
+    """`fn(*args)` compiled ahead of time, cached by (name, argument structure and shapes, extra_key).
+
+    On several devices the arguments flagged in `sharded` are split along their first axis and
+    each device runs `fn` on its own share (`shard_map`): the very program one device runs on one
+    share, so the results are the same bits."""
     leaves, tree = jax.tree.flatten(args)
-    signature = (tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), options)
+    signature = (name, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), tuple(devices), extra_key)
     if signature not in _PROGRAMS:
-        fn = jax.jit(pixel_moments, static_argnums=(5, 7))
-        _PROGRAMS[signature] = fn.lower(scene, camera, key, ids, first, options.spp, jnp.uint32(0), options).compile()
+        if len(devices) > 1:
+            from jax.sharding import Mesh, PartitionSpec
+
+            mesh = Mesh(np.array(devices), ("shard",))
+            specs = tuple(PartitionSpec("shard") if s else PartitionSpec() for s in sharded)
+            fn = jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("shard"), check_vma=False)
+        _PROGRAMS[signature] = jax.jit(fn).lower(*args).compile()
         while len(_PROGRAMS) > 8:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
     return _PROGRAMS[signature]
+
+
+def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices: list):
+    """`pixel_moments` for one batch per device; a later render of a scene with the same structure,
+    array shapes and options reuses it (a sweep of parameter values compiles once)."""
+    options = dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program
+    n = options.batch * len(devices)
+    ids, first = jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.uint32)
+    fn = lambda s, c, k, i, f, n_points: pixel_moments(s, c, k, i, f, options.spp, n_points, options)
+    return compile_program("pixel_moments", fn, (scene, camera, key, ids, first, jnp.uint32(0)),
+                           (False, False, False, True, True, False), devices, options)
 
 
 def _dilate(mask):
@@ -198,7 +214,7 @@ def _dilate(mask):
 
 def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(), *,
                  adaptive: AdaptiveOptions | None = None, progress: bool = False,
-                 on_tile: Callable[[int, int], None] | None = None) -> RenderResult:
+                 on_tile: Callable[[int, int], None] | None = None, devices=None) -> RenderResult:
     """Render tile by tile on the host: one compile, a progress bar, and Ctrl-C keeps finished work.
 
     Compile time is measured apart (ahead-of-time `lower().compile()`; 0 when a program compiled for
@@ -206,11 +222,19 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     called after each tile of the first pass (tests use it to simulate an interrupt). With
     `adaptive`, refinement rounds follow (see `AdaptiveOptions`); the same compiled program runs
     them on compacted tiles of the pixels that need more samples.
+
+    `devices` (None: the default device; "all"; a count; or a list) splits each call into one batch
+    per device (`shard_map`); the image is the same bits on any number of devices.
     """
+    devices = resolve_devices(devices)
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
+    # one call = one batch per device; the last call is padded with empty batches
+    per_call = len(devices)
+    tiles = np.concatenate([tiles, np.full((-len(tiles) % per_call, options.batch), -1, np.int32)])
+    tiles = tiles.reshape(-1, per_call * options.batch)
     n_points = jnp.uint32(adaptive.max_spp if adaptive else options.spp)
     t0 = time.perf_counter()
-    compiled = _compiled_batch_program(scene, camera, key, options)
+    compiled = _compiled_batch_program(scene, camera, key, options, devices)
     compile_seconds = time.perf_counter() - t0
     n_pix = camera.width * camera.height
     total = np.zeros((n_pix, 3), np.float64)

@@ -1,0 +1,151 @@
+"""Parameter sweeps: many variants of one scene from one compiled program.
+
+``sweep(compiled, {"camera.focus_distance": np.linspace(2, 6, 16)}, key)`` renders 16 images.
+The program renders one batch of pixels for `chunk` variants per device (`jax.vmap` over the
+variant axis); the host loops over pixel batches and chunks of variants, so device memory does
+not grow with the sweep or the image. Several paths are zipped (equal counts) or, with
+``grid=True``, crossed. Paths are those of `jaxrt.params`.
+
+Every variant is rendered with the same key, so the sweep isolates the parameter's effect (common
+random numbers). Chunks always have `chunk` variants (the last is padded), so a variant's image
+does not depend on how many others the sweep has, nor on the device count. It equals the single
+render of that value bit for bit when FMA contraction is off (`jaxrt.devices`, on in the CLI);
+otherwise to within an ULP or so, since XLA fuses the vmapped program differently.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.devices import resolve_devices
+from jaxrt.errors import JaxrtError
+from jaxrt.options import RenderOptions
+from jaxrt.params import apply, parameter, prepare
+from jaxrt.render import compile_program, pixel_moments, tile_layout
+from jaxrt.scene.compile import CompiledScene
+
+
+@dataclass
+class SweepResult:
+    images: np.ndarray | None  # (K, H, W, 3) float32 (None with keep_images=False); unfinished variants are 0
+    values: dict  # path -> (K, *shape) float32, the value of each variant
+    done: np.ndarray  # (K,) bool
+    compile_seconds: float
+    render_seconds: float
+    interrupted: bool = False
+    devices: int = 1
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.done.all())
+
+
+def sweep_values(compiled: CompiledScene, params: Mapping, grid: bool = False) -> tuple[list, list]:
+    """Resolve the paths and give every variant's values: (parameters, [(K, *shape) arrays])."""
+    if not params:
+        raise JaxrtError("sweep: give at least one parameter path with its values")
+    resolved = [parameter(compiled, path) for path in params]
+    values = [p.values(v, f"sweep {p.path}") for p, v in zip(resolved, params.values())]
+    counts = [len(v) for v in values]
+    if grid:
+        index = np.meshgrid(*[np.arange(n) for n in counts], indexing="ij")
+        values = [v[i.ravel()] for v, i in zip(values, index)]
+    elif len(set(counts)) > 1:
+        raise JaxrtError("sweep: zipped parameters need the same number of values, got "
+                         + ", ".join(f"{p.path}: {n}" for p, n in zip(resolved, counts)) + " (or use grid=True / --grid)")
+    return resolved, values
+
+
+def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions = RenderOptions(), *, grid: bool = False,
+          chunk: int = 4, devices=None, progress: bool = False, keep_images: bool = True,
+          on_variant: Callable[[int, np.ndarray], None] | None = None) -> SweepResult:
+    """Render every variant of `params` ({path: values}); see the module docstring.
+
+    `on_variant(k, image)` is called as each variant finishes (the CLI writes its EXR then).
+    Ctrl-C stops after the current chunk; `done` says which variants are finished."""
+    if not isinstance(chunk, int) or chunk < 1:
+        raise JaxrtError(f"sweep: chunk must be an integer >= 1, got {chunk!r}")
+    if not keep_images and on_variant is None:
+        raise JaxrtError("sweep: keep_images=False needs on_variant to receive the images")
+    resolved, values = sweep_values(compiled, params, grid)
+    arrays, camera = prepare(compiled, resolved, values)
+    devices = resolve_devices(devices)
+    k_total = len(values[0])
+    per_call = chunk * len(devices)
+    n_calls = -(-k_total // per_call)
+    # pad with copies of the last variant so every call has the same shape (one program)
+    pick = np.minimum(np.arange(n_calls * per_call), k_total - 1).reshape(n_calls, per_call)
+    batches = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
+    n_pix = camera.width * camera.height
+
+    def program(a, c, k, ids, vals):
+        def one(v):
+            s, _ = pixel_moments(*apply(resolved, a, c, v), k, ids, 0, options.spp, options.spp, options)
+            return s / options.spp  # as `render_pixels`
+        return jax.vmap(one)(vals)
+
+    t0 = time.perf_counter()
+    first_vals = tuple(jnp.asarray(v[pick[0]]) for v in values)
+    ident = tuple((p.path, p.ident) for p in resolved)
+    compiled_fn = compile_program("sweep", program, (arrays, camera, key, jnp.asarray(batches[0]), first_vals),
+                                  (False, False, False, False, True), devices,
+                                  (ident, _program_options(options), chunk))
+    compile_seconds = time.perf_counter() - t0
+
+    images = np.zeros((k_total, n_pix, 3), np.float32) if keep_images else None
+    done = np.zeros(k_total, bool)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_calls * len(batches), unit="batch", desc="sweep", leave=False)
+    interrupted = False
+    t1 = time.perf_counter()
+    try:
+        for call in range(n_calls):
+            vals = tuple(jnp.asarray(v[pick[call]]) for v in values)
+            block = np.zeros((per_call, n_pix, 3), np.float32)
+            pending = None
+            for ids in batches:  # one batch in flight: the host's scatter overlaps the next batch
+                out = compiled_fn(arrays, camera, key, jnp.asarray(ids), vals)
+                if pending is not None:
+                    _scatter(block, *pending)
+                pending = (ids, out)
+                if bar is not None:
+                    bar.update(1)
+            _scatter(block, *pending)
+            for j, k in enumerate(pick[call]):
+                if call * per_call + j >= k_total:
+                    break  # padding
+                image = block[j].reshape(camera.height, camera.width, 3)
+                if images is not None:
+                    images[k] = block[j]
+                done[k] = True
+                if on_variant is not None:
+                    on_variant(int(k), image)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    if images is not None:
+        images = images.reshape(k_total, camera.height, camera.width, 3)
+    return SweepResult(images, {p.path: v for p, v in zip(resolved, values)}, done, compile_seconds,
+                       time.perf_counter() - t1, interrupted, len(devices))
+
+
+def _scatter(block, ids, out):
+    keep = ids >= 0
+    block[:, ids[keep]] = np.asarray(out)[:, keep]
+
+
+def _program_options(options: RenderOptions) -> RenderOptions:
+    import dataclasses
+
+    return dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program
