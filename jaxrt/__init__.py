@@ -17,7 +17,7 @@ from jaxrt.scene import (
 from jaxrt.scene.default import default_scene
 from jaxrt.devices import bitwise_mode, configure_host
 from jaxrt.params import Parameter, parameter, parameter_paths
-from jaxrt.sweep import SweepResult, sweep
+from jaxrt.sweep import SweepResult, sweep, sweep_values
 
 __version__ = "0.1.0"
 
@@ -26,5 +26,5 @@ __all__ = [
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
-    "SweepResult", "sweep", "bitwise_mode", "configure_host",
+    "SweepResult", "sweep", "sweep_values", "bitwise_mode", "configure_host",
 ]

@@ -23,32 +23,60 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--manifest", help="re-render exactly what this manifest (written beside every output) records")
     r.add_argument("-o", "--output", default="render.exr", help="output EXR path (default: render.exr); "
                    "a PNG preview is written beside it")
-    r.add_argument("--spp", type=int, help="samples per pixel (default: the scene's [render] spp)")
-    r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0); one seed gives one image bit for bit")
-    r.add_argument("--width", type=int, help="image width in pixels (default: the scene's camera)")
-    r.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
-    r.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
-    r.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
-    r.add_argument("--accel", choices=("bvh", "bvh_stack", "grid", "brute"),
-                   help="acceleration structure (default: the scene's, else bvh)")
-    r.add_argument("--bvh-split", choices=("sah", "midpoint", "median", "hierarchy"),
-                   help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
-    r.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
-    r.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
-    r.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
-    r.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
-    r.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
-    r.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
-    r.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")
-    r.add_argument("--adaptive-error", type=float, help="adaptive sampling: target relative error of a pixel "
-                   "(0 = off, the default); pixels get --spp samples first, then more up to --max-spp")
-    r.add_argument("--max-spp", type=int, help="adaptive sampling: most samples per pixel (default 64)")
-    r.add_argument("--aperture", type=float, help="thin lens radius in world units (0 = pinhole)")
-    r.add_argument("--focus-distance", type=float, help="distance of the plane in focus along the view direction")
+    _add_scene_options(r)
+    _add_host_options(r)
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w = sub.add_parser("sweep", help="render variants of a scene from one compiled program: one EXR per variant "
+                       "and a contact sheet")
+    w.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
+    w.add_argument("--param", action="append", required=True, metavar="PATH=START:STOP:COUNT",
+                   help="a parameter and its values, e.g. camera.focus_distance=2:6:16 or "
+                   "lights[0].position=0,4,2:4,4,2:5 (vectors as x,y,z), or PATH=v1,v2,... for a scalar list; "
+                   "repeat to zip several (equal counts) or see --grid")
+    w.add_argument("--grid", action="store_true", help="cross the parameters instead of zipping them")
+    w.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
+    w.add_argument("--chunk", type=int, default=4, help="variants per device per call (default 4): device memory "
+                   "grows with it, not with the sweep")
+    _add_scene_options(w)
+    _add_host_options(w)
+    w.add_argument("--exposure", type=float, default=0.0, help="contact sheet exposure in stops (default 0)")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def _add_scene_options(p) -> None:
+    """Settings shared by render and sweep: they override the scene file's tables."""
+    p.add_argument("--spp", type=int, help="samples per pixel (default: the scene's [render] spp)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0); one seed gives one image bit for bit")
+    p.add_argument("--width", type=int, help="image width in pixels (default: the scene's camera)")
+    p.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
+    p.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
+    p.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
+    p.add_argument("--accel", choices=("bvh", "bvh_stack", "grid", "brute"),
+                   help="acceleration structure (default: the scene's, else bvh)")
+    p.add_argument("--bvh-split", choices=("sah", "midpoint", "median", "hierarchy"),
+                   help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
+    p.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
+    p.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
+    p.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
+    p.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
+    p.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
+    p.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
+    p.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")
+    p.add_argument("--adaptive-error", type=float, help="adaptive sampling: target relative error of a pixel "
+                   "(0 = off, the default); pixels get --spp samples first, then more up to --max-spp")
+    p.add_argument("--max-spp", type=int, help="adaptive sampling: most samples per pixel (default 64)")
+    p.add_argument("--aperture", type=float, help="thin lens radius in world units (0 = pinhole)")
+    p.add_argument("--focus-distance", type=float, help="distance of the plane in focus along the view direction")
+
+
+def _add_host_options(p) -> None:
+    p.add_argument("--devices", type=int, help="host devices to split the work over (default: one per CPU core); "
+                   "the image is the same bits on any count")
+    p.add_argument("--fma", action="store_true", help="allow FMA contraction (about 2%% faster; a sweep then "
+                   "matches single renders only to an ULP or so, see jaxrt.devices)")
 
 
 def _positive(name, value):
@@ -56,6 +84,26 @@ def _positive(name, value):
 
     if value is not None and value < 1:
         raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
+
+
+def _with_overrides(scene, args):
+    """Command-line settings, validated like the scene file's tables and named "command line"."""
+    import jaxrt
+
+    overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
+                                                "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
+                                                "glossy_samples", "adaptive_error", "max_spp") if getattr(args, k) is not None}
+    if overrides:
+        scene = scene.replace(render=jaxrt.RenderSettings.from_dict(
+            {**{k: getattr(scene.render, k) for k in scene.render._SPEC}, **overrides}, "command line"))
+    lens = {k: getattr(args, k) for k in ("aperture", "focus_distance") if getattr(args, k) is not None}
+    if lens:
+        cam_fields = {k: getattr(scene.camera, k) for k in scene.camera._SPEC}
+        if "aperture" in lens:
+            cam_fields.update(f_number=None, focal_length=None)
+        scene = scene.replace(camera=jaxrt.Camera.from_dict({k: v for k, v in {**cam_fields, **lens}.items() if v is not None},
+                                                            "command line"))
+    return scene
 
 
 def _render(args) -> int:
@@ -89,25 +137,13 @@ def _render(args) -> int:
                   file=sys.stderr)
     else:
         scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
-    # command-line settings are validated like the scene file's tables, and named "command line"
-    overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
-                                                "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
-                                                "glossy_samples", "adaptive_error", "max_spp") if getattr(args, k) is not None}
-    if overrides:
-        scene = scene.replace(render=jaxrt.RenderSettings.from_dict(
-            {**{k: getattr(scene.render, k) for k in scene.render._SPEC}, **overrides}, "command line"))
-    lens = {k: getattr(args, k) for k in ("aperture", "focus_distance") if getattr(args, k) is not None}
-    if lens:
-        cam_fields = {k: getattr(scene.camera, k) for k in scene.camera._SPEC}
-        if "aperture" in lens:
-            cam_fields.update(f_number=None, focal_length=None)
-        scene = scene.replace(camera=jaxrt.Camera.from_dict({k: v for k, v in {**cam_fields, **lens}.items() if v is not None},
-                                                            "command line"))
+    scene = _with_overrides(scene, args)
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
     options, adaptive = jaxrt.options_from_settings(scene.render)
     cam = compiled.camera
     key = jax.random.key(args.seed)
-    result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress)
+    result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress,
+                                devices="all")
     attributes = {
         "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
         "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_partial": int(not result.complete),
@@ -142,13 +178,156 @@ def _render(args) -> int:
     return 0
 
 
+def parse_values(text: str, where: str):
+    """``START:STOP:COUNT`` (endpoints included; vectors as ``x,y,z``) or a list ``v1,v2,...`` of scalars."""
+    import numpy as np
+
+    from jaxrt.errors import JaxrtError
+
+    try:
+        parts = text.split(":")
+        if len(parts) == 1:
+            return np.array([float(v) for v in parts[0].split(",")])
+        if len(parts) == 3:
+            start = np.array([float(v) for v in parts[0].split(",")])
+            stop = np.array([float(v) for v in parts[1].split(",")])
+            count = int(parts[2])
+            if start.shape != stop.shape or count < 1:
+                raise ValueError
+            values = np.linspace(start, stop, count)
+            return values[:, 0] if start.shape == (1,) else values
+    except ValueError:
+        pass
+    raise JaxrtError(f"{where}: expected START:STOP:COUNT (START and STOP numbers or x,y,z vectors of one length, "
+                     f"COUNT >= 1) or v1,v2,... , got {text!r}")
+
+
+def contact_sheet(images, labels, exposure: float = 0.0, columns: int | None = None):
+    """The variants tonemapped side by side, each with its label underneath (uint8 RGB)."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    from jaxrt.io.image import tonemap_srgb
+
+    scale = max(1, -(-128 // images.shape[2]))  # small renders are enlarged (nearest) so labels fit
+    images = images.repeat(scale, axis=1).repeat(scale, axis=2)
+    k, h, w = images.shape[:3]
+    columns = columns or int(np.ceil(np.sqrt(k)))
+    rows = -(-k // columns)
+    label_h = 14
+    sheet = Image.new("RGB", (columns * w, rows * (h + label_h)), (24, 24, 24))
+    draw = ImageDraw.Draw(sheet)
+    for i in range(k):
+        x, y = (i % columns) * w, (i // columns) * (h + label_h)
+        sheet.paste(Image.fromarray(tonemap_srgb(images[i], exposure), "RGB"), (x, y))
+        draw.text((x + 2, y + h + 1), labels[i], fill=(230, 230, 230))
+    return np.asarray(sheet)
+
+
+def _sweep(args) -> int:
+    import jax
+    import numpy as np
+    from PIL import Image
+
+    import jaxrt
+    from jaxrt.errors import JaxrtError
+    from jaxrt.io.image import _atomic_write
+    from jaxrt.manifest import make_manifest, write_manifest
+
+    for name in ("width", "height", "chunk"):
+        _positive(name, getattr(args, name))
+    if args.adaptive_error:
+        raise JaxrtError("--adaptive-error: sweeps render a fixed --spp per variant (adaptive sampling would give "
+                         "each variant different samples)")
+    params = {}
+    for item in args.param:
+        path, sep, text = item.partition("=")
+        if not sep or not path:
+            raise JaxrtError(f"--param: expected PATH=VALUES, got {item!r}")
+        params[path.strip()] = parse_values(text, f"--param {path.strip()}")
+    scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
+    scene = _with_overrides(scene, args)
+    compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
+    options, _ = jaxrt.options_from_settings(scene.render)
+    resolved, values = jaxrt.sweep_values(compiled, params, args.grid)  # errors before any folder is made
+    out = args.output
+    os.makedirs(out, exist_ok=True)
+    k_total = len(values[0])
+    digits = max(3, len(str(k_total - 1)))
+    name = lambda k: os.path.join(out, f"variant_{k:0{digits}d}.exr")
+    label = lambda k: f"{k}: " + " | ".join(_fmt(v[k]) for v in values)  # values in the order of --param
+
+    def write(k, image):  # as each variant finishes: an interrupted sweep keeps the finished ones
+        attrs = {"jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
+                 "jaxrt_spp": options.spp, "jaxrt_variant": k, "jaxrt_values": label(k)}
+        jaxrt.write_exr(name(k), image, attributes=attrs)
+        kept[k] = image
+
+    kept = {}
+    result = jaxrt.sweep(compiled, params, jax.random.key(args.seed), options, grid=args.grid, chunk=args.chunk,
+                         devices="all", progress=not args.no_progress, keep_images=False, on_variant=write)
+    done = sorted(kept)
+    sheet_path = os.path.join(out, "contact_sheet.png")
+    if done:
+        sheet = contact_sheet(np.stack([kept[k] for k in done]), [label(k) for k in done], args.exposure)
+        _atomic_write(sheet_path, lambda tmp: Image.fromarray(sheet, "RGB").save(tmp, format="PNG"))
+    manifest_path = os.path.join(out, "sweep.json")
+    write_manifest(manifest_path, make_manifest(
+        scene, args.scene, seed=args.seed, width=compiled.camera.width, height=compiled.camera.height,
+        outputs={"exr": [os.path.abspath(name(k)) for k in done], "contact_sheet": os.path.abspath(sheet_path)},
+        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
+               "render_seconds": result.render_seconds},
+        extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
+                         "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
+               "accel": compiled.arrays.accel.__class__.__name__, "complete": result.complete,
+               "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices}))
+    if result.interrupted:
+        print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "
+              f"{manifest_path} to {out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print(f"{k_total} variants {compiled.camera.width}x{compiled.camera.height}, {options.spp} spp on "
+          f"{result.devices} device(s): compile {result.compile_seconds:.2f} s, render {result.render_seconds:.2f} s "
+          f"-> {out}/variant_*.exr, contact_sheet.png, sweep.json")
+    return 0
+
+
+def _fmt(v) -> str:
+    import numpy as np
+
+    v = np.atleast_1d(v)
+    return ",".join(f"{x:.4g}" for x in v)
+
+
+def _configure_host(args) -> None:
+    """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have."""
+    from jaxrt.devices import backend_started, configure_host
+
+    fma = args.fma
+    if getattr(args, "manifest", None):
+        from jaxrt.manifest import read_manifest
+
+        fma = read_manifest(args.manifest).get("fma_contraction", fma)  # re-render as it was made
+    devices = args.devices if args.devices is not None else (os.cpu_count() or 1)
+    if backend_started():
+        try:
+            configure_host(devices, bitwise=not fma)
+        except RuntimeError:
+            print("jaxrt: warning: JAX has already started in this process; device count and FMA mode unchanged",
+                  file=sys.stderr)
+        return
+    configure_host(devices, bitwise=not fma)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from jaxrt.errors import JaxrtError
 
     try:
+        _configure_host(args)
         if args.command == "render":
             return _render(args)
+        if args.command == "sweep":
+            return _sweep(args)
     except JaxrtError as e:
         print(f"jaxrt: error: {e}", file=sys.stderr)
         return EXIT_INPUT_ERROR

@@ -15,6 +15,7 @@ import json
 import os
 import platform
 
+from jaxrt.devices import bitwise_mode
 from jaxrt.errors import JaxrtError
 from jaxrt.io.image import _atomic_write
 
@@ -54,6 +55,7 @@ def make_manifest(scene, scene_path: str | None, *, seed: int, width: int, heigh
         "versions": {"jaxrt": jaxrt.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
                      "python": platform.python_version()},
         "devices": [str(d) for d in jax.devices()],
+        "fma_contraction": not bitwise_mode(),  # see jaxrt.devices: the bits depend on it
         "outputs": outputs,
         "times": times,
         **(extra or {}),
