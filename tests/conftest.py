@@ -1,8 +1,12 @@
 import os
 
-import jax
-import numpy as np
-import pytest
+# Two host devices for the sharding tests (must be set before JAX starts its backend); everything
+# else runs on the default device as before.
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # Strict JAX in tests: implicit rank promotion hides shape bugs.
 jax.config.update("jax_numpy_rank_promotion", "raise")
