@@ -49,7 +49,9 @@ def _setup():
 
 def ways(record):
     jax, jaxrt, c, opts, focus = _setup()
-    import jaxrt.render as render_module
+    import importlib
+
+    render_module = importlib.import_module("jaxrt.render")  # (jaxrt.render is also the function)
 
     key = jax.random.key(0)
     p = jaxrt.parameter(c, "camera.focus_distance")
