@@ -143,7 +143,7 @@ def _render(args) -> int:
     cam = compiled.camera
     key = jax.random.key(args.seed)
     result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress,
-                                devices="all")
+                                devices=args.devices or "all")
     attributes = {
         "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
         "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_partial": int(not result.complete),
@@ -265,7 +265,7 @@ def _sweep(args) -> int:
 
     kept = {}
     result = jaxrt.sweep(compiled, params, jax.random.key(args.seed), options, grid=args.grid, chunk=args.chunk,
-                         devices="all", progress=not args.no_progress, keep_images=False, on_variant=write)
+                         devices=args.devices or "all", progress=not args.no_progress, keep_images=False, on_variant=write)
     done = sorted(kept)
     sheet_path = os.path.join(out, "contact_sheet.png")
     if done:

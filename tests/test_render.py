@@ -217,9 +217,12 @@ def test_interrupt_keeps_finished_tiles(materials_scene, key):
     assert (part.image[~part.done] == 0).all()
 
 
-def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("devices", [1, 2])
+def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys, devices):
     import jaxrt.cli
 
+    if devices > jax.local_device_count():
+        pytest.skip("needs two host devices (tests/conftest.py forces them)")
     real = jaxrt.render_tiles
 
     def interrupted(*args, **kw):
@@ -231,12 +234,15 @@ def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(jaxrt, "render_tiles", interrupted)
     out = tmp_path / "part.exr"
     code = jaxrt.cli.main(["render", os.path.join(REPO, "scenes", "hall_of_mirrors.toml"), "-o", str(out),
-                           "--width", "32", "--height", "32", "--tile-size", "16", "--no-progress"])
+                           "--width", "32", "--height", "32", "--tile-size", "16", "--no-progress",
+                           "--devices", str(devices)])
     assert code == 130
     image, header = jaxrt.read_exr(str(out))
-    # a batch of 256 pixels is one 16 x 16 tile: the first is written, the rest are 0
-    assert header["jaxrt_partial"] == "1" and header["jaxrt_tiles_done"] == "1/4"
-    assert (image[:16, :16] > 0).all() and (image[16:, :] == 0).all() and (image[:16, 16:] == 0).all()
+    # a batch of 256 pixels is one 16 x 16 tile and a call takes one per device: the first call's
+    # tiles are written, the rest are 0
+    assert header["jaxrt_partial"] == "1" and header["jaxrt_tiles_done"] == f"1/{4 // devices}"
+    width = 16 * devices
+    assert (image[:16, :width] > 0).all() and (image[16:, :] == 0).all() and (image[:16, width:] == 0).all()
     assert (tmp_path / "part.png").exists()
     assert "interrupted" in capsys.readouterr().err
 
