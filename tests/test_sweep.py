@@ -174,3 +174,15 @@ def test_cli_sweep_writes_every_variant_a_contact_sheet_and_a_manifest(tmp_path)
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "geometry" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "no").exists()
+
+
+def test_cli_value_syntax():
+    from jaxrt.cli import parse_values
+
+    np.testing.assert_allclose(parse_values("2:6:5", "x"), [2, 3, 4, 5, 6])
+    np.testing.assert_allclose(parse_values("0,1,2:4,1,2:3", "x"), [[0, 1, 2], [2, 1, 2], [4, 1, 2]])
+    np.testing.assert_allclose(parse_values("0.1,0.5,2", "x"), [0.1, 0.5, 2])
+    np.testing.assert_allclose(parse_values("3:3:1", "x"), [3])
+    for bad in ("2:6", "2:6:0", "a:b:3", "0,1:2:3", "1:2:3:4", ""):
+        with pytest.raises(jaxrt.JaxrtError, match="--param p: expected START:STOP:COUNT"):
+            parse_values(bad, "--param p")
