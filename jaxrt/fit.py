@@ -1,0 +1,190 @@
+"""Recover camera parameters (focus distance and aperture by default) from a target image.
+
+``fit_focus(compiled, target, key=key)``:
+
+1. **Multi-start.** A grid of starting points (log-spaced within `bounds`) is rendered as one
+   sweep (`jaxrt.sweep`, one compiled program), and the one closest to the target is kept: a far
+   initial guess does not trap the local solver.
+2. **Levenberg-Marquardt** (optimistix) on the per-pixel residuals, with forward-mode Jacobians
+   through the whole renderer (the traversal finds each hit, a loop-free re-evaluation carries
+   the derivatives). Positive parameters are fitted as logarithms, so steps are relative and
+   they stay positive. The key is fixed during the fit (common random numbers): the objective
+   is a smooth function of the parameters, not a new noise draw at every step.
+3. **Derivative-free fallback.** Where the Jacobian carries no information about a parameter
+   (e.g. the focus distance of a pinhole image) or the solver fails, Nelder-Mead on the same
+   objective takes over.
+
+The result has the fitted values, standard errors from the Gauss-Newton covariance
+``s^2 (J^T J)^-1`` with ``s^2`` = residual variance (they measure how well the image pins the
+parameters down, not the renderer's bias), the steps taken, and the fitted render.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from jaxrt.errors import JaxrtError
+from jaxrt.options import RenderOptions
+from jaxrt.params import apply, parameter, prepare
+from jaxrt.render import render
+from jaxrt.scene.compile import CompiledScene
+from jaxrt.sweep import sweep
+
+POSITIVE = ("camera.focus_distance", "camera.aperture", "camera.fov")
+DEFAULT_PARAMS = ("camera.focus_distance", "camera.aperture")
+
+
+@dataclass
+class FitResult:
+    values: dict  # path -> fitted value
+    stderr: dict  # path -> standard error (nan where the image does not determine it)
+    start: dict  # path -> the start the local solver used (best of the multi-start grid)
+    rmse: float  # per-pixel-channel residual at the fit
+    method: str  # "levenberg-marquardt" or "nelder-mead"
+    steps: int
+    seconds: float
+    image: np.ndarray  # the render at the fitted values
+    history: list  # (step, rmse, {path: value}) per solver step
+
+
+def _check_target(target, camera, where: str) -> np.ndarray:
+    t = np.asarray(target, np.float32)
+    if t.ndim != 3 or t.shape[2] != 3:
+        raise JaxrtError(f"{where}: expected an (H, W, 3) image, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise JaxrtError(f"{where}: the target has non-finite pixels")
+    return t
+
+
+def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None, params=DEFAULT_PARAMS,
+              bounds: dict | None = None, options: RenderOptions = RenderOptions(spp=4), multistart: int = 5,
+              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-6, verbose: bool = True) -> FitResult:
+    """Fit `params` (parameter paths, see `jaxrt.params`) so that the render matches `target`
+    ((H, W, 3) linear radiance at the camera's resolution; compile the scene at that size).
+
+    `init` {path: value} defaults to the scene's values; `bounds` {path: (lo, hi)} to
+    (init / 4, init * 4) (an aperture of 0 starts the bounds at 0.01). `multistart` starting
+    values per parameter (their grid is rendered as one sweep; 1 = start at `init`)."""
+    t0 = time.perf_counter()
+    camera = compiled.camera
+    target = _check_target(target, camera, "fit target")
+    if target.shape[:2] != (camera.height, camera.width):
+        raise JaxrtError(f"fit target: the image is {target.shape[1]}x{target.shape[0]} but the camera renders "
+                         f"{camera.width}x{camera.height}; compile the scene at the target's size")
+    resolved = [parameter(compiled, p) for p in params]
+    if any(p.shape for p in resolved):
+        raise JaxrtError("fit_focus fits scalar parameters (focus distance, aperture, field of view)")
+    init = {p.path: float((init or {}).get(p.path, p.get(compiled.arrays, compiled.camera))) for p in resolved}
+    bounds = {p.path: _bounds(p.path, init[p.path], (bounds or {}).get(p.path)) for p in resolved}
+    positive = [p.path in POSITIVE for p in resolved]
+
+    # a lens (and whatever else the values need) is compiled whatever value the fit visits
+    hi_values = [np.array([bounds[p.path][1]], np.float32) for p in resolved]
+    arrays, cam = prepare(compiled, resolved, hi_values)
+    compiled_fit = dataclasses.replace(compiled, arrays=arrays, camera=cam)
+    options = dataclasses.replace(options, tile_size=min(options.tile_size, max(camera.width, camera.height)))
+
+    to_y = lambda v: np.array([np.log(x) if pos else x for x, pos in zip(v, positive)], np.float32)
+    from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
+    target_j = jnp.asarray(target)
+
+    def residuals(y, _):
+        a, c = apply(resolved, arrays, cam, from_y(y))
+        return (render(a, c, key, options) - target_j).ravel()
+
+    # 1. multi-start: the grid of starts as one sweep
+    start = [init[p.path] for p in resolved]
+    if multistart > 1:
+        axes = [np.exp(np.linspace(np.log(lo), np.log(hi), multistart)) if pos else np.linspace(lo, hi, multistart)
+                for (lo, hi), pos in zip((bounds[p.path] for p in resolved), positive)]
+        grid = {p.path: a for p, a in zip(resolved, axes)}
+        swept = sweep(compiled_fit, grid, key, options, grid=True)
+        errors = np.mean((swept.images - target[None]) ** 2, axis=(1, 2, 3))
+        best = int(np.argmin(errors))
+        start = [float(swept.values[p.path][best]) for p in resolved]
+        if verbose:
+            print(f"multi-start: {len(errors)} starts, best {_fmt(resolved, start)} (rmse {np.sqrt(errors[best]):.4g})")
+
+    history = []
+    n_res = target.size
+
+    def record(step, loss, y):
+        values = [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
+        rmse = float(np.sqrt(2 * loss / n_res))
+        history.append((int(step), rmse, {p.path: v for p, v in zip(resolved, values)}))
+        if verbose:
+            print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(resolved, values)}", flush=True)
+
+    def printer(**kw):
+        jax.debug.callback(record, kw["num_steps"][1], kw["loss_this_step"][1], kw["y"][1])
+
+    # 2. Levenberg-Marquardt with forward-mode Jacobians
+    y0 = jnp.asarray(to_y(start))
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=printer)
+    # (the solver state holds a jaxpr, which jit cannot return: keep what is needed)
+    summary = lambda sol: (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
+    solve = jax.jit(lambda y: summary(optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)))
+    y, converged, steps = solve(y0)
+    y = np.asarray(y)
+    jac = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, None)))(jnp.asarray(y)))
+    method, steps = "levenberg-marquardt", int(steps)
+    informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+    if not informative.all() or not bool(converged):
+        # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
+        why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
+            if not informative.all() else "Levenberg-Marquardt did not converge"
+        if verbose:
+            print(f"derivative-free fallback (Nelder-Mead): {why}")
+        loss = lambda y, args: 0.5 * jnp.sum(residuals(y, args) ** 2)
+        nm = optx.NelderMead(rtol=rtol, atol=atol)
+        y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y0)
+        y = np.asarray(y)
+        record(steps, float(jax.jit(loss)(jnp.asarray(y), None)), y)
+        jac = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, None)))(jnp.asarray(y)))
+        method, steps = "nelder-mead", int(steps)
+
+    r = np.asarray(jax.jit(lambda y: residuals(y, None))(jnp.asarray(y)))
+    values = [float(np.exp(v)) if pos else float(v) for v, pos in zip(y, positive)]
+    stderr = _stderr(jac, r, y, positive)
+    a, c = apply(resolved, arrays, cam, from_y(jnp.asarray(y)))
+    image = np.asarray(jax.jit(render, static_argnums=3)(a, c, key, options))
+    return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
+                     {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
+                     time.perf_counter() - t0, image, history)
+
+
+def _bounds(path, value, given):
+    if given is not None:
+        lo, hi = float(given[0]), float(given[1])
+        if not (lo < hi) or (path in POSITIVE and lo <= 0):
+            raise JaxrtError(f"fit bounds for {path}: expected lo < hi{' and lo > 0' if path in POSITIVE else ''}, "
+                             f"got {given!r}")
+        return lo, hi
+    if path in POSITIVE:
+        base = value if value > 0 else 0.04
+        return base / 4, base * 4
+    return value - 1.0, value + 1.0
+
+
+def _stderr(jac, r, y, positive):
+    """Gauss-Newton standard errors, mapped from log space for positive parameters."""
+    n, p = jac.shape
+    s2 = float(r @ r) / max(n - p, 1)
+    jtj = jac.T.astype(np.float64) @ jac.astype(np.float64)
+    try:
+        cov = s2 * np.linalg.inv(jtj)
+        se_y = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except np.linalg.LinAlgError:
+        se_y = np.full(p, np.nan)
+    return [float(np.exp(v) * s) if pos else float(s) for v, s, pos in zip(y, se_y, positive)]
+
+
+def _fmt(resolved, values) -> str:
+    return "  ".join(f"{p.path.split('.')[-1]} {v:.5g}" for p, v in zip(resolved, values))
