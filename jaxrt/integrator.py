@@ -33,6 +33,7 @@ from jaxrt.sampling.hashing import combine
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import concentric_disk, sample_phong_direction, to_world, uniform_cone
+from jaxrt.textures import texture_color
 from jaxrt.scene.compile import AREA_LIGHT_KINDS, SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
@@ -69,6 +70,7 @@ class Surface(NamedTuple):
     n_shade: jnp.ndarray  # unit shading normal, on the same side as n_geom
     entering: jnp.ndarray  # the ray hit the front (outside) of the surface
     material: jnp.ndarray
+    uv: jnp.ndarray = None  # texture coordinates (only computed when the scene has textures)
 
 
 def _at_time(start_rows, end_rows, k, time, moving: bool):
@@ -85,6 +87,8 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     hit = prim >= 0
     zero3 = jnp.zeros(3, jnp.float32)
     p, n_g, n_s, mat = zero3, zero3 + jnp.array([0, 0, 1.0]), zero3 + jnp.array([0, 0, 1.0]), jnp.int32(0)
+    textured = bool(feats.texture_kinds)
+    uv = jnp.zeros(2, jnp.float32)
     if feats.has_triangles:
         k = jnp.clip(prim, 0, scene.triangles.shape[0] - 1)
         v = _at_time(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
@@ -96,6 +100,9 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         n_s = normalize(b0 * vn[0] + b1 * vn[1] + b2 * vn[2])
         n_s = jnp.where(jnp.dot(n_s, n_g) < 0, -n_s, n_s)
         mat = scene.triangle_material[k]
+        if textured:
+            c = scene.triangle_uv[k].reshape(3, 2)
+            uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
     if feats.has_spheres:
         k = jnp.clip(prim - n_tri, 0, scene.spheres.shape[0] - 1)
         sph = _at_time(scene.spheres, scene.spheres_end, k, time, feats.has_motion)
@@ -106,9 +113,13 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         n_g = jnp.where(is_sph, n_sph, n_g)
         n_s = jnp.where(is_sph, n_sph, n_s)
         mat = jnp.where(is_sph, scene.sphere_material[k], mat)
+        if textured:  # longitude, latitude
+            uv_s = jnp.stack([0.5 + jnp.arctan2(n_sph[2], n_sph[0]) / (2 * jnp.pi),
+                              0.5 + jnp.arcsin(jnp.clip(n_sph[1], -1.0, 1.0)) / jnp.pi])
+            uv = jnp.where(is_sph, uv_s, uv)
     entering = jnp.dot(d, n_g) < 0
     flip = jnp.where(entering, 1.0, -1.0)
-    return Surface(hit, p, n_g * flip, n_s * flip, entering, mat)
+    return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv)
 
 
 def sample_area_light(kinds: tuple, row, kind, x, u):
@@ -165,6 +176,10 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
     """Radiance reflected (diffuse + Phong highlight) from point lights and area lights."""
     feats, m = scene.features, scene.materials
     kd, ks, exponent = m.diffuse[material], m.specular[material], m.exponent[material]
+    if feats.texture_kinds:
+        tex = m.texture[material]
+        color = texture_color(feats.texture_kinds, scene.texture_rows, scene.images, scene.image_size, tex, s.uv)
+        kd = jnp.where(tex >= 0, kd * color, kd)
     needs = s.hit & ((jnp.max(kd) > 0) | (jnp.max(ks) > 0))
     total = jnp.zeros(3, jnp.float32)
     if feats.has_point_lights:

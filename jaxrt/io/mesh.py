@@ -32,6 +32,17 @@ def load_mesh(path: str, where: str) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
+def load_mesh_uvs(path: str, n_vertices: int) -> np.ndarray | None:
+    """Per-vertex texture coordinates `(V, 2)` of a mesh file, or None if it has none."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh", process=False)
+    uv = getattr(getattr(mesh, "visual", None), "uv", None)
+    if uv is None or len(uv) != n_vertices:
+        return None
+    return np.asarray(uv, np.float64)
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals (unit; zero-area fans fall back to +z)."""
     tri = vertices[faces]

@@ -20,6 +20,7 @@ from jaxrt.accel import AbstractAccel, build_accel, pack_primitives
 from jaxrt.camera import ThinLensCamera
 from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight
 from jaxrt.scene.flatten import FlatScene, flatten
+from jaxrt.textures import TEXTURE_KINDS, pack_textures
 
 AREA_LIGHT_KINDS = ("quad", "disk", "sphere")
 
@@ -37,6 +38,7 @@ class Features:
     has_glossy: bool = False
     has_motion: bool = False
     area_light_kinds: tuple = ()  # which of AREA_LIGHT_KINDS the scene has
+    texture_kinds: tuple = ()  # which of textures.TEXTURE_KINDS its materials use
 
     @property
     def has_area_lights(self) -> bool:
@@ -54,6 +56,7 @@ class Materials(eqx.Module):
     transmission: jax.Array  # (M, 3)
     ior: jax.Array  # (M,)
     emission: jax.Array  # (M, 3)
+    texture: jax.Array = None  # (M,) int32 index into SceneArrays.texture_rows, -1 for none
 
 
 class SceneArrays(eqx.Module):
@@ -75,7 +78,11 @@ class SceneArrays(eqx.Module):
     area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
     area_light_radiance: jax.Array  # (A, 3)
     background: jax.Array  # (3,)
-    features: Features = eqx.field(static=True)
+    triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners
+    texture_rows: jax.Array = None  # (X, textures.ROW)
+    images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
+    image_size: jax.Array = None  # (I, 2) rows, columns of each
+    features: Features = eqx.field(static=True, default=None)
 
 
 @dataclass(frozen=True)
@@ -142,8 +149,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     structure = build_accel(name, prims._replace(hierarchy=flat.hierarchy), **accel_params)
     mats = list(flat.materials)
     arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))
+    tex_names, tex_rows, images, image_size = pack_textures(scene.textures, scene.source)
+    tex_index = np.array([tex_names.index(m.texture) if m.texture is not None else -1 for m in mats], np.int32)
     materials = Materials(arr("diffuse"), arr("specular"), arr("exponent", ()), arr("mirror"), arr("glossy"),
-                          arr("transmission"), arr("ior", ()), arr("emission"))
+                          arr("transmission"), arr("ior", ()), arr("emission"), jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
     area_rows, area_kinds, area_radiance = area_light_rows(scene.lights)
     used = set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
@@ -158,6 +167,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         has_glossy=any(max(m.glossy) > 0 for m in used_mats),
         has_motion=moving,
         area_light_kinds=tuple(k for i, k in enumerate(AREA_LIGHT_KINDS) if i in set(area_kinds.tolist())),
+        texture_kinds=tuple(k for k in TEXTURE_KINDS if any(m.texture is not None and scene.textures[m.texture].type == k
+                                                            for m in used_mats)),
     )
     static_end = lambda a, shape: a if moving else np.zeros(shape, np.float32)
     f32 = np.float32
@@ -178,6 +189,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         area_light_kind=_nonempty(area_kinds, (1,)),
         area_light_radiance=_nonempty(area_radiance, (1, 3)),
         background=jnp.asarray(scene.background, jnp.float32),
+        triangle_uv=_nonempty(flat.triangle_uv.reshape(-1, 6).astype(f32), (1, 6)),
+        texture_rows=jnp.asarray(tex_rows),
+        images=jnp.asarray(images),
+        image_size=jnp.asarray(image_size),
         features=features,
     )
     return CompiledScene(arrays, make_camera(scene, width, height), scene, time.perf_counter() - start)

@@ -147,6 +147,7 @@ class Material(_Validated):
       exponent -> infinity. It reflects what the rays see (emitters and area lights included).
     * ``transmission`` and ``ior``: dielectric; Fresnel-weighted reflected and refracted rays.
     * ``emission``: emitted radiance, seen by camera and secondary rays.
+    * ``texture``: name of a texture in ``[textures]``; it multiplies ``diffuse`` at the hit's (u, v).
     """
 
     diffuse: tuple = (0.8, 0.8, 0.8)
@@ -157,8 +158,10 @@ class Material(_Validated):
     ior: float = 1.5
     emission: tuple = (0.0, 0.0, 0.0)
     glossy: tuple = (0.0, 0.0, 0.0)
+    texture: str | None = None
 
     _SPEC: ClassVar = dict(
+        texture=v.optional(v.string),
         diffuse=v.color, specular=v.color,
         exponent=lambda x, w: v.number(x, w, minimum=0.0),
         mirror=v.color, transmission=v.color, glossy=v.color,
@@ -176,6 +179,44 @@ class Material(_Validated):
     @property
     def is_dielectric(self) -> bool:
         return any(t > 0 for t in self.transmission)
+
+
+TEXTURE_TYPES = ("checker", "sine", "image")
+
+
+@dataclass(frozen=True)
+class Texture(_Validated):
+    """A color over surface coordinates (u, v), repeated with period 1 after scaling by `scale`.
+
+    * ``checker``: squares of `color_a` and `color_b`, `frequency` per unit of (u, v); the edges
+      are blended over `smoothness` (a fraction of a square, 0 = sharp), so that derivatives see
+      them move.
+    * ``sine``: ``color_a + (color_b - color_a) * (0.5 + 0.5 sin(2 pi f u) sin(2 pi f v))``.
+    * ``image``: the pixels of `file` (PNG: sRGB, decoded to linear; EXR: linear), bilinear
+      filtering, v up (row 0 of the image is v = 1).
+
+    Quads have (u, v) along ``edge_u`` and ``edge_v`` in [0, 1]; spheres longitude / latitude;
+    meshes the file's texture coordinates (or ``uvs`` given inline).
+    """
+
+    type: str = "checker"
+    color_a: tuple = (0.9, 0.9, 0.9)
+    color_b: tuple = (0.1, 0.1, 0.1)
+    frequency: float = 8.0
+    smoothness: float = 0.1
+    scale: tuple = (1.0, 1.0)
+    file: str | None = None
+
+    _SPEC: ClassVar = dict(
+        type=v.choice(TEXTURE_TYPES), color_a=v.color, color_b=v.color,
+        frequency=lambda x, w: v.number(x, w, positive=True),
+        smoothness=lambda x, w: v.number(x, w, minimum=0.0, maximum=1.0),
+        scale=lambda x, w: v.vector(2)(x, w), file=v.optional(v.string),
+    )
+
+    def _check(self, where):
+        if (self.type == "image") != (self.file is not None):
+            raise SceneError(where, "an image texture needs `file`, and only image textures take one")
 
 
 @dataclass(frozen=True)
@@ -314,15 +355,19 @@ class MeshAsset(_Validated):
     file: str | None = None
     vertices: tuple | None = None
     faces: tuple | None = None
+    uvs: tuple | None = None  # per vertex (u, v), with `vertices`; files bring their own
     smooth: bool = False
     _SPEC: ClassVar = dict(file=v.optional(v.string), vertices=v.optional(lambda x, w: _rows(x, w, 3, float)),
-                           faces=v.optional(lambda x, w: _rows(x, w, 3, int)), smooth=v.boolean)
+                           faces=v.optional(lambda x, w: _rows(x, w, 3, int)),
+                           uvs=v.optional(lambda x, w: _rows(x, w, 2, float)), smooth=v.boolean)
 
     def _check(self, where):
         if (self.file is None) == (self.vertices is None):
             raise SceneError(where, "give exactly one of `file` or `vertices` (with `faces`)")
         if (self.vertices is None) != (self.faces is None):
             raise SceneError(where, "`vertices` and `faces` go together")
+        if self.uvs is not None and (self.vertices is None or len(self.uvs) != len(self.vertices)):
+            raise SceneError(f"{where}.uvs", "give one (u, v) per vertex, with `vertices`")
         if self.faces is not None:
             n = len(self.vertices)
             for i, f in enumerate(self.faces):
@@ -471,6 +516,7 @@ class Scene(_Validated):
     background: tuple = (0.0, 0.0, 0.0)
     materials: dict = field(default_factory=dict)
     meshes: dict = field(default_factory=dict)
+    textures: dict = field(default_factory=dict)
     lights: tuple = ()
     shapes: tuple = ()
     source: str = "<python>"
@@ -481,6 +527,7 @@ class Scene(_Validated):
         background=v.color,
         materials=_table_of(Material),
         meshes=_table_of(MeshAsset),
+        textures=_table_of(Texture),
         lights=_lights,
         shapes=_shapes,
     )
@@ -493,6 +540,10 @@ class Scene(_Validated):
     def _check(self, where):
         if not self.shapes:
             raise SceneError(f"{where}: shapes", "the scene is empty; add at least one shape")
+        for name, m in self.materials.items():
+            if m.texture is not None and m.texture not in self.textures:
+                raise SceneError(f"{where}: materials.{name}.texture",
+                                 f"no texture named {m.texture!r}; defined: {sorted(self.textures) or 'none'}")
 
         def walk(shapes, path, inherited):
             for i, s in enumerate(shapes):

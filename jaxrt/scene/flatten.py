@@ -14,7 +14,7 @@ import numpy as np
 
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
-from jaxrt.io.mesh import load_mesh, vertex_normals
+from jaxrt.io.mesh import load_mesh, load_mesh_uvs, vertex_normals
 from jaxrt.scene.description import DiskLight, Group, Material, MeshInstance, Quad, QuadLight, Scene, Sphere, SphereLight
 
 DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
@@ -32,6 +32,7 @@ class FlatScene:
     triangles_end: np.ndarray  # (T, 3, 3) vertices at time 1 (equal to `triangles` where static)
     triangle_normals_end: np.ndarray
     spheres_end: np.ndarray  # (S, 4)
+    triangle_uv: np.ndarray = None  # (T, 3, 2) texture coordinates at the corners (0 where a mesh has none)
 
     @property
     def moving(self) -> bool:
@@ -72,6 +73,7 @@ def flatten(scene: Scene) -> FlatScene:
     materials = [scene.materials[n] for n in names]
     tris, tri_n, tri_m, sph, sph_m = [], [], [], [], []
     tris_end, tri_n_end, sph_end = [], [], []
+    tri_uv = []
     cache = {}
 
     def mesh_data(name, where):
@@ -79,9 +81,11 @@ def flatten(scene: Scene) -> FlatScene:
             asset = scene.meshes[name]
             if asset.file is not None:
                 v, f = load_mesh(asset.file, f"{scene.source}: meshes.{name}.file")
+                uv = load_mesh_uvs(asset.file, len(v))
             else:
                 v, f = np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64)
-            cache[name] = (v, f, vertex_normals(v, f) if asset.smooth else None)
+                uv = None if asset.uvs is None else np.asarray(asset.uvs, np.float64)
+            cache[name] = (v, f, vertex_normals(v, f) if asset.smooth else None, uv)
         return cache[name]
 
     n_tris = [0]
@@ -95,8 +99,9 @@ def flatten(scene: Scene) -> FlatScene:
             return t, np.repeat(fn[:, None, :], 3, axis=1)
         return t, tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
 
-    def add_triangles(v, f, vn, m, m_end, mat_id):
+    def add_triangles(v, f, vn, m, m_end, mat_id, uv=None):
         start = n_tris[0]
+        tri_uv.append(np.zeros((len(f), 3, 2)) if uv is None else uv[f])
         n_tris[0] += len(f)
         for out, out_n, matrix in ((tris, tri_n, m), (tris_end, tri_n_end, m_end)):
             t, n = world_triangles(v, f, vn, matrix)
@@ -129,10 +134,14 @@ def flatten(scene: Scene) -> FlatScene:
             elif isinstance(s, Quad):
                 c, u, w = (np.asarray(x, np.float64) for x in (s.corner, s.edge_u, s.edge_v))
                 v = np.stack([c, c + u, c + u + w, c + w])
-                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, m_end, index[mat]))
+                quad_uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, m_end, index[mat], quad_uv))
             elif isinstance(s, MeshInstance):
-                v, f, vn = mesh_data(s.mesh, f"{scene.source}: {p}.mesh")
-                nodes.append(add_triangles(v, f, vn, m, m_end, index[mat]))
+                v, f, vn, uv = mesh_data(s.mesh, f"{scene.source}: {p}.mesh")
+                if uv is None and scene.materials[mat].texture is not None:
+                    raise SceneError(f"{scene.source}: {p}.mesh", f"material {mat!r} has a texture but mesh {s.mesh!r} "
+                                     "has no texture coordinates (OBJ `vt`, or `uvs` inline)")
+                nodes.append(add_triangles(v, f, vn, m, m_end, index[mat], uv))
             else:  # pragma: no cover - the description only makes the four types
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
         return nodes
@@ -179,6 +188,7 @@ def flatten(scene: Scene) -> FlatScene:
         triangles_end=cat(tris_end, (0, 3, 3), np.float64),
         triangle_normals_end=cat(tri_n_end, (0, 3, 3), np.float64),
         spheres_end=np.asarray(sph_end, np.float64).reshape(-1, 4),
+        triangle_uv=cat(tri_uv, (0, 3, 2), np.float64),
     )
     for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres),
                       ("triangle vertices at transform_end", flat.triangles_end), ("spheres at transform_end", flat.spheres_end)):

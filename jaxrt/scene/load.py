@@ -8,7 +8,7 @@ import tomllib
 from jaxrt.errors import SceneError
 from jaxrt.scene.description import Scene
 
-TOP_LEVEL_KEYS = ("camera", "render", "background", "materials", "meshes", "lights", "shapes")
+TOP_LEVEL_KEYS = ("camera", "render", "background", "materials", "meshes", "textures", "lights", "shapes")
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -32,16 +32,24 @@ def scene_from_dict(data: dict, source: str) -> Scene:
     unknown = sorted(set(data) - set(TOP_LEVEL_KEYS))
     if unknown:
         raise SceneError(f"{source}: {unknown[0]}", f"unknown key; expected one of {', '.join(TOP_LEVEL_KEYS)}")
-    meshes = data.get("meshes", {})
-    if isinstance(meshes, dict):
-        base = os.path.dirname(os.path.abspath(source))
+    base = os.path.dirname(os.path.abspath(source))
+
+    def with_files(table: str, what: str):
+        """Table entries with `file` made relative to the scene file's folder, and checked to exist."""
+        entries = data.get(table, {})
+        if not isinstance(entries, dict):
+            return entries
         resolved = {}
-        for name, m in meshes.items():
+        for name, m in entries.items():
             if isinstance(m, dict) and isinstance(m.get("file"), str):
                 m = dict(m, file=os.path.normpath(os.path.join(base, os.path.expanduser(m["file"]))))
                 if not os.path.isfile(m["file"]):
-                    raise SceneError(f"{source}: meshes.{name}.file", f"mesh file not found: {m['file']}")
+                    raise SceneError(f"{source}: {table}.{name}.file", f"{what} file not found: {m['file']}")
             resolved[name] = m
-        meshes = resolved
+        return resolved
+
+    meshes = with_files("meshes", "mesh")
     kwargs = {k: data[k] for k in TOP_LEVEL_KEYS if k in data and k != "meshes"}
+    if "textures" in data:
+        kwargs["textures"] = with_files("textures", "texture")
     return Scene(meshes=meshes, source=source, **kwargs)
