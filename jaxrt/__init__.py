@@ -12,12 +12,13 @@ from jaxrt.options import RenderOptions
 from jaxrt.render import AdaptiveOptions, RenderResult, options_from_settings, render, render_pixels, render_tiles
 from jaxrt.scene import (
     Camera, CompiledScene, DiskLight, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight,
-    RenderSettings, Scene, SceneArrays, Sphere, SphereLight, compile_scene, load_scene,
+    RenderSettings, Scene, SceneArrays, Sphere, SphereLight, Texture, compile_scene, load_scene,
 )
 from jaxrt.scene.default import default_scene
 from jaxrt.devices import bitwise_mode, configure_host
 from jaxrt.params import Parameter, parameter, parameter_paths
 from jaxrt.sweep import SweepResult, sweep, sweep_values
+from jaxrt.fit import FitResult, fit_focus
 
 __version__ = "0.1.0"
 
@@ -26,5 +27,5 @@ __all__ = [
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
-    "SweepResult", "sweep", "sweep_values", "bitwise_mode", "configure_host",
+    "SweepResult", "sweep", "sweep_values", "FitResult", "fit_focus", "Texture", "bitwise_mode", "configure_host",
 ]

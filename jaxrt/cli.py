@@ -43,6 +43,22 @@ def _parser() -> argparse.ArgumentParser:
     _add_host_options(w)
     w.add_argument("--exposure", type=float, default=0.0, help="contact sheet exposure in stops (default 0)")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    f = sub.add_parser("fit", help="recover camera focus parameters from a target image (Levenberg-Marquardt, "
+                       "forward-mode derivatives)")
+    f.add_argument("scene", help="scene file (.toml) the target shows")
+    f.add_argument("target", help="target image: EXR (linear) or PNG (sRGB); the fit renders at its size")
+    f.add_argument("--params", default="camera.focus_distance,camera.aperture",
+                   help="comma-separated parameters to fit (default: focus distance and aperture; camera.fov too)")
+    f.add_argument("--init", action="append", default=[], metavar="PATH=VALUE",
+                   help="starting value (default: the scene's); repeat per parameter")
+    f.add_argument("--bounds", action="append", default=[], metavar="PATH=LO:HI",
+                   help="range of the multi-start grid (default: init / 4 .. init * 4)")
+    f.add_argument("--multistart", type=int, default=5, help="starts per parameter, rendered as one sweep (default 5)")
+    f.add_argument("--max-steps", type=int, default=40, help="most Levenberg-Marquardt steps (default 40)")
+    f.add_argument("-o", "--output", default="fit.exr", help="the render at the fitted values (EXR; a JSON "
+                   "of the result goes beside it)")
+    _add_scene_options(f)
+    _add_host_options(f)
     return p
 
 
@@ -291,6 +307,59 @@ def _sweep(args) -> int:
     return 0
 
 
+def _fit(args) -> int:
+    import json
+
+    import jax
+    import numpy as np
+
+    import jaxrt
+    from jaxrt.errors import JaxrtError
+    from jaxrt.io.image import _atomic_write
+    from jaxrt.textures import _read_image
+
+    for name in ("multistart", "max_steps"):
+        _positive(name.replace("_", "-"), getattr(args, name))
+    if not args.output.lower().endswith(".exr"):
+        raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {args.output!r}")
+    target = _read_image(args.target, "target")
+    scene = _with_overrides(jaxrt.load_scene(args.scene), args)
+    compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
+    options, _ = jaxrt.options_from_settings(scene.render)
+    params = [p.strip() for p in args.params.split(",") if p.strip()]
+
+    def pairs(items, flag, parse):
+        out = {}
+        for item in items:
+            path, sep, text = item.partition("=")
+            if not sep or path.strip() not in params:
+                raise JaxrtError(f"{flag}: expected PATH=VALUE with PATH one of {', '.join(params)}, got {item!r}")
+            try:
+                out[path.strip()] = parse(text)
+            except ValueError:
+                raise JaxrtError(f"{flag} {path.strip()}: cannot read {text!r}") from None
+        return out
+
+    init = pairs(args.init, "--init", float)
+    bounds = pairs(args.bounds, "--bounds", lambda t: tuple(float(x) for x in t.split(":")))
+    result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
+                             options=options, multistart=args.multistart, max_steps=args.max_steps)
+    jaxrt.write_exr(args.output, result.image, attributes={"jaxrt_fit": json.dumps(result.values)})
+    record = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target), "seed": args.seed,
+              "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,
+              "method": result.method, "steps": result.steps, "seconds": result.seconds,
+              "history": [{"step": s, "rmse": r, "values": v} for s, r, v in result.history]}
+    path = os.path.splitext(args.output)[0] + ".json"
+    _atomic_write(path, lambda tmp: open(tmp, "w").write(json.dumps(record, indent=2)))
+    print(f"fit ({result.method}, {result.steps} steps, {result.seconds:.1f} s, rmse {result.rmse:.3g}):")
+    for p in params:
+        se = result.stderr[p]
+        print(f"  {p} = {result.values[p]:.6g} +- {se:.2g}" if np.isfinite(se) else
+              f"  {p} = {result.values[p]:.6g} (not determined by the image)")
+    print(f"-> {args.output} and {path}")
+    return 0
+
+
 def _fmt(v) -> str:
     import numpy as np
 
@@ -328,6 +397,8 @@ def main(argv=None) -> int:
             return _render(args)
         if args.command == "sweep":
             return _sweep(args)
+        if args.command == "fit":
+            return _fit(args)
     except JaxrtError as e:
         print(f"jaxrt: error: {e}", file=sys.stderr)
         return EXIT_INPUT_ERROR

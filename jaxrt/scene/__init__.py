@@ -3,11 +3,11 @@
 from jaxrt.scene.compile import CompiledScene, Features, SceneArrays, compile_scene
 from jaxrt.scene.description import (
     Camera, DiskLight, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight, RenderSettings, Scene,
-    Sphere, SphereLight,
+    Sphere, SphereLight, Texture,
 )
 from jaxrt.scene.load import load_scene
 
 __all__ = [
-    "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
+    "DiskLight", "QuadLight", "SphereLight", "Texture", "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
     "Quad", "RenderSettings", "Scene", "SceneArrays", "Sphere", "compile_scene", "load_scene",
 ]

@@ -1,0 +1,196 @@
+"""Textures against numpy references and a closed form; fitting focus parameters back from renders."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt.render import DIM_FILM
+from jaxrt.sampling.samplers import sample_2d
+from jaxrt.textures import TEXTURE_KINDS, pack_textures, texture_color
+
+from conftest import REPO
+from test_render import np_camera_ray
+
+TEXTURED = os.path.join(REPO, "scenes", "textured_focus.toml")
+
+
+def _np_texture(t: jaxrt.Texture, u, v, image=None):
+    a, b = np.asarray(t.color_a), np.asarray(t.color_b)
+    u, v = u * t.scale[0], v * t.scale[1]
+    if t.type == "image":
+        h, w = image.shape[:2]
+        x = (u % 1.0) * w - 0.5
+        y = (1.0 - v % 1.0) * h - 0.5
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        px = lambda yy, xx: image[yy % h, xx % w]
+        return (px(y0, x0) * (1 - fx) * (1 - fy) + px(y0, x0 + 1) * fx * (1 - fy)
+                + px(y0 + 1, x0) * (1 - fx) * fy + px(y0 + 1, x0 + 1) * fx * fy)
+    if t.type == "sine":
+        c = 0.5 + 0.5 * np.sin(2 * np.pi * t.frequency * u) * np.sin(2 * np.pi * t.frequency * v)
+    else:
+        def square(x):  # +1 within a quarter period of the integers, -1 elsewhere; linear ramps at the edges
+            dist = np.abs((x % 1.0) - 0.5) - 0.25  # > 0 on the +1 squares; the ramp spans +-smoothness/4
+            if t.smoothness == 0:
+                return np.where(dist >= 0, 1.0, -1.0)
+            return np.clip(dist * 4 / t.smoothness, -1, 1)
+        c = 0.5 - 0.5 * square(t.frequency * u) * square(t.frequency * v)
+    return a + (b - a) * c[:, None]
+
+
+def test_every_texture_kind_matches_its_numpy_reference(tmp_path, rng):
+    from PIL import Image
+
+    pixels = rng.integers(0, 256, (5, 7, 3)).astype(np.uint8)
+    Image.fromarray(pixels).save(tmp_path / "t.png")
+    linear = (pixels / 255.0)
+    linear = np.where(linear <= 0.04045, linear / 12.92, ((linear + 0.055) / 1.055) ** 2.4)
+    textures = {
+        "sharp": jaxrt.Texture(type="checker", frequency=3.0, smoothness=0.0),
+        "soft": jaxrt.Texture(type="checker", frequency=2.0, smoothness=0.4, scale=(2.0, 0.5)),
+        "sine": jaxrt.Texture(type="sine", frequency=1.5, color_a=(1, 0, 0), color_b=(0, 0, 1)),
+        "image": jaxrt.Texture(type="image", file=str(tmp_path / "t.png"), scale=(1.0, 2.0)),
+    }
+    names, rows, images, sizes = (jnp.asarray(x) if i else x for i, x in enumerate(pack_textures(textures, "test")))
+    uv = rng.uniform(-1.5, 2.5, (4000, 2)).astype(np.float32)
+    fn = jax.jit(jax.vmap(lambda k, uv: texture_color(TEXTURE_KINDS, rows, images, sizes, k, uv), in_axes=(None, 0)))
+    for k, name in enumerate(names):
+        got = np.asarray(fn(k, uv))
+        want = _np_texture(textures[name], uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64), linear)
+        if name == "sharp":  # exactly on an edge float32 and float64 may disagree
+            fu, fv = (3.0 * uv.astype(np.float64)) % 1.0, None
+            away = np.all(np.abs(np.abs(fu - 0.5) - 0.25) > 1e-4, axis=1)
+            np.testing.assert_allclose(got[away], want[away], atol=1e-5)
+        else:
+            np.testing.assert_allclose(got, want, atol=2e-5)
+
+
+def _textured_quad_scene(material_texture="waves", mesh=False, uvs=True):
+    base = jaxrt.load_scene(os.path.join(REPO, "scenes", "quad_point_light.toml"))
+    corner, eu, ev = np.array([-1.0, 0.0, 1.0]), np.array([2.0, 0.0, 0.0]), np.array([0.0, 0.0, -2.0])
+    textures = {"waves": jaxrt.Texture(type="sine", frequency=2.0, color_a=(0.2, 0.2, 0.2), color_b=(1.0, 1.0, 1.0))}
+    materials = {"grey": jaxrt.Material(diffuse=0.5, texture=material_texture)}
+    if not mesh:
+        return base.replace(textures=textures, materials=materials)
+    verts = np.stack([corner, corner + eu, corner + eu + ev, corner + ev])
+    asset = jaxrt.MeshAsset(vertices=verts.tolist(), faces=[[0, 1, 2], [0, 2, 3]],
+                            uvs=[[0, 0], [1, 0], [1, 1], [0, 1]] if uvs else None)
+    return base.replace(textures=textures, materials=materials, meshes={"q": asset},
+                        shapes=(jaxrt.MeshInstance(mesh="q", material="grey"),))
+
+
+def test_textured_quad_matches_the_closed_form_and_a_mesh_with_uvs_renders_the_same(key):
+    """L = albedo * tex(u, v) / pi * I cos / r^2 at the renderer's film samples; (u, v) along the edges."""
+    spp = 2
+    opts = jaxrt.RenderOptions(spp=spp, tile_size=8, batch=64)
+    scene = _textured_quad_scene()
+    c = jaxrt.compile_scene(scene, width=16, height=16)
+    assert c.arrays.features.texture_kinds == ("sine",)
+    img = jaxrt.render_tiles(c.arrays, c.camera, key, opts).image
+    cam = dataclasses.replace(scene.camera, width=16, height=16)
+    pid = np.arange(256)
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_2d("sobol", key, p, s, spp, jnp.uint32(DIM_FILM)))(
+        jnp.arange(spp, dtype=jnp.uint32)))(pid))
+    o, d = np_camera_ray(cam, (pid % 16)[:, None] + u[..., 0], (pid // 16)[:, None] + u[..., 1])
+    p = o + (-o[1] / d[..., 1])[..., None] * d
+    inside = (np.abs(p[..., 0]) <= 1) & (np.abs(p[..., 2]) <= 1)
+    tu, tv = (p[..., 0] + 1) / 2, (1 - p[..., 2]) / 2
+    tex = _np_texture(scene.textures["waves"], tu.ravel(), tv.ravel())[:, 0].reshape(tu.shape)
+    to_l = np.asarray(scene.lights[0].position) - p
+    r2 = np.sum(to_l**2, -1)
+    exact = np.where(inside, 0.5 * tex / np.pi * scene.lights[0].intensity[0] * to_l[..., 1] / np.sqrt(r2) / r2, 0)
+    exact = exact.mean(1).reshape(16, 16)
+    interior = exact > 0.05 * exact.max()
+    np.testing.assert_allclose(img[..., 0][interior], exact[interior], rtol=1e-3)
+    assert exact.std() > 0.2 * exact.mean()  # the texture is visible, not a constant
+    m = jaxrt.compile_scene(_textured_quad_scene(mesh=True), width=16, height=16)
+    np.testing.assert_allclose(jaxrt.render_tiles(m.arrays, m.camera, key, opts).image, img, rtol=1e-6, atol=1e-7)
+
+
+def test_texture_errors_name_the_key(tmp_path):
+    with pytest.raises(jaxrt.SceneError, match=r"materials.grey.texture.*no texture named 'nope'"):
+        _textured_quad_scene(material_texture="nope")
+    with pytest.raises(jaxrt.SceneError, match=r"shapes\[0\].mesh.*no texture coordinates"):
+        jaxrt.compile_scene(_textured_quad_scene(mesh=True, uvs=False))
+    with pytest.raises(jaxrt.SceneError, match="needs `file`"):
+        jaxrt.Texture.from_dict({"type": "image"}, "t")
+    bad = tmp_path / "s.toml"
+    bad.write_text(open(TEXTURED).read().replace('type = "sine"', 'type = "image"\nfile = "missing.png"'))
+    with pytest.raises(jaxrt.SceneError, match=r"textures.waves.file.*not found"):
+        jaxrt.load_scene(str(bad))
+
+
+FIT_OPTS = jaxrt.RenderOptions(spp=4, tile_size=8, batch=64)
+
+
+def _target(c, key, focus, aperture):
+    pf, pa = jaxrt.parameter(c, "camera.focus_distance"), jaxrt.parameter(c, "camera.aperture")
+    a, cam = pa.set(*pf.set(c.arrays, c.camera, jnp.float32(focus)), jnp.float32(aperture))
+    return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, FIT_OPTS))
+
+
+def test_fit_recovers_focus_distance_and_aperture_from_a_far_start():
+    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=48, height=36)
+    key = jax.random.key(3)
+    target = _target(c, key, 2.6, 0.15)
+    result = jaxrt.fit_focus(c, target, key=key, options=FIT_OPTS, verbose=False)  # starts at the scene's 3.5, 0.08
+    assert result.method == "levenberg-marquardt"
+    np.testing.assert_allclose(result.values["camera.focus_distance"], 2.6, rtol=1e-3)
+    np.testing.assert_allclose(result.values["camera.aperture"], 0.15, rtol=1e-3)
+    assert all(np.isfinite(s) and s < 1e-2 for s in result.stderr.values())
+    assert result.rmse < 1e-4 and result.history[-1][1] < result.history[0][1]
+    assert result.image.shape == (36, 48, 3)
+
+
+def test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative():
+    """A pinhole image does not depend on the focus distance: no Jacobian, Nelder-Mead, no error bar."""
+    scene = jaxrt.load_scene(TEXTURED)
+    scene = scene.replace(camera=dataclasses.replace(scene.camera, aperture=0.0))
+    c = jaxrt.compile_scene(scene, width=16, height=12)
+    key = jax.random.key(0)
+    target = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, FIT_OPTS))
+    result = jaxrt.fit_focus(c, target, key=key, params=("camera.focus_distance",), options=FIT_OPTS, multistart=1,
+                             max_steps=5, verbose=False)
+    assert result.method == "nelder-mead"
+    assert not np.isfinite(result.stderr["camera.focus_distance"])
+    assert result.rmse < 1e-6
+
+
+def test_fit_refuses_bad_input():
+    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=16, height=12)
+    key = jax.random.key(0)
+    with pytest.raises(jaxrt.JaxrtError, match="compile the scene at the target's size"):
+        jaxrt.fit_focus(c, np.zeros((10, 10, 3)), key=key)
+    with pytest.raises(jaxrt.JaxrtError, match=r"expected an \(H, W, 3\) image"):
+        jaxrt.fit_focus(c, np.zeros((12, 16)), key=key)
+    with pytest.raises(jaxrt.JaxrtError, match="lo < hi"):
+        jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, bounds={"camera.aperture": (0.2, 0.1)})
+    with pytest.raises(jaxrt.JaxrtError, match="scalar parameters"):
+        jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, params=("camera.position",))
+
+
+def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path):
+    target = tmp_path / "target.exr"
+    common = ["--width", "24", "--height", "18", "--spp", "2", "--seed", "5"]
+    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", TEXTURED, "-o", str(target), "--focus-distance",
+                        "2.8", "--aperture", "0.12", "--no-progress", *common], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "fit.exr"
+    fit = [sys.executable, "-m", "jaxrt.cli", "fit", TEXTURED, str(target), "--spp", "2", "--seed", "5",
+           "--init", "camera.focus_distance=3.3", "--multistart", "1", "-o", str(out)]
+    r = subprocess.run(fit, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "step" in r.stdout and "camera.focus_distance = 2.8" in r.stdout and "+-" in r.stdout
+    record = json.loads((tmp_path / "fit.json").read_text())
+    assert abs(record["values"]["camera.aperture"] - 0.12) < 1e-3 and record["history"]
+    assert jaxrt.read_exr(str(out))[0].shape == (18, 24, 3)
+    bad = subprocess.run(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--init" in bad.stderr and "Traceback" not in bad.stderr
