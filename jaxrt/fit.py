@@ -65,13 +65,18 @@ def _check_target(target, camera, where: str) -> np.ndarray:
 
 def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None, params=DEFAULT_PARAMS,
               bounds: dict | None = None, options: RenderOptions = RenderOptions(spp=4), multistart: int = 5,
-              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-6, verbose: bool = True) -> FitResult:
+              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-6, pool: int = 1,
+              verbose: bool = True) -> FitResult:
     """Fit `params` (parameter paths, see `jaxrt.params`) so that the render matches `target`
     ((H, W, 3) linear radiance at the camera's resolution; compile the scene at that size).
 
     `init` {path: value} defaults to the scene's values; `bounds` {path: (lo, hi)} to
     (init / 4, init * 4) (an aperture of 0 starts the bounds at 0.01). `multistart` starting
-    values per parameter (their grid is rendered as one sweep; 1 = start at `init`)."""
+    values per parameter (their grid is rendered as one sweep; 1 = start at `init`). `pool` > 1
+    compares pool x pool block means instead of pixels: against a target rendered with other
+    samples, it averages away noise that otherwise biases the fit (toward less blur)."""
+    if not isinstance(pool, int) or pool < 1:
+        raise JaxrtError(f"fit pool: expected an integer >= 1, got {pool!r}")
     t0 = time.perf_counter()
     camera = compiled.camera
     target = _check_target(target, camera, "fit target")
@@ -93,11 +98,12 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     to_y = lambda v: np.array([np.log(x) if pos else x for x, pos in zip(v, positive)], np.float32)
     from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
-    target_j = jnp.asarray(target)
+    pooled = lambda im: _pool(im, pool)
+    target_j = pooled(jnp.asarray(target))
 
     def residuals(y, _):
         a, c = apply(resolved, arrays, cam, from_y(y))
-        return (render(a, c, key, options) - target_j).ravel()
+        return (pooled(render(a, c, key, options)) - target_j).ravel()
 
     # 1. multi-start: the grid of starts as one sweep
     start = [init[p.path] for p in resolved]
@@ -106,14 +112,14 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
                 for (lo, hi), pos in zip((bounds[p.path] for p in resolved), positive)]
         grid = {p.path: a for p, a in zip(resolved, axes)}
         swept = sweep(compiled_fit, grid, key, options, grid=True)
-        errors = np.mean((swept.images - target[None]) ** 2, axis=(1, 2, 3))
+        errors = np.array([float(jnp.mean((pooled(jnp.asarray(im)) - target_j) ** 2)) for im in swept.images])
         best = int(np.argmin(errors))
         start = [float(swept.values[p.path][best]) for p in resolved]
         if verbose:
             print(f"multi-start: {len(errors)} starts, best {_fmt(resolved, start)} (rmse {np.sqrt(errors[best]):.4g})")
 
     history = []
-    n_res = target.size
+    n_res = int(target_j.size)
 
     def record(step, loss, y):
         values = [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
@@ -158,6 +164,14 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
                      time.perf_counter() - t0, image, history)
+
+
+def _pool(image, k: int):
+    """Means of k x k blocks (the image cropped to a multiple of k)."""
+    if k == 1:
+        return image
+    h, w = image.shape[0] // k * k, image.shape[1] // k * k
+    return image[:h, :w].reshape(h // k, k, w // k, k, 3).mean(axis=(1, 3))
 
 
 def _bounds(path, value, given):
