@@ -88,3 +88,20 @@ def best_of(fn, repeats: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return min(times)
+
+
+def record_or_replot(name: str, replot: bool, fill) -> dict:
+    """The results record: read back from results/NAME.json with `replot`, else a fresh machine
+    record that `fill(record)` completes, written atomically."""
+    if replot:
+        with open(os.path.join(RESULTS, f"{name}.json")) as f:
+            return json.load(f)
+    record = machine_record()
+    fill(record)
+    write_results(name, record)
+    return record
+
+
+def save_figure(fig, path: str) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)

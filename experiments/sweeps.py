@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from experiments.common import RESULTS, machine_record, write_results  # noqa: E402
+from experiments.common import RESULTS, record_or_replot, save_figure  # noqa: E402
 
 SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "distributed.toml")
 SIZE, SPP, K = 64, 4, 16
@@ -132,8 +132,7 @@ def plot(record, path):
     ax2.set_xlabel("variants in the sweep")
     ax2.set_ylabel("peak RSS (MB)")
     ax2.set_title("memory as the sweep grows (2 devices)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def main():
@@ -143,15 +142,13 @@ def main():
     args = ap.parse_args()
     if args.rss_child:
         return _peak_rss_child(args.rss_child)
-    out = os.path.join(RESULTS, "sweeps.json")
-    if args.replot:
-        record = json.load(open(out))
-    else:
-        record = machine_record()
+
+    def fill(record):
         record.update(scene="scenes/distributed.toml", size=SIZE, spp=SPP, variants=K)
         ways(record)
         memory(record)
-        write_results("sweeps", record)
+
+    record = record_or_replot("sweeps", args.replot, fill)
     plot(record, os.path.join(RESULTS, "sweeps.png"))
 
 

@@ -52,9 +52,11 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--init", action="append", default=[], metavar="PATH=VALUE",
                    help="starting value (default: the scene's); repeat per parameter")
     f.add_argument("--bounds", action="append", default=[], metavar="PATH=LO:HI",
-                   help="range of the multi-start grid (default: init / 4 .. init * 4)")
+                   help="range of the multi-start grid (default: init / 3 .. init * 3)")
     f.add_argument("--multistart", type=int, default=5, help="starts per parameter, rendered as one sweep (default 5)")
     f.add_argument("--max-steps", type=int, default=40, help="most Levenberg-Marquardt steps (default 40)")
+    f.add_argument("--pool", type=int, default=1, help="compare means of POOL x POOL pixel blocks (default 1): 2 "
+                   "averages away a target's own noise (measured: less bias), at the cost of detail")
     f.add_argument("-o", "--output", default="fit.exr", help="the render at the fitted values (EXR; a JSON "
                    "of the result goes beside it)")
     _add_scene_options(f)
@@ -318,7 +320,7 @@ def _fit(args) -> int:
     from jaxrt.io.image import _atomic_write
     from jaxrt.textures import _read_image
 
-    for name in ("multistart", "max_steps"):
+    for name in ("multistart", "max_steps", "pool"):
         _positive(name.replace("_", "-"), getattr(args, name))
     if not args.output.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {args.output!r}")
@@ -343,7 +345,8 @@ def _fit(args) -> int:
     init = pairs(args.init, "--init", float)
     bounds = pairs(args.bounds, "--bounds", lambda t: tuple(float(x) for x in t.split(":")))
     result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
-                             options=options, multistart=args.multistart, max_steps=args.max_steps)
+                             options=options, multistart=args.multistart, max_steps=args.max_steps,
+                             pool=args.pool)
     jaxrt.write_exr(args.output, result.image, attributes={"jaxrt_fit": json.dumps(result.values)})
     record = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target), "seed": args.seed,
               "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,

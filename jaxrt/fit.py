@@ -71,7 +71,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     ((H, W, 3) linear radiance at the camera's resolution; compile the scene at that size).
 
     `init` {path: value} defaults to the scene's values; `bounds` {path: (lo, hi)} to
-    (init / 4, init * 4) (an aperture of 0 starts the bounds at 0.01). `multistart` starting
+    (init / 3, init * 3) (an aperture of 0 uses 0.04 as init for the bounds). `multistart` starting
     values per parameter (their grid is rendered as one sweep; 1 = start at `init`). `pool` > 1
     compares pool x pool block means instead of pixels: against a target rendered with other
     samples, it averages away noise that otherwise biases the fit (toward less blur)."""
@@ -148,11 +148,13 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
             if not informative.all() else "Levenberg-Marquardt did not converge"
         if verbose:
             print(f"derivative-free fallback (Nelder-Mead): {why}")
-        loss = lambda y, args: 0.5 * jnp.sum(residuals(y, args) ** 2)
+        loss = jax.jit(lambda y, args: 0.5 * jnp.sum(residuals(y, args) ** 2))
+        # from wherever is better: the start, or where Levenberg-Marquardt stopped
+        y_nm = jnp.asarray(y) if float(loss(jnp.asarray(y), None)) < float(loss(y0, None)) else y0
         nm = optx.NelderMead(rtol=rtol, atol=atol)
-        y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y0)
+        y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y_nm)
         y = np.asarray(y)
-        record(steps, float(jax.jit(loss)(jnp.asarray(y), None)), y)
+        record(steps, float(loss(jnp.asarray(y), None)), y)
         jac = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, None)))(jnp.asarray(y)))
         method, steps = "nelder-mead", int(steps)
 
@@ -183,7 +185,7 @@ def _bounds(path, value, given):
         return lo, hi
     if path in POSITIVE:
         base = value if value > 0 else 0.04
-        return base / 4, base * 4
+        return base / 3, base * 3  # with 5 starts: x1/3, x0.58, x1, x1.7, x3 (a start off by 2x does not land on the truth)
     return value - 1.0, value + 1.0
 
 

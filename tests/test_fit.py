@@ -131,10 +131,10 @@ def test_texture_errors_name_the_key(tmp_path):
 FIT_OPTS = jaxrt.RenderOptions(spp=4, tile_size=8, batch=64)
 
 
-def _target(c, key, focus, aperture):
+def _target(c, key, focus, aperture, options=FIT_OPTS):
     pf, pa = jaxrt.parameter(c, "camera.focus_distance"), jaxrt.parameter(c, "camera.aperture")
     a, cam = pa.set(*pf.set(c.arrays, c.camera, jnp.float32(focus)), jnp.float32(aperture))
-    return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, FIT_OPTS))
+    return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, options))
 
 
 def test_fit_recovers_focus_distance_and_aperture_from_a_far_start():
