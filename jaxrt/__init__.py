@@ -6,7 +6,7 @@
 """
 
 from jaxrt.errors import JaxrtError, SceneError
-from jaxrt.io.image import read_exr, write_exr, write_png
+from jaxrt.io.image import read_exr, read_linear_image, write_exr, write_png
 from jaxrt.camera import ThinLensCamera
 from jaxrt.options import RenderOptions
 from jaxrt.render import AdaptiveOptions, RenderResult, options_from_settings, render, render_pixels, render_tiles
@@ -26,6 +26,6 @@ __all__ = [
     "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
-    "render_pixels", "render_tiles", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
+    "render_pixels", "render_tiles", "read_linear_image", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
     "SweepResult", "sweep", "sweep_values", "FitResult", "fit_focus", "Texture", "bitwise_mode", "configure_host",
 ]

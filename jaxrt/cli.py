@@ -317,14 +317,13 @@ def _fit(args) -> int:
 
     import jaxrt
     from jaxrt.errors import JaxrtError
-    from jaxrt.io.image import _atomic_write
-    from jaxrt.textures import _read_image
+    from jaxrt.io.image import _atomic_write, read_linear_image
 
     for name in ("multistart", "max_steps", "pool"):
         _positive(name.replace("_", "-"), getattr(args, name))
     if not args.output.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {args.output!r}")
-    target = _read_image(args.target, "target")
+    target = read_linear_image(args.target, "target")
     scene = _with_overrides(jaxrt.load_scene(args.scene), args)
     compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
     options, _ = jaxrt.options_from_settings(scene.render)
@@ -372,7 +371,7 @@ def _fmt(v) -> str:
 
 def _configure_host(args) -> None:
     """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have."""
-    from jaxrt.devices import backend_started, configure_host
+    from jaxrt.devices import configure_host
 
     fma = args.fma
     if getattr(args, "manifest", None):
@@ -380,14 +379,11 @@ def _configure_host(args) -> None:
 
         fma = read_manifest(args.manifest).get("fma_contraction", fma)  # re-render as it was made
     devices = args.devices if args.devices is not None else (os.cpu_count() or 1)
-    if backend_started():
-        try:
-            configure_host(devices, bitwise=not fma)
-        except RuntimeError:
-            print("jaxrt: warning: JAX has already started in this process; device count and FMA mode unchanged",
-                  file=sys.stderr)
-        return
-    configure_host(devices, bitwise=not fma)
+    try:
+        configure_host(devices, bitwise=not fma)
+    except RuntimeError:  # only once JAX has started (a call from Python)
+        print("jaxrt: warning: JAX has already started in this process; device count and FMA mode unchanged",
+              file=sys.stderr)
 
 
 def main(argv=None) -> int:

@@ -98,12 +98,22 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     to_y = lambda v: np.array([np.log(x) if pos else x for x, pos in zip(v, positive)], np.float32)
     from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
+    to_values = lambda y: [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
     pooled = lambda im: _pool(im, pool)
     target_j = pooled(jnp.asarray(target))
 
-    def residuals(y, _):
-        a, c = apply(resolved, arrays, cam, from_y(y))
-        return (pooled(render(a, c, key, options)) - target_j).ravel()
+    def render_at(y):
+        return render(*apply(resolved, arrays, cam, from_y(y)), key, options)
+
+    def with_image(y):
+        image = render_at(y)
+        r = (pooled(image) - target_j).ravel()
+        return r, (r, image)
+
+    residuals = lambda y, _: with_image(y)[0]
+
+    # one program gives the Jacobian, the residuals and the render at a solution
+    jacobian = jax.jit(jax.jacfwd(with_image, has_aux=True))
 
     # 1. multi-start: the grid of starts as one sweep
     start = [init[p.path] for p in resolved]
@@ -122,7 +132,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     n_res = int(target_j.size)
 
     def record(step, loss, y):
-        values = [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
+        values = to_values(y)
         rmse = float(np.sqrt(2 * loss / n_res))
         history.append((int(step), rmse, {p.path: v for p, v in zip(resolved, values)}))
         if verbose:
@@ -139,7 +149,8 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     solve = jax.jit(lambda y: summary(optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)))
     y, converged, steps = solve(y0)
     y = np.asarray(y)
-    jac = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, None)))(jnp.asarray(y)))
+    jac, (r, image) = jacobian(jnp.asarray(y))
+    jac = np.asarray(jac)
     method, steps = "levenberg-marquardt", int(steps)
     informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
     if not informative.all() or not bool(converged):
@@ -155,14 +166,13 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y_nm)
         y = np.asarray(y)
         record(steps, float(loss(jnp.asarray(y), None)), y)
-        jac = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, None)))(jnp.asarray(y)))
+        jac, (r, image) = jacobian(jnp.asarray(y))
+        jac = np.asarray(jac)
         method, steps = "nelder-mead", int(steps)
 
-    r = np.asarray(jax.jit(lambda y: residuals(y, None))(jnp.asarray(y)))
-    values = [float(np.exp(v)) if pos else float(v) for v, pos in zip(y, positive)]
+    r, image = np.asarray(r), np.asarray(image)
+    values = to_values(y)
     stderr = _stderr(jac, r, y, positive)
-    a, c = apply(resolved, arrays, cam, from_y(jnp.asarray(y)))
-    image = np.asarray(jax.jit(render, static_argnums=3)(a, c, key, options))
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
                      time.perf_counter() - t0, image, history)

@@ -59,7 +59,6 @@ class Context(NamedTuple):
     """What every sampling decision of one camera sample shares."""
 
     seed: jax.Array  # the pixel's seed (`keys.pixel_seed`)
-    pixel: jnp.ndarray
     time: jnp.ndarray
 
 
@@ -299,5 +298,5 @@ def trace_ray(scene: SceneArrays, o, d, options: RenderOptions = RenderOptions()
     """Radiance along one ray as the root of a ray tree (point `sample` of `options.spp` of `pixel`)."""
     key = jax.random.key(0) if key is None else key
     node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.uint32(options.spp), jnp.uint32(ROOT_DIMENSION))
-    ctx = Context(pixel_seed(key, jnp.asarray(pixel, jnp.int32)), jnp.asarray(pixel, jnp.int32), jnp.asarray(time, jnp.float32))
+    ctx = Context(pixel_seed(key, jnp.asarray(pixel, jnp.int32)), jnp.asarray(time, jnp.float32))
     return trace(scene, o, d, ctx, node, options)

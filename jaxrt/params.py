@@ -65,10 +65,10 @@ class Parameter:
 
 def _camera_parameter(field: str) -> Parameter:
     n = CAMERA_FIELDS[field]
-    needs = (lambda v: ({}, {"thin_lens": True} if np.any(v > 0) else {})) if field == "aperture" else (lambda v: ({}, {}))
+    extra = {"needs": lambda v: ({}, {"thin_lens": True} if np.any(v > 0) else {})} if field == "aperture" else {}
     return Parameter(f"camera.{field}", (n,) if n else (), lambda s, c: getattr(c, field),
-                     lambda s, c, v: (s, eqx.tree_at(lambda k: getattr(k, field), c, jnp.asarray(v, jnp.float32))), needs,
-                     ("camera", field))
+                     lambda s, c, v: (s, eqx.tree_at(lambda k: getattr(k, field), c, jnp.asarray(v, jnp.float32))),
+                     ident=("camera", field), **extra)
 
 
 def _row_parameter(path: str, fields: tuple, row: int, n: int, feature: str | None = None) -> Parameter:

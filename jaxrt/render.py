@@ -49,7 +49,7 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample,
     time = camera.sample_time(draw(DIM_TIME)[0]) if scene.features.has_motion else jnp.float32(0.0)
     o, d = camera.generate_ray(col + 0.5 + offset[0], row + 0.5 + offset[1], lens)
     node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.asarray(n_points, jnp.uint32), jnp.uint32(ROOT_DIMENSION))
-    return trace(scene, o, d, Context(seed, pid, time), node, options)
+    return trace(scene, o, d, Context(seed, time), node, options)
 
 
 def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int, n_points,
@@ -193,10 +193,15 @@ def compile_program(name, fn, args, sharded: tuple, devices: list, extra_key=())
     return _PROGRAMS[signature]
 
 
+def program_options(options: RenderOptions) -> RenderOptions:
+    """The options as a compiled program's cache key: the order of pixels is not part of the program."""
+    return dataclasses.replace(options, tile_size=1)
+
+
 def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices: list):
     """`pixel_moments` for one batch per device; a later render of a scene with the same structure,
     array shapes and options reuses it (a sweep of parameter values compiles once)."""
-    options = dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program
+    options = program_options(options)
     n = options.batch * len(devices)
     ids, first = jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.uint32)
     fn = lambda s, c, k, i, f, n_points: pixel_moments(s, c, k, i, f, options.spp, n_points, options)

@@ -27,7 +27,7 @@ from jaxrt.devices import resolve_devices
 from jaxrt.errors import JaxrtError
 from jaxrt.options import RenderOptions
 from jaxrt.params import apply, parameter, prepare
-from jaxrt.render import compile_program, pixel_moments, tile_layout
+from jaxrt.render import compile_program, pixel_moments, program_options, tile_layout
 from jaxrt.scene.compile import CompiledScene
 
 
@@ -95,7 +95,7 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
     ident = tuple((p.path, p.ident) for p in resolved)
     compiled_fn = compile_program("sweep", program, (arrays, camera, key, jnp.asarray(batches[0]), first_vals),
                                   (False, False, False, False, True), devices,
-                                  (ident, _program_options(options), chunk))
+                                  (ident, program_options(options)))
     compile_seconds = time.perf_counter() - t0
 
     images = np.zeros((k_total, n_pix, 3), np.float32) if keep_images else None
@@ -144,8 +144,3 @@ def _scatter(block, ids, out):
     keep = ids >= 0
     block[:, ids[keep]] = np.asarray(out)[:, keep]
 
-
-def _program_options(options: RenderOptions) -> RenderOptions:
-    import dataclasses
-
-    return dataclasses.replace(options, tile_size=1)  # the order of pixels is not part of the program

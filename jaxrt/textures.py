@@ -8,12 +8,10 @@ A texture is one packed row (`texture_rows`): kind, the two colors, frequency, s
 
 from __future__ import annotations
 
-import os
-
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.errors import SceneError
+from jaxrt.io.image import read_linear_image
 
 TEXTURE_KINDS = ("checker", "sine", "image")
 ROW = 12  # kind, color_a (3), color_b (3), frequency, smoothness, scale u, scale v, image index
@@ -61,25 +59,6 @@ def texture_color(kinds: tuple, rows, images, image_size, texture, uv):
     return color
 
 
-def _read_image(path: str, where: str) -> np.ndarray:
-    from jaxrt.io.image import read_exr
-
-    if not os.path.isfile(path):
-        raise SceneError(where, f"texture file not found: {path}")
-    try:
-        if path.lower().endswith(".exr"):
-            return np.asarray(read_exr(path)[0], np.float32)
-        from PIL import Image
-
-        srgb = np.asarray(Image.open(path).convert("RGB"), np.float64) / 255.0
-    except SceneError:
-        raise
-    except Exception as e:
-        raise SceneError(where, f"cannot read texture image {path}: {e}") from None
-    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)  # sRGB decode
-    return linear.astype(np.float32)
-
-
 def pack_textures(textures: dict, source: str) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
     """Host: (names in order, rows (X, ROW), images (I, H, W, 3), sizes (I, 2))."""
     names = list(textures)
@@ -92,7 +71,7 @@ def pack_textures(textures: dict, source: str) -> tuple[list, np.ndarray, np.nda
         rows[i, 7], rows[i, 8], rows[i, 9:11] = t.frequency, t.smoothness, t.scale
         if t.type == "image":
             rows[i, 11] = len(images)
-            images.append(_read_image(t.file, f"{source}: textures.{name}.file"))
+            images.append(read_linear_image(t.file, f"{source}: textures.{name}.file"))
     if not images:
         return names, rows, np.zeros((1, 1, 1, 3), np.float32), np.ones((1, 2), np.int32)
     h = max(im.shape[0] for im in images)

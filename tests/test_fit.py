@@ -66,7 +66,7 @@ def test_every_texture_kind_matches_its_numpy_reference(tmp_path, rng):
         got = np.asarray(fn(k, uv))
         want = _np_texture(textures[name], uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64), linear)
         if name == "sharp":  # exactly on an edge float32 and float64 may disagree
-            fu, fv = (3.0 * uv.astype(np.float64)) % 1.0, None
+            fu = (3.0 * uv.astype(np.float64)) % 1.0
             away = np.all(np.abs(np.abs(fu - 0.5) - 0.25) > 1e-4, axis=1)
             np.testing.assert_allclose(got[away], want[away], atol=1e-5)
         else:

@@ -7,7 +7,7 @@ import tempfile
 
 import numpy as np
 
-from jaxrt.errors import JaxrtError
+from jaxrt.errors import JaxrtError, SceneError
 
 
 def _atomic_write(path: str, write) -> None:
@@ -81,3 +81,21 @@ def write_png(path: str, image: np.ndarray, exposure: float = 0.0) -> None:
 
     rgb = tonemap_srgb(image, exposure)
     _atomic_write(path, lambda tmp: Image.fromarray(rgb, "RGB").save(tmp, format="PNG"))
+
+
+def read_linear_image(path: str, where: str) -> np.ndarray:
+    """Linear RGB float32 (H, W, 3) from an EXR, or a PNG/JPEG decoded from sRGB; errors name `where`."""
+    if not os.path.isfile(path):
+        raise SceneError(where, f"image file not found: {path}")
+    try:
+        if path.lower().endswith(".exr"):
+            return np.asarray(read_exr(path)[0], np.float32)
+        from PIL import Image
+
+        srgb = np.asarray(Image.open(path).convert("RGB"), np.float64) / 255.0
+    except SceneError:
+        raise
+    except Exception as e:
+        raise SceneError(where, f"cannot read image {path}: {e}") from None
+    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)  # sRGB decode
+    return linear.astype(np.float32)

@@ -31,7 +31,7 @@ def sample_2d(sampler: str, key, pixel, point, n_points, dimension):
 
 
 def sample_2d_seeded(sampler: str, seed, point, n_points, dimension):
-    """`sample_2d` from the pixel's seed (`keys.pixel_seed`), computed once per camera sample."""
+    """`sample_2d` from the pixel's seed (`keys.pixel_seed`), computed once per pixel."""
     if sampler == "independent":
         bits = point_bits(seed, point, dimension)
         return jnp.stack([h.to_unit(h.mix(bits)), h.to_unit(h.mix(bits ^ jnp.uint32(0x9E3779B9)))])
