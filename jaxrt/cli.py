@@ -11,6 +11,9 @@ import argparse
 import os
 import sys
 
+# jaxrt.accel.ACCEL_BUILDERS' names, spelt out so that building the parser does not import jax (tested equal)
+ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute")
+
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
 
@@ -72,8 +75,11 @@ def _add_scene_options(p) -> None:
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
     p.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
     p.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
-    p.add_argument("--accel", choices=("bvh", "bvh_stack", "grid", "brute"),
+    p.add_argument("--accel", choices=ACCEL_NAMES,
                    help="acceleration structure (default: the scene's, else bvh)")
+    p.add_argument("--accel-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of the structure's build, e.g. intersection_cost=40 (kdtree), max_leaf_size=4 "
+                   "(octree), keep_at_intermediate=true; repeatable (see README, Acceleration structures)")
     p.add_argument("--bvh-split", choices=("sah", "midpoint", "median", "hierarchy"),
                    help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
     p.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
@@ -104,6 +110,26 @@ def _positive(name, value):
         raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
 
 
+def _accel_param_args(items) -> dict:
+    """`NAME=VALUE` strings to a dict; values are read as TOML would (true/false, numbers, else text)."""
+    from jaxrt.errors import JaxrtError
+
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise JaxrtError(f"--accel-param: expected NAME=VALUE, got {item!r}")
+        value = {"true": True, "false": False}.get(text.lower(), text)
+        for parse in (int, float):
+            if isinstance(value, str):
+                try:
+                    value = parse(text)
+                except ValueError:
+                    pass
+        out[name] = value
+    return out
+
+
 def _with_overrides(scene, args):
     """Command-line settings, validated like the scene file's tables and named "command line"."""
     import jaxrt
@@ -111,6 +137,11 @@ def _with_overrides(scene, args):
     overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
                                                 "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
                                                 "glossy_samples", "adaptive_error", "max_spp") if getattr(args, k) is not None}
+    if args.accel_param:
+        same = args.accel is None or args.accel == scene.render.accel
+        overrides["accel_params"] = {**(scene.render.accel_params if same else {}), **_accel_param_args(args.accel_param)}
+    elif args.accel is not None and args.accel != scene.render.accel:
+        overrides["accel_params"] = {}  # the scene's are for its own structure
     if overrides:
         scene = scene.replace(render=jaxrt.RenderSettings.from_dict(
             {**{k: getattr(scene.render, k) for k in scene.render._SPEC}, **overrides}, "command line"))

@@ -334,11 +334,12 @@ def test_every_structure_renders_the_brute_force_image(key):
     same primitives, so the images agree with brute force's (pixels at exact ties aside, none here)."""
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
     images = {}
-    for name in ("brute", "bvh", "bvh_stack", "grid"):
-        s = scene.replace(render=jaxrt.RenderSettings(accel=name, max_depth=3))
+    params = {"octree": dict(keep_at_intermediate=True, max_leaf_size=2), "kdtree": dict(intersection_cost=20.0)}
+    for name in jaxrt.accel.ACCEL_BUILDERS:
+        s = scene.replace(render=jaxrt.RenderSettings(accel=name, max_depth=3, accel_params=params.get(name, {})))
         c = jaxrt.compile_scene(s, width=32, height=16)
         images[name] = np.asarray(jaxrt.render(c.arrays, c.camera, key, small_options(max_depth=3)))
-    for name in ("bvh", "bvh_stack", "grid"):
+    for name in jaxrt.accel.ACCEL_BUILDERS:
         np.testing.assert_allclose(images[name], images["brute"], rtol=1e-5, atol=1e-6, err_msg=name)
     assert images["brute"].max() > 0.1
 

@@ -89,6 +89,10 @@ BAD = [
     ("up parallel to view", MINIMAL.replace("[camera]", "[camera]\nup = [0.0, 0.0, 1.0]"), "camera.up", "parallel"),
     ("bad fov axis", MINIMAL.replace("[camera]", '[camera]\nfov_axis = "z"'), "camera.fov_axis", "expected one of"),
     ("bad accel", MINIMAL + '\n[render]\naccel = "octree9"\n', "render.accel", "expected one of"),
+    ("accel parameter of another structure", MINIMAL + '\n[render]\naccel = "kdtree"\n[render.accel_params]\ndensity = 2.0\n',
+     "render.accel_params.density", "not a parameter of accel 'kdtree'"),
+    ("accel parameter type", MINIMAL + '\n[render]\naccel = "octree"\n[render.accel_params]\nkeep_at_intermediate = 1\n',
+     "render.accel_params.keep_at_intermediate", "true or false"),
     ("invalid toml", MINIMAL.replace("radius = 1.0", "radius = = 1.0"), "scene.toml", "invalid TOML"),
     ("group child error", MINIMAL.replace('[[shapes]]\ntype = "sphere"', '[[shapes]]\ntype = "group"\n[[shapes.children]]\ntype = "sphere"')
      .replace("radius = 1.0", "radius = 0.0"), "shapes[0].children[0].radius", "positive"),
@@ -188,6 +192,12 @@ def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, name, text,
     assert not out.exists() and not (tmp_path / "out.png").exists()
 
 
+def test_cli_accel_names_are_the_registry():
+    from jaxrt.cli import ACCEL_NAMES
+
+    assert sorted(ACCEL_NAMES) == sorted(jaxrt.accel.ACCEL_BUILDERS)
+
+
 def test_cli_rejects_bad_arguments(tmp_path):
     path = write(tmp_path, MINIMAL)
     for args, fragment in ((["--spp", "0"], "command line.spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
@@ -197,6 +207,9 @@ def test_cli_rejects_bad_arguments(tmp_path):
                            (["--accel", "grid", "--grid-density", "0"], "command line.grid_density"),
                            (["--bvh-leaf-size", "0"], "command line.bvh_leaf_size"),
                            (["--bvh-leaf-size", "8"], "<= 7"),
+                           (["--accel", "octree", "--accel-param", "max_leaf_size=0"], "command line.accel_params.max_leaf_size"),
+                           (["--accel", "kdtree", "--accel-param", "density=2"], "not a parameter of accel 'kdtree'"),
+                           (["--accel-param", "max_leaf_size"], "NAME=VALUE"),
                            (["-o", str(tmp_path / "missing" / "x.exr")], "does not exist")):
         r = _cli(["render", path, "--no-progress", *args], tmp_path)
         assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr, r.stderr

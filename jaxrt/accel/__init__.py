@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import inspect
+
 from jaxrt.accel.brute import BruteForce, build_brute
 from jaxrt.accel.bvh import BVH, build_bvh_accel
 from jaxrt.accel.bvh_stack import StackBVH, build_stack_bvh
 from jaxrt.accel.grid import UniformGrid, build_grid_accel
 from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, pack_primitives
+from jaxrt.accel.spatial import (SpatialTree, build_bsp_accel, build_kdtree_accel, build_nested_grid_accel,
+                                 build_octree_accel)
 
 # name -> host build function (PrimitiveRows, **params) -> AbstractAccel
 ACCEL_BUILDERS = {
@@ -14,7 +18,22 @@ ACCEL_BUILDERS = {
     "bvh": build_bvh_accel,
     "bvh_stack": build_stack_bvh,
     "grid": build_grid_accel,
+    "kdtree": build_kdtree_accel,
+    "octree": build_octree_accel,
+    "nested_grid": build_nested_grid_accel,
+    "bsp": build_bsp_accel,
 }
+
+
+def accel_parameters(name: str) -> dict:
+    """The keyword parameters of structure `name`'s build, with their defaults (None: computed)."""
+    build = ACCEL_BUILDERS[name]
+    params = {}
+    for fn in (getattr(build, "parameters", None), build):  # spatial trees: the tree build's, then the queue's
+        if fn is not None:
+            params.update({p.name: p.default for p in inspect.signature(fn).parameters.values()
+                           if p.kind is inspect.Parameter.KEYWORD_ONLY})
+    return params
 
 
 def build_accel(name: str, prims: PrimitiveRows, **params) -> AbstractAccel:
@@ -24,4 +43,4 @@ def build_accel(name: str, prims: PrimitiveRows, **params) -> AbstractAccel:
     return ACCEL_BUILDERS[name](prims, **params)
 
 
-__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "build_accel", "pack_primitives"]
+__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "SpatialTree", "accel_parameters", "build_accel", "pack_primitives"]

@@ -63,36 +63,36 @@ def _triangle_box_overlap(v, center, half):
     return ok
 
 
-def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,
-               max_resolution: int = 256, chunk: int = 1 << 20) -> GridArrays:
-    """Build over packed primitive rows (triangles first, then spheres) with their float32 bounds."""
-    n = len(rows)
-    g_lo, g_hi = group_bounds(lo, hi) if n else (np.zeros(3), np.zeros(3))
-    g_lo, g_hi = round_outward(g_lo, g_hi)
-    res = grid_resolution(g_lo, g_hi, n, density, max_resolution)
-    size = (g_hi.astype(np.float64) - g_lo) / res
-    size = np.where(size > 0, size, 1.0)
+def cell_overlaps(rows: np.ndarray, n_triangles: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, g_lo, size, res,
+                  chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """(cell index (x fastest), primitive id) for every cell of the grid `g_lo + ijk * size` (`res`
+    cells per axis) that primitive `ids[j]` (bounds `lo[j]`, `hi[j]`) overlaps; sorted by cell, then id.
+
+    Candidates come from the bounding-box cell ranges; static triangles and spheres are then tested
+    exactly, moving primitives are kept in every cell of their whole-motion box."""
+    ids = np.asarray(ids, np.int64)
+    res = np.asarray(res, np.int64)
     i0 = np.clip(np.floor((lo - g_lo) / size).astype(np.int64), 0, res - 1)
     i1 = np.clip(np.floor((hi - g_lo) / size).astype(np.int64), 0, res - 1)
     span = i1 - i0 + 1
-    count = np.prod(span, axis=1) if n else np.zeros(0, np.int64)
-    cells, prims = [], []
-    # candidate (primitive, cell) pairs from the bounding box ranges, tested in chunks
+    count = np.prod(span, axis=1) if len(ids) else np.zeros(0, np.int64)
     starts = np.cumsum(np.r_[0, count])
-    moving = np.any(rows[:, :9] != rows[:, 9:18], axis=1) if rows.shape[1] >= 18 else np.zeros(len(rows), bool)
+    moving = np.any(rows[:, :9] != rows[:, 9:18], axis=1) if rows.shape[1] >= 18 else None
+    cells, prims = [], []
     for c0 in range(0, int(starts[-1]), chunk):
         c1 = min(c0 + chunk, int(starts[-1]))
         k = np.arange(c0, c1)
-        p = np.searchsorted(starts, k, side="right") - 1
-        local = k - starts[p]
-        sx, sy = span[p, 0], span[p, 1]
-        ijk = np.stack([i0[p, 0] + local % sx, i0[p, 1] + (local // sx) % sy, i0[p, 2] + local // (sx * sy)], axis=1)
+        j = np.searchsorted(starts, k, side="right") - 1
+        local = k - starts[j]
+        sx, sy = span[j, 0], span[j, 1]
+        ijk = np.stack([i0[j, 0] + local % sx, i0[j, 1] + (local // sx) % sy, i0[j, 2] + local // (sx * sy)], axis=1)
         center = g_lo + (ijk + 0.5) * size
         half = 0.5 * size * (1 + 1e-5) + 1e-7 * np.abs(center).max(axis=1, keepdims=True)
+        p = ids[j]
         keep = np.ones(len(p), bool)
-        # a moving primitive is kept in every cell its whole-motion box overlaps; static ones are tested exactly
-        is_tri = (p < n_triangles) & ~moving[p]
-        is_sph = (p >= n_triangles) & ~moving[p]
+        still = np.ones(len(p), bool) if moving is None else ~moving[p]
+        is_tri = (p < n_triangles) & still
+        is_sph = (p >= n_triangles) & still
         if is_tri.any():
             tri = rows[p[is_tri], :9].astype(np.float64).reshape(-1, 3, 3)
             keep[is_tri] = _triangle_box_overlap(tri, center[is_tri], half[is_tri])
@@ -105,6 +105,19 @@ def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarra
     cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)
     prim = np.concatenate(prims) if prims else np.zeros(0, np.int64)
     order = np.lexsort((prim, cell))
+    return cell[order], prim[order]
+
+
+def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,
+               max_resolution: int = 256) -> GridArrays:
+    """Build over packed primitive rows (triangles first, then spheres) with their float32 bounds."""
+    n = len(rows)
+    g_lo, g_hi = group_bounds(lo, hi) if n else (np.zeros(3), np.zeros(3))
+    g_lo, g_hi = round_outward(g_lo, g_hi)
+    res = grid_resolution(g_lo, g_hi, n, density, max_resolution)
+    size = (g_hi.astype(np.float64) - g_lo) / res
+    size = np.where(size > 0, size, 1.0)
+    cell, prim = cell_overlaps(rows, n_triangles, np.arange(n), lo, hi, g_lo, size, res)
     n_cells = int(np.prod(res))
-    cell_start = np.searchsorted(cell[order], np.arange(n_cells + 1)).astype(np.int32)
-    return GridArrays(g_lo.astype(np.float32), g_hi.astype(np.float32), res, cell_start, prim[order].astype(np.int32))
+    cell_start = np.searchsorted(cell, np.arange(n_cells + 1)).astype(np.int32)
+    return GridArrays(g_lo.astype(np.float32), g_hi.astype(np.float32), res, cell_start, prim.astype(np.int32))

@@ -140,10 +140,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     flat: FlatScene = flatten(scene)
     r = scene.render
     name = accel or r.accel
-    if name in ("bvh", "bvh_stack") and not accel_params:
-        accel_params = dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size)
-    if name == "grid" and not accel_params:
-        accel_params = dict(density=r.grid_density)
+    if not accel_params:  # the scene's settings, when they are for this structure
+        legacy = {"bvh": dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size), "grid": dict(density=r.grid_density)}
+        legacy["bvh_stack"] = legacy["bvh"]
+        accel_params = {**legacy.get(name, {}), **(r.accel_params if name == r.accel else {})}
     moving = flat.moving
     prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
     structure = build_accel(name, prims._replace(hierarchy=flat.hierarchy), **accel_params)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
 
 from jaxrt.errors import SceneError
+from jaxrt.accel import ACCEL_BUILDERS, accel_parameters
 from jaxrt.accel.bvh_build import MAX_LEAF_SIZE
 from jaxrt.scene import validate as v
 
@@ -458,16 +459,41 @@ def _table_of(cls):
     return check
 
 
-ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "brute")
+ACCEL_NAMES = tuple(ACCEL_BUILDERS)
 SAMPLER_NAMES = ("independent", "stratified", "sobol")
 FILTER_NAMES = ("box", "tent", "gaussian")
 BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 
 
+_ACCEL_PARAM_RANGES = {"empty_bonus": (0.0, 1.0), "max_storage": (1.0, None)}  # (min, max) beyond ">= 0"
+
+
+def _accel_params(accel: str, params: dict, where: str) -> dict:
+    """Parameters of the acceleration structure's build, typed after their defaults."""
+    known = accel_parameters(accel)
+    out = {}
+    for key, value in params.items():
+        w = f"{where}.{key}"
+        if key not in known:
+            raise SceneError(w, f"not a parameter of accel {accel!r}; expected one of {', '.join(sorted(known)) or 'none'}")
+        default = known[key]
+        if isinstance(default, bool):
+            out[key] = v.boolean(value, w)
+        elif isinstance(default, int) or default is None:
+            out[key] = v.integer(value, w, minimum=1)
+        elif isinstance(default, float):
+            low, high = _ACCEL_PARAM_RANGES.get(key, (0.0, None))
+            out[key] = v.number(value, w, minimum=low, maximum=high)
+        else:
+            out[key] = v.string(value, w)
+    return out
+
+
 @dataclass(frozen=True)
 class RenderSettings(_Validated):
     """How to render: samples per pixel, sampler and filter, ray counts, recursion limits, the
-    acceleration structure, and adaptive sampling (`adaptive_error` > 0 turns it on: pixels get
+    acceleration structure (`accel`, with its build's parameters in `accel_params`, e.g.
+    ``{"intersection_cost": 40.0}`` for the k-d tree; see `jaxrt.accel.accel_parameters`), and adaptive sampling (`adaptive_error` > 0 turns it on: pixels get
     `spp` samples first, then more in rounds, up to `max_spp`, until the estimated relative error
     of their mean is below `adaptive_error`)."""
 
@@ -478,6 +504,7 @@ class RenderSettings(_Validated):
     bvh_split: str = "sah"
     bvh_leaf_size: int = 2
     grid_density: float = 2.0
+    accel_params: dict = field(default_factory=dict)
     tile_size: int = 16
     sampler: str = "sobol"
     filter: str = "box"
@@ -499,10 +526,12 @@ class RenderSettings(_Validated):
         bvh_split=v.choice(BVH_SPLITS),
         bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1, maximum=MAX_LEAF_SIZE),
         grid_density=lambda x, w: v.number(x, w, positive=True),
+        accel_params=lambda x, w: dict(v.table(x, w)),
         tile_size=lambda x, w: v.integer(x, w, minimum=1),
     )
 
     def _check(self, where):
+        object.__setattr__(self, "accel_params", _accel_params(self.accel, self.accel_params, f"{where}.accel_params"))
         if self.adaptive_error > 0 and self.max_spp < self.spp:
             raise SceneError(f"{where}.max_spp", f"must be >= spp ({self.spp}) for adaptive sampling, got {self.max_spp}")
 

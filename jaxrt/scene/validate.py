@@ -53,6 +53,12 @@ def string(value, where) -> str:
     return value
 
 
+def table(value, where) -> dict:
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise SceneError(where, f"expected a table of name = value, got {type(value).__name__} {value!r}")
+    return value
+
+
 def choice(options):
     def check(value, where):
         string(value, where)

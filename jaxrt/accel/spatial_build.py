@@ -1,0 +1,347 @@
+"""Host-side builds (numpy) of the spatial subdivisions traversed by `spatial.SpatialTree`.
+
+* `build_kdtree`: SAH k-d tree (MacDonald & Booth 1990; pbrt-v3's build): splits at primitive
+  bound planes, cost ``traversal + intersection * (1 - empty_bonus if a side is empty) *
+  (SA_below N_below + SA_above N_above) / SA``, a leaf when no split beats ``intersection * N``
+  three times in a row, at `max_leaf_size` primitives or at `max_depth`.
+* `build_octree` and `build_nested_grid`: adaptive grids. A node holding more than
+  `max_leaf_size` primitives is divided into cells (2x2x2 for the octree; for nested grids a grid
+  whose resolution follows the uniform grid's density heuristic for the node's own primitives),
+  up to `max_depth` levels. Primitives go into every cell they overlap (exact triangle-box test),
+  or, with ``keep_at_intermediate=True``, a primitive that overlaps several cells stays at the
+  node (it is tested once there rather than in each cell). Division stops where the references
+  would exceed `max_storage` times the primitive count (spent depth first): thin slabs of large
+  primitives otherwise make an octree copy them into millions of cells.
+* `build_bsp`: auto-partition BSP (Fuchs, Kedem & Naylor 1980; Naylor's auto-partition): each
+  node's plane is the best of up to `candidates` triangle planes of its primitives (fewest
+  straddling primitives, then best balance); primitives in the plane stay at the node, straddling
+  ones go to both sides, and splitting stops where the references would exceed
+  `max_storage` times the primitive count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxrt.accel.grid_build import cell_overlaps, grid_resolution
+from jaxrt.accel.primitives import ROW_WIDTH, PrimitiveRows
+
+AXES = np.eye(3)
+NODE_WIDTH = 8  # nx, ny, nz, offset, far child, own-list first, own-list count, unused (int32 bits in 4..6)
+
+
+class TreeArrays(NamedTuple):
+    """Host-side result of a build: node rows and the primitive-id lists they point into."""
+
+    nodes: np.ndarray  # (n_nodes, NODE_WIDTH) float32; columns 4..6 hold int32 bits
+    refs: np.ndarray  # (n_refs,) int32 global primitive ids
+    depth: int  # longest root-to-leaf path in binary nodes (sizes the stack)
+
+
+class NodeWriter:
+    """Collects nodes in depth-first order (the below child directly follows its parent)."""
+
+    def __init__(self):
+        self.rows: list = []
+        self.refs: list = []
+        self.n_refs = 0
+
+    def _add(self, normal, offset, ids) -> int:
+        ids = np.asarray(ids, np.int32)
+        row = np.zeros(NODE_WIDTH, np.float32)
+        row[:3] = normal
+        row[3] = offset
+        row[4:7] = np.array([-1, self.n_refs, len(ids)], np.int32).view(np.float32)
+        self.refs.append(ids)
+        self.n_refs += len(ids)
+        self.rows.append(row)
+        return len(self.rows) - 1
+
+    def leaf(self, ids) -> None:
+        self._add((0.0, 0.0, 0.0), 0.0, ids)
+
+    def split(self, normal, offset, own=()) -> int:
+        """Add an inner node; write its below subtree next, then call `above(node)` before the above subtree."""
+        return self._add(normal, offset, own)
+
+    def above(self, node: int) -> None:
+        self.rows[node][4] = np.array([len(self.rows)], np.int32).view(np.float32)[0]
+
+    def finish(self, depth: int) -> TreeArrays:
+        if not self.rows:
+            self.leaf([])
+        refs = np.concatenate(self.refs) if self.n_refs else np.full(1, -1, np.int32)
+        return TreeArrays(np.stack(self.rows), refs.astype(np.int32), depth)
+
+
+def _scene_box(prims: PrimitiveRows):
+    return prims.lo.min(axis=0).astype(np.float64), prims.hi.max(axis=0).astype(np.float64)
+
+
+def _area(ext) -> float:
+    return float(ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0])
+
+
+# ------------------------------------------------------------------------------------------- k-d tree
+
+
+def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersection_cost: float = 80.0,
+                 empty_bonus: float = 0.5, max_leaf_size: int = 1, max_depth: int | None = None) -> TreeArrays:
+    writer = NodeWriter()
+    n = prims.count
+    if n == 0:
+        return writer.finish(0)
+    if max_depth is None:
+        max_depth = int(round(8 + 1.3 * math.log2(n)))
+    plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
+
+    def best_split(ids, lo, hi):
+        """(cost, axis, position) of the cheapest plane among the primitives' clipped bounds, all axes at once."""
+        ext = hi - lo
+        total = _area(ext)
+        if total <= 0:
+            return np.inf, -1, 0.0
+        a_lo, a_hi = np.clip(plo[ids], lo, hi), np.clip(phi[ids], lo, hi)
+        cand = np.concatenate([a_lo, a_hi])  # (2n, 3) candidate planes per axis
+        if len(ids) <= 64:  # small nodes: one broadcast comparison beats per-axis sorting
+            n_below = (a_lo[None] < cand[:, None]).sum(axis=1)  # lo < s
+            n_above = (a_hi[None] > cand[:, None]).sum(axis=1)  # hi > s
+        else:
+            n_below = np.stack([np.searchsorted(np.sort(a_lo[:, k]), cand[:, k], side="left") for k in range(3)], axis=1)
+            n_above = len(ids) - np.stack([np.searchsorted(np.sort(a_hi[:, k]), cand[:, k], side="right")
+                                           for k in range(3)], axis=1)
+        other = np.array([[1, 2], [0, 2], [0, 1]])
+        cross, perimeter = ext[other[:, 0]] * ext[other[:, 1]], ext[other[:, 0]] + ext[other[:, 1]]
+        sa_below = cross + (cand - lo) * perimeter
+        sa_above = cross + (hi - cand) * perimeter
+        bonus = np.where((n_below == 0) | (n_above == 0), empty_bonus, 0.0)
+        cost = traversal_cost + intersection_cost * (1 - bonus) * (sa_below * n_below + sa_above * n_above) / total
+        cost = np.where((cand > lo) & (cand < hi), cost, np.inf)
+        k, axis = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        if not np.isfinite(cost[k, axis]):
+            return np.inf, -1, 0.0
+        return float(cost[k, axis]), int(axis), float(cand[k, axis])
+
+    def node(ids, lo, hi, depth, bad_refines) -> int:
+        if len(ids) <= max_leaf_size or depth >= max_depth:
+            writer.leaf(ids)
+            return 0
+        cost, axis, s = best_split(ids, lo, hi)
+        leaf_cost = intersection_cost * len(ids)
+        if cost > leaf_cost:
+            bad_refines += 1
+        if axis < 0 or (cost > 4 * leaf_cost and len(ids) < 16) or bad_refines == 3:
+            writer.leaf(ids)
+            return 0
+        below, above = ids[plo[ids, axis] < s], ids[phi[ids, axis] > s]
+        s32 = np.float32(s)  # the plane as traced; bounds are float32, so s is exactly a bound value
+        me = writer.split(AXES[axis], s32)
+        hi_b, lo_a = hi.copy(), lo.copy()
+        hi_b[axis] = lo_a[axis] = s
+        d0 = node(below, lo, hi_b, depth + 1, bad_refines)
+        writer.above(me)
+        d1 = node(above, lo_a, hi, depth + 1, bad_refines)
+        return 1 + max(d0, d1)
+
+    lo, hi = _scene_box(prims)
+    depth = node(np.arange(n), lo, hi, 0, 0)
+    return writer.finish(depth)
+
+
+# ------------------------------------------------------------------------------- octree, nested grids
+
+
+def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: int, keep_at_intermediate: bool,
+              max_storage: float) -> TreeArrays:
+    """A tree of grids: `resolution(lo, hi, n, depth)` gives a node's cells per axis. Decided
+    breadth first, so the storage bound stops the deepest levels everywhere rather than whatever
+    part of the scene happens to be built last; then written depth first."""
+    writer = NodeWriter()
+    if prims.count == 0:
+        return writer.finish(0)
+    plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
+    budget = max_storage * prims.count - prims.count  # references that dividing may still add
+    plans = []  # per node, in breadth-first order: ("leaf", ids) or ("grid", lo, size, res, own, table, children)
+    queue = deque([(np.arange(prims.count), *_scene_box(prims), 0)])
+    pushed = 1
+    while queue:
+        ids, lo, hi, depth = queue.popleft()
+        if len(ids) <= max_leaf_size or depth >= max_depth:
+            plans.append(("leaf", ids))
+            continue
+        res = np.asarray(resolution(lo, hi, len(ids), depth), np.int64)
+        size = (hi - lo) / res
+        size = np.where(size > 0, size, 1.0)
+        cell, prim = cell_overlaps(prims.rows, prims.n_triangles, ids, plo[ids], phi[ids], lo, size, res)
+        own = np.zeros(0, np.int64)
+        if keep_at_intermediate:
+            spread = np.bincount(prim, minlength=prims.count)[prim] > 1
+            own = np.unique(prim[spread])
+            cell, prim = cell[~spread], prim[~spread]
+        counts = np.bincount(cell, minlength=int(np.prod(res)))
+        filled = counts[counts > 0]
+        added = len(prim) + len(own) - len(ids)
+        if (len(own) == 0 and len(filled) > 1 and filled.min() == len(ids)) or added > budget:
+            plans.append(("leaf", ids))  # dividing would only copy the list, or would exceed the storage bound
+            continue
+        budget -= added
+        starts = np.searchsorted(cell, np.arange(len(counts) + 1))
+        children = {}
+        for c in np.nonzero(counts)[0]:
+            ijk = np.array([c % res[0], (c // res[0]) % res[1], c // (res[0] * res[1])])
+            c_lo = lo + ijk * size
+            queue.append((prim[starts[c]:starts[c + 1]], c_lo, c_lo + size, depth + 1))
+            children[int(c)] = pushed
+            pushed += 1
+        # summed-volume table of the counts, to write each empty region as one empty leaf
+        table = np.zeros(tuple(res[::-1] + 1), np.int64)
+        table[1:, 1:, 1:] = counts.reshape(res[::-1]).cumsum(0).cumsum(1).cumsum(2)
+        plans.append(("grid", lo, size, res, own, table, children))
+
+    def emit(index) -> int:
+        if plans[index][0] == "leaf":
+            writer.leaf(plans[index][1])
+            return 0
+        _, lo, size, res, own, t, children = plans[index]
+
+        def region(r0, r1, own_ids) -> int:
+            """The cells r0 <= ijk < r1 as a balanced tree of their boundary planes (`own_ids` only at the top)."""
+            (x0, y0, z0), (x1, y1, z1) = r0, r1
+            count = (t[z1, y1, x1] - t[z0, y1, x1] - t[z1, y0, x1] - t[z1, y1, x0] + t[z0, y0, x1] + t[z0, y1, x0]
+                     + t[z1, y0, x0] - t[z0, y0, x0])
+            if len(own_ids) == 0 and count == 0:
+                writer.leaf([])
+                return 0
+            if np.all(r1 - r0 == 1):
+                return emit(children[int(x0 + res[0] * (y0 + res[1] * z0))])
+            axis = int(np.argmax(r1 - r0))
+            mid = (r0[axis] + r1[axis]) // 2
+            me = writer.split(AXES[axis], np.float32(lo[axis] + mid * size[axis]), own_ids)
+            r1_b, r0_a = r1.copy(), r0.copy()
+            r1_b[axis] = r0_a[axis] = mid
+            d0 = region(r0, r1_b, ())
+            writer.above(me)
+            d1 = region(r0_a, r1, ())
+            return 1 + max(d0, d1)
+
+        return region(np.zeros(3, np.int64), res, own)
+
+    return writer.finish(emit(0))
+
+
+def build_octree(prims: PrimitiveRows, *, max_leaf_size: int = 8, max_depth: int = 10,
+                 keep_at_intermediate: bool = False, max_storage: float = 8.0) -> TreeArrays:
+    return _adaptive(prims, lambda lo, hi, n, depth: (2, 2, 2), max_leaf_size, max_depth, keep_at_intermediate,
+                     max_storage)
+
+
+def build_nested_grid(prims: PrimitiveRows, *, density: float = 2.0, max_leaf_size: int = 16, max_depth: int = 3,
+                      max_resolution: int = 64, keep_at_intermediate: bool = False, max_storage: float = 8.0) -> TreeArrays:
+    def resolution(lo, hi, n, depth):
+        res = grid_resolution(lo, hi, n, density, max_resolution)
+        if res.max() < 2:  # a crowded cell is always divided
+            res[np.argmax(hi - lo)] = 2
+        return res
+
+    return _adaptive(prims, resolution, max_leaf_size, max_depth, keep_at_intermediate, max_storage)
+
+
+# ------------------------------------------------------------------------------------------------ BSP
+
+
+def _vertices(prims: PrimitiveRows):
+    """(N, V, 3) points whose hull contains each primitive's geometry over the shutter (spheres: centre)."""
+    rows = prims.rows.astype(np.float64)
+    poses = [rows[:, k * ROW_WIDTH:(k + 1) * ROW_WIDTH].reshape(-1, 3, 3) for k in range(rows.shape[1] // ROW_WIDTH)]
+    return np.concatenate(poses, axis=1)
+
+
+def build_bsp(prims: PrimitiveRows, *, max_leaf_size: int = 4, max_depth: int = 48, candidates: int = 16,
+              straddle_weight: float = 2.0, max_storage: float = 4.0) -> TreeArrays:
+    writer = NodeWriter()
+    n = prims.count
+    if n == 0:
+        return writer.finish(0)
+    verts = _vertices(prims)
+    is_sphere = np.arange(n) >= prims.n_triangles
+    # a sphere's centre at each pose is its row's first "vertex" of that pose; its largest radius bounds it
+    poses = prims.rows.shape[1] // ROW_WIDTH
+    centre_slots = [3 * k for k in range(poses)]
+    radius = np.where(is_sphere, prims.rows[:, 3::ROW_WIDTH].max(axis=1).astype(np.float64), 0.0)
+    lo, hi = _scene_box(prims)
+    eps = 1e-6 * max(float(np.abs(np.r_[lo, hi]).max()), 1e-30)
+    budget = [max_storage * n - n]  # references that splitting may still add
+
+    def side_ranges(ids, normal, offset):
+        """Signed distance range of each primitive to the plane(s): (..., len(ids)) min and max."""
+        v = verts[ids]
+        dist = np.einsum("...j,nvj->...nv", normal, v) - np.asarray(offset)[..., None, None]
+        sph = is_sphere[ids]
+        centre = dist[..., centre_slots]
+        d_lo = np.where(sph, centre.min(axis=-1) - radius[ids], dist.min(axis=-1))
+        d_hi = np.where(sph, centre.max(axis=-1) + radius[ids], dist.max(axis=-1))
+        return d_lo, d_hi
+
+    def candidate_planes(ids):
+        tris = ids[~is_sphere[ids]]
+        if len(tris):
+            pick = tris[np.linspace(0, len(tris) - 1, min(candidates, len(tris))).astype(np.int64)]
+            v = verts[pick, :3]
+            normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+            length = np.linalg.norm(normal, axis=1)
+            ok = length > 0
+            normal = normal[ok] / length[ok, None]
+            offset = np.einsum("nj,nj->n", normal, v[ok, 0])
+        else:
+            normal, offset = np.zeros((0, 3)), np.zeros(0)
+        # the median centroid plane across the longest extent: for spheres and degenerate triangles
+        cent = np.where(is_sphere[ids, None], verts[ids, 0], verts[ids].mean(axis=1))
+        axis = int(np.argmax(cent.max(axis=0) - cent.min(axis=0)))
+        return np.r_[normal, AXES[axis][None]], np.r_[offset, np.median(cent[:, axis])]
+
+    # decided breadth first (the storage bound then stops the deepest levels, not the last-built part), written depth first
+    plans = []  # ("leaf", ids) or ("split", normal, offset, own, below plan, above plan)
+    queue = deque([(np.arange(n), 0)])
+    pushed = 1
+    while queue:
+        ids, depth = queue.popleft()
+        if len(ids) <= max_leaf_size or depth >= max_depth or budget[0] <= 0:
+            plans.append(("leaf", ids))
+            continue
+        normal, offset = candidate_planes(ids)
+        normal32, offset32 = normal.astype(np.float32), offset.astype(np.float32)  # the planes as traced
+        d_lo, d_hi = side_ranges(ids, normal32.astype(np.float64), offset32.astype(np.float64))
+        coplanar = (d_lo >= -eps) & (d_hi <= eps) & ~is_sphere[ids]
+        below = (d_lo < eps) & ~coplanar
+        above = (d_hi > -eps) & ~coplanar
+        n_below, n_above = below.sum(axis=1), above.sum(axis=1)
+        straddle = (below & above).sum(axis=1)
+        score = np.maximum(n_below, n_above) + straddle_weight * straddle
+        score = np.where(np.maximum(n_below, n_above) < len(ids), score, np.inf)  # must make progress
+        k = int(np.argmin(score))
+        if not np.isfinite(score[k]) or straddle[k] > budget[0]:
+            plans.append(("leaf", ids))
+            continue
+        budget[0] -= straddle[k]
+        queue.append((ids[below[k]], depth + 1))
+        queue.append((ids[above[k]], depth + 1))
+        plans.append(("split", normal32[k], offset32[k], ids[coplanar[k]], pushed, pushed + 1))
+        pushed += 2
+
+    def emit(index) -> int:
+        plan = plans[index]
+        if plan[0] == "leaf":
+            writer.leaf(plan[1])
+            return 0
+        _, normal, offset, own, below, above = plan
+        me = writer.split(normal, offset, own)
+        d0 = emit(below)
+        writer.above(me)
+        d1 = emit(above)
+        return 1 + max(d0, d1)
+
+    return writer.finish(emit(0))

@@ -1,0 +1,89 @@
+"""Helpers shared by the acceleration-structure tests: batched searches cross-checked against the
+per-ray search, random rays, and the brute-force comparison that accepts only confirmed ties."""
+
+import jax
+import numpy as np
+
+from jaxrt.accel import pack_primitives
+
+
+# Jitted once per module with the structure as an argument (not a closure constant), so a
+# structure of the same type and sizes reuses the compiled program.
+_closest_batch = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch(o, d, t_max, time))
+_closest_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.closest_hit)(o, d, t_max, time))
+_any_batch = jax.jit(lambda a, o, d, t_max, time: a.any_hit_batch(o, d, t_max, time))
+_any_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.any_hit)(o, d, t_max, time))
+
+
+def rays_args(o, t_max, time):
+    n = len(o)
+    return np.broadcast_to(np.float32(t_max), (n,)), np.broadcast_to(np.float32(time), (n,))
+
+
+def closest(accel, o, d, t_max=np.inf, time=0.0, cross_check=True):
+    """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search
+    (not for brute-force references: a compile saved; brute force's per-ray path is checked by the renders)."""
+    t_max, time = rays_args(o, t_max, time)
+    batch = jax.tree.map(np.asarray, _closest_batch(accel, o, d, t_max, time))
+    if not cross_check:
+        return batch
+    single = jax.tree.map(np.asarray, _closest_single(accel, o, d, t_max, time))
+    np.testing.assert_array_equal(batch.prim, single.prim)
+    # two separately compiled programs may contract FMAs differently: t agrees to an ULP or so
+    np.testing.assert_allclose(batch.t, single.t, rtol=1e-6)
+    return batch
+
+
+def any_hits(accel, o, d, t_max, time=0.0, cross_check=True):
+    t_max, time = rays_args(o, t_max, time)
+    batch = np.asarray(_any_batch(accel, o, d, t_max, time))
+    if not cross_check:
+        return batch
+    single = np.asarray(_any_single(accel, o, d, t_max, time))
+    np.testing.assert_array_equal(batch, single)
+    return batch
+
+
+def random_rays(rng, n, lo, hi, axis_parallel_fraction=0.1):
+    o = rng.uniform(lo, hi, (n, 3))
+    d = rng.normal(size=(n, 3))
+    k = int(n * axis_parallel_fraction)
+    d[:k] = 0.0
+    d[np.arange(k), rng.integers(0, 3, k)] = rng.choice([-1.0, 1.0], k)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def assert_same(ref, got, prims=None, o=None, d=None, max_tie_fraction=0.005):
+    """Same primitive and t. Where a ray passes exactly through a shared vertex or edge, several
+    primitives are hit at the same t (to an ULP); then a different one is accepted only if it is
+    independently confirmed to be hit at that t."""
+    hit = ref.prim >= 0
+    np.testing.assert_array_equal(got.prim >= 0, hit)
+    np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5)
+    assert np.all(np.isinf(got.t[~hit]))
+    differ = np.nonzero(got.prim != ref.prim)[0]
+    if len(differ) == 0:
+        return
+    assert prims is not None, f"different primitives for rays {differ[:10]}"
+    assert len(differ) <= max_tie_fraction * len(ref.prim), f"{len(differ)} rays disagree on the primitive"
+    for i in differ:
+        assert got.prim[i] < prims.n_triangles, "ties are expected only at shared triangle edges"
+        v0, v1, v2 = prims.rows[got.prim[i]].astype(np.float64).reshape(3, 3)
+        oo, dd = o[i].astype(np.float64), d[i].astype(np.float64)
+        n = np.cross(v1 - v0, v2 - v0)
+        t = np.dot(v0 - oo, n) / np.dot(dd, n)
+        p = oo + t * dd
+        area = np.dot(n, n)
+        b1 = np.dot(np.cross(p - v0, v2 - v0), n) / area
+        b2 = np.dot(np.cross(v1 - v0, p - v0), n) / area
+        # float64: on the triangle's boundary or inside (these scenes have exact coordinates)
+        assert min(b1, b2, 1 - b1 - b2) > -1e-6, (i, b1, b2)
+        assert abs(t - ref.t[i]) <= 1e-5 * abs(ref.t[i])
+
+
+def soup(rng, n_tri=400, n_sph=30):
+    c = rng.uniform(-1, 1, (n_tri, 1, 3))
+    tri = c + 0.15 * rng.normal(size=(n_tri, 3, 3))
+    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.15, n_sph)]
+    return pack_primitives(tri, sph)

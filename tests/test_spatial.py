@@ -1,0 +1,216 @@
+"""k-d tree, octree, nested grids and BSP return exactly the brute-force answer (same primitive,
+same t) on the cases the BVH and the uniform grid are held to; and their builds keep their promises."""
+
+import jax
+import numpy as np
+import pytest
+
+from jaxrt.accel import build_accel, pack_primitives
+from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
+from jaxrt.io.mesh import load_mesh
+
+from accel_oracle import any_hits, assert_same, closest, random_rays, soup
+from conftest import shared_mesh
+
+SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
+           ("octree", {}), ("octree", dict(keep_at_intermediate=True, max_leaf_size=2)),
+           ("nested_grid", {}), ("nested_grid", dict(keep_at_intermediate=True, density=1.0)),
+           ("bsp", {}), ("bsp", dict(max_leaf_size=1, candidates=4))]
+SPATIAL_IDS = [f"{n}-{'-'.join(str(v) for v in p.values())}" for n, p in SPATIAL]
+DEFAULTS = ["kdtree", "octree", "nested_grid", "bsp"]
+
+
+@pytest.mark.parametrize("name,params", SPATIAL, ids=SPATIAL_IDS)
+def test_matches_brute_on_random_soup_closest_and_any_hit(rng, name, params):
+    prims = soup(rng)
+    brute = build_accel("brute", prims, chunk=128)
+    accel = build_accel(name, prims, lanes=64, **params)
+    o, d = random_rays(rng, 3000, -1.5, 1.5)
+    ref = closest(brute, o, d, cross_check=False)
+    assert 0.2 < (ref.prim >= 0).mean() < 0.99
+    # the work queue against the per-ray loop too, for each structure's defaults (a compile saved on the variants)
+    assert_same(ref, closest(accel, o, d, cross_check=not params))
+    t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
+    np.testing.assert_array_equal(any_hits(accel, o, d, t_max), any_hits(brute, o, d, t_max, cross_check=False))
+
+
+@pytest.mark.parametrize("name", DEFAULTS)
+def test_matches_brute_on_real_mesh_and_rays_aimed_at_vertices(rng, name):
+    v, f = load_mesh(shared_mesh("spot.obj"), "spot")
+    prims = pack_primitives(v[f], np.zeros((0, 4)))
+    brute = build_accel("brute", prims)
+    accel = build_accel(name, prims)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    o, d = random_rays(rng, 2000, lo - 0.2, hi + 0.2)
+    target = rng.integers(0, len(v), 1000)
+    o2 = (v[target] + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
+    d2 = v[target] - o2
+    d2 = (d2 / np.linalg.norm(d2, axis=1, keepdims=True)).astype(np.float32)
+    o, d = np.concatenate([o, o2]), np.concatenate([d, d2])
+    ref, got = closest(brute, o, d, cross_check=False), closest(accel, o, d, cross_check=False)
+    np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
+    hit = ref.prim >= 0
+    np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5)
+    for i in np.nonzero(got.prim != ref.prim)[0]:  # only at a vertex, and only between its triangles
+        assert i >= 2000 and target[i - 2000] in f[got.prim[i]] and target[i - 2000] in f[ref.prim[i]], i
+
+
+def test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes(rng):
+    """Rays exactly in the planes of vertices and edges (which the k-d and grid builds split on);
+    an empty scene, a single sphere, a single triangle; a dense clump in a large sparse box, with
+    ray origins inside it."""
+    g = np.arange(4.0)
+    tris = []
+    for x in g[:-1]:
+        for y in g[:-1]:
+            tris.append([[x, y, 0], [x + 1, y, 0], [x, y + 1, 0]])
+            tris.append([[x, 0, y], [x + 1, 0, y], [x, 1, y + 1]])
+    planar = pack_primitives(np.asarray(tris), np.zeros((0, 4)))
+    o, d = [], []
+    for a in np.arange(0.0, 3.01, 0.5):
+        for b in np.arange(0.0, 3.01, 0.5):
+            o += [[a, b, 2.0], [a, -1.0, b], [-1.0, a, b]]
+            d += [[0, 0, -1], [0, 1, 0], [1, 0, 0]]
+    o, d = np.asarray(o, np.float32), np.asarray(d, np.float32)
+    clump = rng.uniform(-0.05, 0.05, (600, 1, 3)) + 0.02 * rng.normal(size=(600, 3, 3))
+    far = np.array([[[-10, -10, -10], [-9.9, -10, -10], [-10, -9.9, -10]], [[10, 10, 10], [9.9, 10, 10], [10, 9.9, 10]]])
+    clumped = pack_primitives(np.concatenate([clump, far]), np.array([[3.0, 3.0, 3.0, 0.5]]))
+    oc, dc = random_rays(rng, 1500, -0.1, 0.1)
+    small_o, small_d = random_rays(rng, 200, -1, 1)
+    cases = [(planar, o, d, 1.0, True), (clumped, oc, dc, 0.005, True)]  # any-hit too (one compile more each)
+    cases += [(pack_primitives(t, s), small_o, small_d, 0.005, False) for t, s in (
+        (np.zeros((0, 3, 3)), np.zeros((0, 4))), (np.zeros((0, 3, 3)), np.array([[0.0, 0.0, 0.0, 0.5]])),
+        (np.array([[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]]), np.zeros((0, 4))))]
+    for prims, o, d, ties, with_any_hit in cases:
+        ref = closest(build_accel("brute", prims), o, d, cross_check=False)
+        for name in DEFAULTS:
+            accel = build_accel(name, prims)
+            assert_same(ref, closest(accel, o, d, cross_check=False), prims, o, d, ties)
+            if not with_any_hit:
+                continue
+            t_max = np.full(len(o), 2.5, np.float32)
+            expect = ref.prim >= 0
+            expect &= ref.t < 2.5
+            np.testing.assert_array_equal(any_hits(accel, o, d, t_max, cross_check=False), expect)
+
+
+@pytest.mark.parametrize("name", DEFAULTS)
+def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name):
+    n_tri, n_sph = 300, 20
+    tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
+    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
+    moving = rng.random(n_tri) < 0.7
+    tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
+    sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
+    prims = pack_primitives(tri, sph, tri_end, sph_end)
+    accel = build_accel(name, prims)
+    o, d = random_rays(rng, 2048, -1.5, 1.5)
+    r32 = prims.rows.astype(np.float32)
+    for tau in (0.0, 0.37, 1.0):
+        at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
+        static = build_accel("brute", pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4]), chunk=128)
+        assert_same(closest(static, o, d, cross_check=False), closest(accel, o, d, np.inf, tau, cross_check=False))
+        t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
+        np.testing.assert_array_equal(any_hits(accel, o, d, t_max, tau, cross_check=False),
+                                      any_hits(static, o, d, t_max, cross_check=False))
+
+
+def test_deep_trees_never_overflow_their_stack(rng):
+    """Primitives on a line with geometric spacing make the deepest trees these builds produce."""
+    n = 300
+    x = np.cumsum(0.5 ** np.arange(n) + 1e-3)
+    tri = np.stack([np.c_[x, np.zeros(n), np.zeros(n)], np.c_[x + 1e-4, np.ones(n), np.zeros(n)],
+                    np.c_[x, np.zeros(n), np.ones(n)]], axis=1)
+    prims = pack_primitives(tri, np.zeros((0, 4)))
+    o = np.tile(np.array([[-1.0, 0.3, 0.3]], np.float32), (64, 1))
+    o[:, 1:] += rng.uniform(-0.2, 0.2, (64, 2)).astype(np.float32)
+    d = np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (64, 1))
+    d[32:] *= -1  # and from the far end, through the whole line
+    o[32:, 0] = x[-1] + 1
+    ref = closest(build_accel("brute", prims), o, d, cross_check=False)
+    for name, params in (("kdtree", dict(max_leaf_size=1)), ("octree", dict(max_leaf_size=1, max_depth=14)),
+                         ("bsp", dict(max_leaf_size=1))):
+        accel = build_accel(name, prims, **params)
+        assert accel.stack_size > (10 if name != "bsp" else 5)  # the BSP's triangle planes split the line evenly
+        assert_same(ref, closest(accel, o, d, cross_check=False))
+
+
+@pytest.mark.parametrize("name", DEFAULTS)
+def test_cost_counters_are_consistent(rng, name):
+    prims = soup(rng, 2000, 0)
+    accel = build_accel(name, prims)
+    o, d = random_rays(rng, 800, -1.5, 1.5)
+    hit, c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(accel, o, d))
+    assert (c.prim_tests[hit.prim >= 0] >= 1).all()
+    assert c.prim_tests.mean() < 0.05 * prims.count
+    # a trip is a primitive test, a plane crossed, or a leaf finished: tests and planes fit in the trips
+    assert (c.prim_tests + c.box_tests <= c.steps).all() and (c.steps[hit.prim >= 0] >= 1).all()
+
+
+def _leaves(tree):
+    """(own-list start, count, is leaf) per node of a built tree."""
+    bits = tree.nodes[:, 4:7].view(np.int32)
+    return bits[:, 1], bits[:, 2], bits[:, 0] < 0
+
+
+def _region_boxes(tree, lo, hi):
+    """Axis-aligned region of every node of an axis-aligned tree (k-d, octree), from the root box down."""
+    boxes = [None] * len(tree.nodes)
+    boxes[0] = (np.asarray(lo, np.float64), np.asarray(hi, np.float64))
+    for i, row in enumerate(tree.nodes):
+        far = row[4:5].view(np.int32)[0]
+        if far < 0:
+            continue
+        axis = int(np.argmax(np.abs(row[:3])))
+        b_lo, b_hi = boxes[i]
+        below_hi, above_lo = b_hi.copy(), b_lo.copy()
+        below_hi[axis] = above_lo[axis] = row[3]
+        boxes[i + 1], boxes[far] = (b_lo, below_hi), (above_lo, b_hi)
+    return boxes
+
+
+def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng):
+    """Every primitive is listed in every leaf region its bounds overlap (or at an ancestor that
+    keeps it); leaves hold at most max_leaf_size unless a limit stopped the division; the BSP's
+    references stay within its storage bound; keeping primitives at intermediate levels stores fewer."""
+    prims = soup(rng, 600, 20)
+    lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
+    w = np.stack(np.meshgrid(np.linspace(0, 1, 12), np.linspace(0, 1, 12)), -1).reshape(-1, 2)
+    w = w[w.sum(axis=1) <= 1]
+    samples = prims.rows[:prims.n_triangles, :9].reshape(-1, 3, 3).astype(np.float64)
+    samples = samples[:, :1] + w[None, :, :1] * (samples[:, 1:2] - samples[:, :1]) + w[None, :, 1:] * (samples[:, 2:] - samples[:, :1])
+    for tree, exact in ((build_kdtree(prims), False), (build_octree(prims, max_leaf_size=4), True),
+                        (build_octree(prims, keep_at_intermediate=True), True)):
+        first, count, leaf = _leaves(tree)
+        boxes = _region_boxes(tree, lo, hi)
+        listed = [set(tree.refs[f:f + c].tolist()) for f, c in zip(first, count)]
+        inherited = [set() for _ in tree.nodes]
+        for i, row in enumerate(tree.nodes):  # what the ancestors keep in their own lists
+            far = row[4:5].view(np.int32)[0]
+            if far >= 0:
+                for child in (i + 1, far):
+                    inherited[child] = inherited[i] | listed[i]
+        for i in np.nonzero(leaf)[0]:
+            b_lo, b_hi = boxes[i]
+            inside = np.nonzero(np.all(prims.lo < b_hi, axis=1) & np.all(prims.hi > b_lo, axis=1))[0]
+            missing = [p for p in inside if p not in listed[i] | inherited[i]]
+            if not exact:  # the k-d tree files primitives by their bounds
+                assert not missing, (i, missing)
+                continue
+            # the octree tests primitives exactly: one left out has no point inside the cell
+            for p in missing:
+                if p < prims.n_triangles:
+                    assert not np.any(np.all((samples[p] > b_lo + 1e-9) & (samples[p] < b_hi - 1e-9), axis=1)), (i, p)
+                else:
+                    c, r = prims.rows[p, :3].astype(np.float64), float(prims.rows[p, 3])
+                    assert np.linalg.norm(c - np.clip(c, b_lo, b_hi)) > r, (i, p)
+    kd = build_kdtree(prims, max_leaf_size=2, intersection_cost=1e6)  # splitting always pays: only limits stop it
+    first, count, leaf = _leaves(kd)
+    assert count[leaf].max() <= 2 or kd.depth >= int(round(8 + 1.3 * np.log2(prims.count)))
+    pushed, kept = build_octree(prims), build_octree(prims, keep_at_intermediate=True)
+    assert len(kept.refs) < len(pushed.refs)
+    for storage in (1.5, 4.0):
+        bsp = build_bsp(prims, max_storage=storage)
+        assert len(bsp.refs) <= storage * prims.count
+        normals = bsp.nodes[_leaves(bsp)[2] == 0, :3]
+        np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-5)
