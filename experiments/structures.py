@@ -1,5 +1,6 @@
 """Every acceleration structure side by side with Embree in one run: Mrays/s, build time, memory
-and the cost-model counters (trips, box / plane tests, primitive tests per ray).
+and the cost-model counters (trips, box / plane tests, primitive tests per ray), and the stack
+BVH with each bounding volume (AABB, sphere, OBB, 14-DOP) as its node volume.
 
     python experiments/structures.py                          # spot and the bunny (~10 minutes)
     python experiments/structures.py --meshes teapot.obj --rays 16384
@@ -37,6 +38,10 @@ STRUCTURES = {  # label -> (registry name, build parameters): the defaults, plus
     "octree/intermediate": ("octree", dict(keep_at_intermediate=True)),
     "nested_grid": ("nested_grid", {}),
     "bsp": ("bsp", {}),
+    "bvh_stack/aabb": ("bvh_stack", dict(volume="aabb")),
+    "bvh_stack/sphere": ("bvh_stack", dict(volume="sphere")),
+    "bvh_stack/obb": ("bvh_stack", dict(volume="obb")),
+    "bvh_stack/kdop": ("bvh_stack", dict(volume="kdop")),
 }
 RAY_SETS = ("primary", "incoherent", "shadow")
 
@@ -83,6 +88,8 @@ def run_mesh(name, args, record):
         c = jax.tree.map(np.asarray, counted(accel, o, d, t))
         out.update(steps_per_ray=float(c.steps.mean()), box_tests_per_ray=float(c.box_tests.mean()),
                    prim_tests_per_ray=float(c.prim_tests.mean()))
+        if c.false_positives is not None:  # bounding-volume BVHs: leaves entered that gave no closer hit
+            out["false_positive_leaves_per_ray"] = float(c.false_positives.mean())
         row["structures"][label] = out
         print(f"{name} {label}: build {out['build_s']:.2f} s, {out['device_bytes'] / 2**20:.1f} MiB, "
               + ", ".join(f"{r} {out[f'{r}_mrays_s']:.3f} Mrays/s (Embree {row[f'{r}/embree_mrays_s']:.2f})" for r in RAY_SETS)

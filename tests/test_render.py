@@ -334,7 +334,8 @@ def test_every_structure_renders_the_brute_force_image(key):
     same primitives, so the images agree with brute force's (pixels at exact ties aside, none here)."""
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
     images = {}
-    params = {"octree": dict(keep_at_intermediate=True, max_leaf_size=2), "kdtree": dict(intersection_cost=20.0)}
+    params = {"octree": dict(keep_at_intermediate=True, max_leaf_size=2), "kdtree": dict(intersection_cost=20.0),
+              "bvh_stack": dict(volume="obb")}
     for name in jaxrt.accel.ACCEL_BUILDERS:
         s = scene.replace(render=jaxrt.RenderSettings(accel=name, max_depth=3, accel_params=params.get(name, {})))
         c = jaxrt.compile_scene(s, width=32, height=16)

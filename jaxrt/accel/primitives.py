@@ -41,6 +41,9 @@ class Counters(NamedTuple):
     steps: jnp.ndarray
     box_tests: jnp.ndarray
     prim_tests: jnp.ndarray
+    # bounding-volume BVHs only: leaves entered (before the best hit) none of whose primitives gave a
+    # closer hit, i.e. volume tests that passed and did not pay; None where not counted
+    false_positives: jnp.ndarray | None = None
 
 
 class PrimitiveRows(NamedTuple):

@@ -8,8 +8,10 @@
   `max_leaf_size` primitives is divided into cells (2x2x2 for the octree; for nested grids a grid
   whose resolution follows the uniform grid's density heuristic for the node's own primitives),
   up to `max_depth` levels. Primitives go into every cell they overlap (exact triangle-box test),
-  or, with ``keep_at_intermediate=True``, a primitive that overlaps several cells stays at the
-  node (it is tested once there rather than in each cell). Division stops where the references
+  or, with ``keep_at_intermediate=True``, a primitive that overlaps at least `keep_min_cells`
+  cells stays at the node (it is tested once there rather than in each cell; with 2 this is the
+  classic "smallest node that contains it whole", which measured about 15x slower on spot.obj: every
+  ray entering a node tests its whole list, and small triangles straddle the planes of deep nodes). Division stops where the references
   would exceed `max_storage` times the primitive count (spent depth first): thin slabs of large
   primitives otherwise make an octree copy them into millions of cells.
 * `build_bsp`: auto-partition BSP (Fuchs, Kedem & Naylor 1980; Naylor's auto-partition): each
@@ -156,7 +158,7 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
 
 
 def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: int, keep_at_intermediate: bool,
-              max_storage: float) -> TreeArrays:
+              keep_min_cells: int, max_storage: float) -> TreeArrays:
     """A tree of grids: `resolution(lo, hi, n, depth)` gives a node's cells per axis. Decided
     breadth first, so the storage bound stops the deepest levels everywhere rather than whatever
     part of the scene happens to be built last; then written depth first."""
@@ -179,7 +181,7 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
         cell, prim = cell_overlaps(prims.rows, prims.n_triangles, ids, plo[ids], phi[ids], lo, size, res)
         own = np.zeros(0, np.int64)
         if keep_at_intermediate:
-            spread = np.bincount(prim, minlength=prims.count)[prim] > 1
+            spread = np.bincount(prim, minlength=prims.count)[prim] >= keep_min_cells
             own = np.unique(prim[spread])
             cell, prim = cell[~spread], prim[~spread]
         counts = np.bincount(cell, minlength=int(np.prod(res)))
@@ -234,20 +236,21 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
 
 
 def build_octree(prims: PrimitiveRows, *, max_leaf_size: int = 8, max_depth: int = 10,
-                 keep_at_intermediate: bool = False, max_storage: float = 8.0) -> TreeArrays:
+                 keep_at_intermediate: bool = False, keep_min_cells: int = 4, max_storage: float = 8.0) -> TreeArrays:
     return _adaptive(prims, lambda lo, hi, n, depth: (2, 2, 2), max_leaf_size, max_depth, keep_at_intermediate,
-                     max_storage)
+                     keep_min_cells, max_storage)
 
 
 def build_nested_grid(prims: PrimitiveRows, *, density: float = 2.0, max_leaf_size: int = 16, max_depth: int = 3,
-                      max_resolution: int = 64, keep_at_intermediate: bool = False, max_storage: float = 8.0) -> TreeArrays:
+                      max_resolution: int = 64, keep_at_intermediate: bool = False, keep_min_cells: int = 4,
+                      max_storage: float = 8.0) -> TreeArrays:
     def resolution(lo, hi, n, depth):
         res = grid_resolution(lo, hi, n, density, max_resolution)
         if res.max() < 2:  # a crowded cell is always divided
             res[np.argmax(hi - lo)] = 2
         return res
 
-    return _adaptive(prims, resolution, max_leaf_size, max_depth, keep_at_intermediate, max_storage)
+    return _adaptive(prims, resolution, max_leaf_size, max_depth, keep_at_intermediate, keep_min_cells, max_storage)
 
 
 # ------------------------------------------------------------------------------------------------ BSP

@@ -15,6 +15,7 @@ from typing import Any, ClassVar, Union
 from jaxrt.errors import SceneError
 from jaxrt.accel import ACCEL_BUILDERS, accel_parameters
 from jaxrt.accel.bvh_build import MAX_LEAF_SIZE
+from jaxrt.geometry.volumes import VOLUME_KINDS
 from jaxrt.scene import validate as v
 
 FOV_AXES = ("x", "y")
@@ -466,6 +467,7 @@ BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 
 
 _ACCEL_PARAM_RANGES = {"empty_bonus": (0.0, 1.0), "max_storage": (1.0, None)}  # (min, max) beyond ">= 0"
+_ACCEL_PARAM_CHOICES = {"volume": VOLUME_KINDS, "method": BVH_SPLITS}
 
 
 def _accel_params(accel: str, params: dict, where: str) -> dict:
@@ -484,6 +486,8 @@ def _accel_params(accel: str, params: dict, where: str) -> dict:
         elif isinstance(default, float):
             low, high = _ACCEL_PARAM_RANGES.get(key, (0.0, None))
             out[key] = v.number(value, w, minimum=low, maximum=high)
+        elif key in _ACCEL_PARAM_CHOICES:
+            out[key] = v.choice(_ACCEL_PARAM_CHOICES[key])(value, w)
         else:
             out[key] = v.string(value, w)
     return out
