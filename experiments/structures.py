@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
-from experiments.common import MESHES, best_of, machine_record, write_results  # noqa: E402
+from experiments.common import MESHES, RESULTS, best_of, machine_record, record_or_replot, save_figure, write_results  # noqa: E402
 from experiments.traversal import compiled, embree, queue, ray_sets  # noqa: E402
 from jaxrt.accel import build_accel, pack_primitives  # noqa: E402
 from jaxrt.io.mesh import load_mesh  # noqa: E402
@@ -103,22 +103,25 @@ def plot(record, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     res = record["results"]
-    fig, axes = plt.subplots(2, len(res), figsize=(6.5 * len(res), 7), squeeze=False)
+    fig, axes = plt.subplots(2, len(res), figsize=(6.5 * len(res) + 2, 8), squeeze=False)
+    colors = plt.get_cmap("tab20").colors
     for col, row in enumerate(res):
         labels = list(row["structures"])
         x = np.arange(len(RAY_SETS))
         w = 0.8 / (len(labels) + 1)
         ax = axes[0, col]
         for k, label in enumerate(labels):
-            ax.bar(x + k * w, [row["structures"][label][f"{r}_mrays_s"] for r in RAY_SETS], w, label=label)
+            ax.bar(x + k * w, [row["structures"][label][f"{r}_mrays_s"] for r in RAY_SETS], w, label=label, color=colors[k])
         ax.bar(x + len(labels) * w, [row[f"{r}/embree_mrays_s"] for r in RAY_SETS], w, label="embree (1 thread)", color="k")
         ax.set_xticks(x + 0.4 - w / 2, RAY_SETS)
         ax.set_yscale("log")
         ax.set_ylabel("Mrays/s")
         ax.set_title(f"{row['mesh']} ({row['triangles']} triangles)")
-        ax.legend(fontsize=7)
+        if col == len(res) - 1:
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         ax = axes[1, col]
         y = np.arange(len(labels))
         s = [row["structures"][label] for label in labels]
@@ -127,11 +130,11 @@ def plot(record, path):
         ax.set_yticks(y, [f"{label} (build {r['build_s']:.1f} s, {r['device_bytes'] / 2**20:.1f} MiB)" for label, r in zip(labels, s)],
                       fontsize=7)
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.legend(fontsize=7)
         ax.set_title("cost-model counters, incoherent rays")
     fig.suptitle(f"jax {record['jax']} on {record['cpu']}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def main():
@@ -139,7 +142,11 @@ def main():
     p.add_argument("--meshes", nargs="+", default=["spot.obj", "stanford-bunny.obj"])
     p.add_argument("--structures", nargs="+", default=list(STRUCTURES), choices=list(STRUCTURES))
     p.add_argument("--rays", type=int, default=65536)
+    p.add_argument("--replot", action="store_true", help="redraw the chart from the results file, measure nothing")
     args = p.parse_args()
+    if args.replot:
+        plot(record_or_replot("structures", True, None), os.path.join(RESULTS, "structures.png"))
+        return
     record = machine_record()
     record.update(rays=args.rays, results=[])
     for name in args.meshes:

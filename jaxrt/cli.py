@@ -110,6 +110,11 @@ def _positive(name, value):
         raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
 
 
+def _accel_label(accel) -> str:
+    """The structure's name for reports: the spatial trees say which build made them."""
+    return getattr(accel, "kind", type(accel).__name__)
+
+
 def _accel_param_args(items) -> dict:
     """`NAME=VALUE` strings to a dict; values are read as TOML would (true/false, numbers, else text)."""
     from jaxrt.errors import JaxrtError
@@ -209,7 +214,7 @@ def _render(args) -> int:
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
                "render_seconds": result.render_seconds},
-        extra={"accel": compiled.arrays.accel.__class__.__name__, "complete": result.complete,
+        extra={"accel": _accel_label(compiled.arrays.accel), "complete": result.complete,
                "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())}))
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
@@ -220,7 +225,7 @@ def _render(args) -> int:
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
-    print(f"{cam.width}x{cam.height}, {spp}, accel {compiled.arrays.accel.__class__.__name__}: "
+    print(f"{cam.width}x{cam.height}, {spp}, accel {_accel_label(compiled.arrays.accel)}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
@@ -328,7 +333,7 @@ def _sweep(args) -> int:
                "render_seconds": result.render_seconds},
         extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
                          "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
-               "accel": compiled.arrays.accel.__class__.__name__, "complete": result.complete,
+               "accel": _accel_label(compiled.arrays.accel), "complete": result.complete,
                "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices}))
     if result.interrupted:
         print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "

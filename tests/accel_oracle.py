@@ -87,3 +87,12 @@ def soup(rng, n_tri=400, n_sph=30):
     tri = c + 0.15 * rng.normal(size=(n_tri, 3, 3))
     sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.15, n_sph)]
     return pack_primitives(tri, sph)
+
+
+def vertex_aimed_rays(rng, v, n):
+    """Rays from far away aimed exactly at mesh vertices `v`: every triangle around the vertex is
+    hit at the same t. Returns the origins, directions and the target vertex of each ray."""
+    target = rng.integers(0, len(v), n)
+    o = (v[target] + rng.normal(size=(n, 3)) * 3).astype(np.float32)
+    d = v[target] - o
+    return o, (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32), target

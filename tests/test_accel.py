@@ -12,7 +12,7 @@ from jaxrt.io.mesh import load_mesh
 from conftest import shared_mesh
 
 
-from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup
+from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup, vertex_aimed_rays
 
 
 STRUCTURES = [("bvh", dict(method="sah", max_leaf_size=2, lanes=64)), ("bvh", dict(method="midpoint", max_leaf_size=1)),
@@ -73,10 +73,7 @@ def test_structure_matches_brute_on_real_mesh(rng, name):
     _assert_same(_closest(brute, o, d, cross_check=False), _closest(bvh, o, d))
     # rays from far away aimed exactly at vertices: every triangle around the vertex is hit at the
     # same t, so either answer must be a triangle incident to that vertex, at the same t
-    target = rng.integers(0, len(v), 1000)
-    o2 = (v[target] + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
-    d2 = v[target] - o2
-    d2 = (d2 / np.linalg.norm(d2, axis=1, keepdims=True)).astype(np.float32)
+    o2, d2, target = vertex_aimed_rays(rng, v, 1000)
     ref, got = _closest(brute, o2, d2, cross_check=False), _closest(bvh, o2, d2)
     np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
     hit = ref.prim >= 0

@@ -9,7 +9,7 @@ from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
 from jaxrt.io.mesh import load_mesh
 
-from accel_oracle import any_hits, assert_same, closest, random_rays, soup
+from accel_oracle import any_hits, assert_same, closest, random_rays, soup, vertex_aimed_rays
 from conftest import shared_mesh
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
@@ -42,10 +42,7 @@ def test_matches_brute_on_real_mesh_and_rays_aimed_at_vertices(rng, name):
     accel = build_accel(name, prims)
     lo, hi = v.min(axis=0), v.max(axis=0)
     o, d = random_rays(rng, 2000, lo - 0.2, hi + 0.2)
-    target = rng.integers(0, len(v), 1000)
-    o2 = (v[target] + rng.normal(size=(1000, 3)) * 3).astype(np.float32)
-    d2 = v[target] - o2
-    d2 = (d2 / np.linalg.norm(d2, axis=1, keepdims=True)).astype(np.float32)
+    o2, d2, target = vertex_aimed_rays(rng, v, 1000)
     o, d = np.concatenate([o, o2]), np.concatenate([d, d2])
     ref, got = closest(brute, o, d, cross_check=False), closest(accel, o, d, cross_check=False)
     np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
@@ -214,3 +211,19 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
         assert len(bsp.refs) <= storage * prims.count
         normals = bsp.nodes[_leaves(bsp)[2] == 0, :3]
         np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-5)
+
+
+def test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "o.exr"
+    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", "--width", "16", "--height", "12", "--spp", "1",
+                        "--accel", "octree", "--accel-param", "keep_at_intermediate=true", "--accel-param", "max_leaf_size=3",
+                        "-o", str(out), "--no-progress", "--no-png"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "accel octree" in r.stdout
+    manifest = json.loads((tmp_path / "o.json").read_text())
+    assert manifest["render"]["accel"] == "octree"
+    assert manifest["render"]["accel_params"] == {"keep_at_intermediate": True, "max_leaf_size": 3}

@@ -147,3 +147,34 @@ def test_false_positive_counts_order_the_volumes_by_tightness(rng):
         assert (c.false_positives <= c.box_tests).all() and (c.false_positives >= 0).all()
         fp[kind] = c.false_positives.mean()
     assert fp["kdop"] <= fp["aabb"] < fp["sphere"]
+
+
+def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere(rng):
+    from jaxrt.io.mesh import load_mesh
+
+    from accel_oracle import vertex_aimed_rays
+    from conftest import shared_mesh
+
+    v, f = load_mesh(shared_mesh("spot.obj"), "spot")
+    mesh = pack_primitives(v[f], np.zeros((0, 4)))
+    o_mesh, d_mesh = random_rays(rng, 1500, v.min(axis=0) - 0.2, v.max(axis=0) + 0.2)
+    o_v, d_v, _ = vertex_aimed_rays(rng, v, 500)
+    g = np.arange(4.0)
+    planar = pack_primitives(np.asarray([[[x, y, 0], [x + 1, y, 0], [x, y + 1, 0]] for x in g[:-1] for y in g[:-1]]),
+                             np.zeros((0, 4)))
+    ab = [(a, b) for a in np.arange(0.0, 3.01, 0.5) for b in np.arange(0.0, 3.01, 0.5)]
+    o_p = np.asarray([[a, b, 2.0] for a, b in ab] + [[-1.0, a, 0.0] for a, _ in ab[::7]], np.float32)
+    d_p = np.asarray([[0, 0, -1]] * len(ab) + [[1, 0, 0]] * len(ab[::7]), np.float32)
+    sphere = pack_primitives(np.zeros((0, 3, 3)), np.array([[0.0, 0.0, 0.0, 0.5]]))
+    o_s, d_s = random_rays(rng, 300, -1, 1)
+    cases = [(mesh, np.concatenate([o_mesh, o_v]), np.concatenate([d_mesh, d_v]), 0.01), (planar, o_p, d_p, 1.0),
+             (sphere, o_s, d_s, 0.0)]
+    for prims, o, d, ties in cases:
+        ref = closest(build_accel("brute", prims), o, d, cross_check=False)
+        assert (ref.prim >= 0).any()
+        for kind in VOLUME_KINDS:
+            got = closest(build_accel("bvh_stack", prims, volume=kind), o, d, cross_check=False)
+            np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0, err_msg=kind)
+            hit = ref.prim >= 0
+            np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5, err_msg=kind)
+            assert np.mean(got.prim != ref.prim) <= ties, kind  # only where several primitives share the point

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid_build import build_grid
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, keep_closer
+from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, rows_by_id, mailboxed_test
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
@@ -91,12 +91,10 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
     def _step(self, s: _Lane, any_hit: bool) -> _Lane:
         in_list = (s.k < s.k_end) & ~s.done
         # (a) test the next primitive of this cell, unless the mailbox says it was just tested
-        pid = self.cell_prims[jnp.clip(s.k, 0, self.cell_prims.shape[0] - 1)]
-        row = self.rows[jnp.clip(pid, 0, self.rows.shape[0] - 1)]
-        fresh = in_list & ~jnp.any(s.mailbox == pid)
-        t, prim, b1, b2 = keep_closer(RayConstants(s.o, s.d, s.wt, s.time), row, pid, fresh, s.t, (s.t, s.prim, s.b1, s.b2),
-                                      self.n_triangles, self.has_triangles, self.has_spheres)
-        mailbox = jnp.where(fresh, jnp.roll(s.mailbox, 1).at[0].set(pid), s.mailbox)
+        rc = RayConstants(s.o, s.d, s.wt, s.time)
+        (t, prim, b1, b2), mailbox, fresh = mailboxed_test(rc, self.cell_prims, self.rows, s.k, in_list, s.mailbox,
+                                                           (s.t, s.prim, s.b1, s.b2), self.n_triangles,
+                                                           self.has_triangles, self.has_spheres)
         # (b) the list is done: finish if the best hit is inside this cell, else step to the next cell
         t_exit = jnp.min(s.t_next)
         leave = ~in_list & ~s.done
@@ -132,9 +130,7 @@ def build_grid_accel(prims: PrimitiveRows, *, density: float = 2.0, max_resoluti
                      refill_every: int = 4) -> UniformGrid:
     """Host build of the uniform grid over the packed primitives."""
     g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
-    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
-    rows[: prims.count, :-1] = prims.rows
-    rows[:, -1] = np.arange(len(rows), dtype=np.int32).view(np.float32)
+    rows = rows_by_id(prims)
     refs = g.cell_prims if len(g.cell_prims) else np.full(1, -1, np.int32)
     size = ((g.hi.astype(np.float64) - g.lo) / g.resolution).astype(np.float32)
     size = np.where(size > 0, size, np.float32(1.0))

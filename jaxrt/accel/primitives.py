@@ -141,6 +141,27 @@ def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles: i
     return jnp.where(better, tk, t), jnp.where(better, gid, prim), jnp.where(better, u, b1), jnp.where(better, v, b2)
 
 
+def rows_by_id(prims: PrimitiveRows) -> np.ndarray:
+    """Primitive rows indexed by global id (at least one row), with the id's bits as a last column."""
+    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
+    rows[: prims.count, :-1] = prims.rows
+    rows[:, -1] = np.arange(len(rows), dtype=np.int32).view(np.float32)
+    return rows
+
+
+def mailboxed_test(rc: RayConstants, refs, rows, k, in_list, mailbox, best, n_triangles: int, has_triangles: bool,
+                has_spheres: bool):
+    """Test list entry `refs[k]` (a global id into `rows`) if `in_list`, unless the mailbox (the ids
+    tested last) holds it: a primitive listed in several cells is tested once per ray. Returns the
+    updated best (t, prim, b1, b2), the mailbox, and whether a test was made."""
+    pid = refs[jnp.clip(k, 0, refs.shape[0] - 1)]
+    row = rows[jnp.clip(pid, 0, rows.shape[0] - 1)]
+    fresh = in_list & ~jnp.any(mailbox == pid)
+    best = keep_closer(rc, row, pid, fresh, best[0], best, n_triangles, has_triangles, has_spheres)
+    mailbox = jnp.where(fresh, jnp.roll(mailbox, 1).at[0].set(pid), mailbox)
+    return best, mailbox, fresh
+
+
 class AbstractAccel(eqx.Module):
     """Interface of every acceleration structure: per-ray searches (vmap them for batches).
 

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, keep_closer
+from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, rows_by_id, mailboxed_test
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.accel.spatial_build import TreeArrays, build_bsp, build_kdtree, build_nested_grid, build_octree
 from jaxrt.geometry.slab import MIN_DIRECTION_COMPONENT, safe_inverse, slab_entry
@@ -103,12 +103,10 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
     def _step(self, s: _Lane, any_hit: bool) -> _Lane:
         in_list = (s.k < s.k_end) & ~s.done
         # (a) the next primitive of the current node's own list
-        pid = self.refs[jnp.clip(s.k, 0, self.refs.shape[0] - 1)]
-        row = self.rows[jnp.clip(pid, 0, self.rows.shape[0] - 1)]
-        fresh = in_list & ~jnp.any(s.mailbox == pid)
-        t, prim, b1, b2 = keep_closer(RayConstants(s.o, s.d, s.wt, s.time), row, pid, fresh, s.t, (s.t, s.prim, s.b1, s.b2),
-                                      self.n_triangles, self.has_triangles, self.has_spheres)
-        mailbox = jnp.where(fresh, jnp.roll(s.mailbox, 1).at[0].set(pid), s.mailbox)
+        rc = RayConstants(s.o, s.d, s.wt, s.time)
+        (t, prim, b1, b2), mailbox, fresh = mailboxed_test(rc, self.refs, self.rows, s.k, in_list, s.mailbox,
+                                                           (s.t, s.prim, s.b1, s.b2), self.n_triangles,
+                                                           self.has_triangles, self.has_spheres)
         # (b) the list is done: descend (inner node) or finish / pop (leaf)
         expand = ~in_list & ~s.done
         nrow = self.nodes[s.node]
@@ -165,9 +163,7 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
 
 def tree_accel(prims: PrimitiveRows, tree: TreeArrays, kind: str, *, lanes: int = 1024, refill_every: int = 4) -> SpatialTree:
     """Device arrays of a built tree over `prims` (the scene box is the union of the primitive bounds)."""
-    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
-    rows[: prims.count, :-1] = prims.rows
-    rows[:, -1] = np.arange(len(rows), dtype=np.int32).view(np.float32)
+    rows = rows_by_id(prims)
     if prims.count:
         lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
     else:
