@@ -110,11 +110,6 @@ def _positive(name, value):
         raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
 
 
-def _accel_label(accel) -> str:
-    """The structure's name for reports: the spatial trees say which build made them."""
-    return getattr(accel, "kind", type(accel).__name__)
-
-
 def _accel_param_args(items) -> dict:
     """`NAME=VALUE` strings to a dict; values are read as TOML would (true/false, numbers, else text)."""
     from jaxrt.errors import JaxrtError
@@ -214,7 +209,7 @@ def _render(args) -> int:
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
                "render_seconds": result.render_seconds},
-        extra={"accel": _accel_label(compiled.arrays.accel), "complete": result.complete,
+        extra={"accel": scene.render.accel, "complete": result.complete,
                "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())}))
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
@@ -225,7 +220,7 @@ def _render(args) -> int:
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
-    print(f"{cam.width}x{cam.height}, {spp}, accel {_accel_label(compiled.arrays.accel)}: "
+    print(f"{cam.width}x{cam.height}, {spp}, accel {scene.render.accel}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
@@ -333,7 +328,7 @@ def _sweep(args) -> int:
                "render_seconds": result.render_seconds},
         extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
                          "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
-               "accel": _accel_label(compiled.arrays.accel), "complete": result.complete,
+               "accel": scene.render.accel, "complete": result.complete,
                "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices}))
     if result.interrupted:
         print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "
@@ -385,6 +380,7 @@ def _fit(args) -> int:
     jaxrt.write_exr(args.output, result.image, attributes={"jaxrt_fit": json.dumps(result.values)})
     record = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target), "seed": args.seed,
               "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,
+              "warnings": result.warnings,
               "method": result.method, "steps": result.steps, "seconds": result.seconds,
               "history": [{"step": s, "rmse": r, "values": v} for s, r, v in result.history]}
     path = os.path.splitext(args.output)[0] + ".json"

@@ -52,6 +52,7 @@ class FitResult:
     seconds: float
     image: np.ndarray  # the render at the fitted values
     history: list  # (step, rmse, {path: value}) per solver step
+    warnings: list = dataclasses.field(default_factory=list)  # why the values may not be the truth (see `_diagnose`)
 
 
 def _check_target(target, camera, where: str) -> np.ndarray:
@@ -172,10 +173,42 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     r, image = np.asarray(r), np.asarray(image)
     values = to_values(y)
-    stderr = _stderr(jac, r, y, positive)
+    stderr, corr = _stderr(jac, r, y, positive)
+    warnings = _diagnose([p.path for p in resolved], values, stderr, corr)
+    if verbose:
+        for w in warnings:
+            print(f"warning: {w}")
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
-                     time.perf_counter() - t0, image, history)
+                     time.perf_counter() - t0, image, history, warnings)
+
+
+# A value whose standard error exceeds this fraction of it is reported as poorly determined, and
+# two parameters whose estimates correlate beyond CONFOUNDED as confounded.
+POORLY_DETERMINED = 0.02
+CONFOUNDED = 0.98
+
+
+def _diagnose(paths, values, stderr, corr) -> list:
+    """Plain-language warnings where the image does not pin the parameters down: the fit then
+    returns *a* minimum, which need not be the truth (textureless scenes, whose blur shows only at
+    silhouettes that these derivatives do not see; an aperture near zero, where focus has no
+    effect; every object on one side of the focus plane, where aperture and focus trade off)."""
+    out = []
+    for path, v, se in zip(paths, values, stderr):
+        if not np.isfinite(se):
+            out.append(f"{path} is not determined by the image (its derivative is zero: a pinhole or near-pinhole "
+                       f"aperture has no depth of field); the value returned is arbitrary")
+        elif abs(se) > POORLY_DETERMINED * max(abs(v), 1e-12):
+            out.append(f"{path} is poorly determined by the image: {v:.4g} +- {se:.2g} ({100 * se / max(abs(v), 1e-12):.0f}%);"
+                       f" the blur shows it too little (a textureless scene, whose blur is only at silhouettes, or "
+                       f"little depth range), or the target's noise differs from the fit's (more spp, or pool > 1)")
+    for i in range(len(paths)):
+        for j in range(i + 1, len(paths)):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > CONFOUNDED:
+                out.append(f"{paths[i]} and {paths[j]} are confounded (correlation {corr[i, j]:+.3f}): other pairs give "
+                           f"nearly the same image, e.g. when every object lies on one side of the focus plane")
+    return out
 
 
 def _pool(image, k: int):
@@ -200,16 +233,21 @@ def _bounds(path, value, given):
 
 
 def _stderr(jac, r, y, positive):
-    """Gauss-Newton standard errors, mapped from log space for positive parameters."""
+    """Gauss-Newton standard errors (mapped from log space for positive parameters) and the
+    correlation matrix of the estimates; nan where the Jacobian does not determine them."""
     n, p = jac.shape
     s2 = float(r @ r) / max(n - p, 1)
     jtj = jac.T.astype(np.float64) @ jac.astype(np.float64)
+    informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
     try:
+        if not informative.all():
+            raise np.linalg.LinAlgError
         cov = s2 * np.linalg.inv(jtj)
         se_y = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        corr = cov / np.maximum(np.outer(se_y, se_y), 1e-300)
     except np.linalg.LinAlgError:
-        se_y = np.full(p, np.nan)
-    return [float(np.exp(v) * s) if pos else float(s) for v, s, pos in zip(y, se_y, positive)]
+        se_y, corr = np.full(p, np.nan), np.full((p, p), np.nan)
+    return [float(np.exp(v) * s) if pos else float(s) for v, s, pos in zip(y, se_y, positive)], corr
 
 
 def _fmt(resolved, values) -> str:

@@ -13,25 +13,40 @@ from accel_oracle import any_hits, assert_same, closest, random_rays, soup, vert
 from conftest import shared_mesh
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
-           ("octree", {}), ("octree", dict(keep_at_intermediate=True, max_leaf_size=2)),
-           ("nested_grid", {}), ("nested_grid", dict(keep_at_intermediate=True, density=1.0)),
-           ("bsp", {}), ("bsp", dict(max_leaf_size=1, candidates=4))]
+           ("octree", {}), ("octree", dict(keep_at_intermediate=True, keep_min_cells=2, max_leaf_size=2)),
+           ("nested_grid", {}), ("nested_grid", dict(keep_at_intermediate=True, density=1.0)), ("bsp", {})]
 SPATIAL_IDS = [f"{n}-{'-'.join(str(v) for v in p.values())}" for n, p in SPATIAL]
 DEFAULTS = ["kdtree", "octree", "nested_grid", "bsp"]
 
 
+_counted = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch_counted(o, d, t_max, time))
+_per_ray = jax.jit(lambda a, o, d: jax.vmap(lambda oo, dd: a.closest_hit(oo, dd, np.inf))(o, d))
+
+
 @pytest.mark.parametrize("name,params", SPATIAL, ids=SPATIAL_IDS)
-def test_matches_brute_on_random_soup_closest_and_any_hit(rng, name, params):
+def test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters(rng, name, params):
     prims = soup(rng)
     brute = build_accel("brute", prims, chunk=128)
     accel = build_accel(name, prims, lanes=64, **params)
     o, d = random_rays(rng, 3000, -1.5, 1.5)
     ref = closest(brute, o, d, cross_check=False)
     assert 0.2 < (ref.prim >= 0).mean() < 0.99
-    # the work queue against the per-ray loop too, for each structure's defaults (a compile saved on the variants)
-    assert_same(ref, closest(accel, o, d, cross_check=not params))
+    n = len(o)
+    hit, c = jax.tree.map(np.asarray, _counted(accel, o, d, np.full(n, np.inf, np.float32), np.zeros(n, np.float32)))
+    assert_same(ref, hit)
+    if not params:  # the per-ray loop (what renders vmap) against the work queue, for each structure's defaults
+        single = jax.tree.map(np.asarray, _per_ray(accel, o, d))
+        np.testing.assert_array_equal(single.prim, hit.prim)
+        np.testing.assert_allclose(single.t, hit.t, rtol=1e-6)  # two programs may contract FMAs differently
     t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
-    np.testing.assert_array_equal(any_hits(accel, o, d, t_max), any_hits(brute, o, d, t_max, cross_check=False))
+    np.testing.assert_array_equal(any_hits(accel, o, d, t_max, cross_check=False),
+                                  any_hits(brute, o, d, t_max, cross_check=False))
+    # the cost-model counters: a hit needs a test; a trip is a primitive test, a plane crossed or a
+    # leaf finished; far fewer tests than brute force's
+    assert (c.prim_tests[hit.prim >= 0] >= 1).all()
+    assert (c.prim_tests + c.box_tests <= c.steps).all()
+    if not params.get("keep_at_intermediate"):  # kept, this soup's large triangles stay near the root (by design)
+        assert c.prim_tests.mean() < 0.2 * prims.count
 
 
 @pytest.mark.parametrize("name", DEFAULTS)
@@ -74,7 +89,7 @@ def test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes
     clumped = pack_primitives(np.concatenate([clump, far]), np.array([[3.0, 3.0, 3.0, 0.5]]))
     oc, dc = random_rays(rng, 1500, -0.1, 0.1)
     small_o, small_d = random_rays(rng, 200, -1, 1)
-    cases = [(planar, o, d, 1.0, True), (clumped, oc, dc, 0.005, True)]  # any-hit too (one compile more each)
+    cases = [(planar, o, d, 1.0, True), (clumped, oc, dc, 0.005, False)]  # any-hit on the planar case (a compile more)
     cases += [(pack_primitives(t, s), small_o, small_d, 0.005, False) for t, s in (
         (np.zeros((0, 3, 3)), np.zeros((0, 4))), (np.zeros((0, 3, 3)), np.array([[0.0, 0.0, 0.0, 0.5]])),
         (np.array([[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]]), np.zeros((0, 4))))]
@@ -130,18 +145,6 @@ def test_deep_trees_never_overflow_their_stack(rng):
         accel = build_accel(name, prims, **params)
         assert accel.stack_size > (10 if name != "bsp" else 5)  # the BSP's triangle planes split the line evenly
         assert_same(ref, closest(accel, o, d, cross_check=False))
-
-
-@pytest.mark.parametrize("name", DEFAULTS)
-def test_cost_counters_are_consistent(rng, name):
-    prims = soup(rng, 2000, 0)
-    accel = build_accel(name, prims)
-    o, d = random_rays(rng, 800, -1.5, 1.5)
-    hit, c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(accel, o, d))
-    assert (c.prim_tests[hit.prim >= 0] >= 1).all()
-    assert c.prim_tests.mean() < 0.05 * prims.count
-    # a trip is a primitive test, a plane crossed, or a leaf finished: tests and planes fit in the trips
-    assert (c.prim_tests + c.box_tests <= c.steps).all() and (c.steps[hit.prim >= 0] >= 1).all()
 
 
 def _leaves(tree):

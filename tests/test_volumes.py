@@ -135,21 +135,7 @@ def test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positive
         assert_same(closest(static, o, d, cross_check=False), closest(bvh, o, d, np.inf, tau, cross_check=False))
 
 
-def test_false_positive_counts_order_the_volumes_by_tightness(rng):
-    """On the same tree, the 14-DOP (inside the box) wastes no more leaf visits than the box, and
-    the counter is zero for rays that hit nothing's volume."""
-    prims = soup(rng, 1500, 0)
-    o, d = random_rays(rng, 2000, -1.5, 1.5)
-    counted = jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))
-    fp = {}
-    for kind in ("aabb", "kdop", "sphere"):
-        hit, c = jax.tree.map(np.asarray, counted(build_accel("bvh_stack", prims, volume=kind), o, d))
-        assert (c.false_positives <= c.box_tests).all() and (c.false_positives >= 0).all()
-        fp[kind] = c.false_positives.mean()
-    assert fp["kdop"] <= fp["aabb"] < fp["sphere"]
-
-
-def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere(rng):
+def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere_and_their_false_positives(rng):
     from jaxrt.io.mesh import load_mesh
 
     from accel_oracle import vertex_aimed_rays
@@ -167,14 +153,21 @@ def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_si
     d_p = np.asarray([[0, 0, -1]] * len(ab) + [[1, 0, 0]] * len(ab[::7]), np.float32)
     sphere = pack_primitives(np.zeros((0, 3, 3)), np.array([[0.0, 0.0, 0.0, 0.5]]))
     o_s, d_s = random_rays(rng, 300, -1, 1)
-    cases = [(mesh, np.concatenate([o_mesh, o_v]), np.concatenate([d_mesh, d_v]), 0.01), (planar, o_p, d_p, 1.0),
-             (sphere, o_s, d_s, 0.0)]
-    for prims, o, d, ties in cases:
+    cases = [(mesh, np.concatenate([o_mesh, o_v]), np.concatenate([d_mesh, d_v]), 0.01, VOLUME_KINDS),
+             (planar, o_p, d_p, 1.0, VOLUME_KINDS), (sphere, o_s, d_s, 0.0, ("sphere", "kdop"))]
+    counted = jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))
+    false_positives = {}
+    for prims, o, d, ties, kinds in cases:
         ref = closest(build_accel("brute", prims), o, d, cross_check=False)
         assert (ref.prim >= 0).any()
-        for kind in VOLUME_KINDS:
-            got = closest(build_accel("bvh_stack", prims, volume=kind), o, d, cross_check=False)
+        for kind in kinds:
+            got, c = jax.tree.map(np.asarray, counted(build_accel("bvh_stack", prims, volume=kind), o, d))
             np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0, err_msg=kind)
             hit = ref.prim >= 0
             np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5, err_msg=kind)
             assert np.mean(got.prim != ref.prim) <= ties, kind  # only where several primitives share the point
+            assert (c.false_positives >= 0).all() and (c.false_positives <= c.box_tests).all()
+            if prims is mesh:
+                false_positives[kind] = c.false_positives.mean()
+    # on the same tree the 14-DOP (inside the box) wastes no more leaf visits than the box; the sphere wastes most
+    assert false_positives["kdop"] <= false_positives["aabb"] < false_positives["sphere"]

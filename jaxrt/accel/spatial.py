@@ -72,7 +72,6 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
     rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows by global id; last column = id bits
     lo: jax.Array  # (3,) scene box
     hi: jax.Array
-    kind: str = eqx.field(static=True)  # which build made it (for reports)
     stack_size: int = eqx.field(static=True)
     n_triangles: int = eqx.field(static=True)
     n_primitives: int = eqx.field(static=True)
@@ -161,22 +160,29 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
         return Counters(s.steps, s.nodes, s.tests)  # box_tests = splitting planes crossed
 
 
-def tree_accel(prims: PrimitiveRows, tree: TreeArrays, kind: str, *, lanes: int = 1024, refill_every: int = 4) -> SpatialTree:
+def _padded(a: np.ndarray, fill) -> np.ndarray:
+    """`a` with rows appended up to the next power of two: trees of similar size then share shapes,
+    so a compiled program is reused across scenes and builds (padding is never reached)."""
+    n = 1 << max(len(a) - 1, 0).bit_length()
+    return np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) if n > len(a) else a
+
+
+def tree_accel(prims: PrimitiveRows, tree: TreeArrays, *, lanes: int = 1024, refill_every: int = 4) -> SpatialTree:
     """Device arrays of a built tree over `prims` (the scene box is the union of the primitive bounds)."""
     rows = rows_by_id(prims)
     if prims.count:
         lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
     else:
         lo, hi = np.full(3, np.inf, np.float32), np.full(3, -np.inf, np.float32)
-    return SpatialTree(nodes=jnp.asarray(tree.nodes), refs=jnp.asarray(tree.refs), rows=jnp.asarray(rows),
-                       lo=jnp.asarray(lo, jnp.float32), hi=jnp.asarray(hi, jnp.float32), kind=kind,
-                       stack_size=max(tree.depth, 1) + 1, n_triangles=prims.n_triangles, n_primitives=prims.count,
-                       lanes=lanes, refill_every=refill_every)
+    return SpatialTree(nodes=jnp.asarray(_padded(tree.nodes, 0)), refs=jnp.asarray(_padded(tree.refs, -1)),
+                       rows=jnp.asarray(rows), lo=jnp.asarray(lo, jnp.float32), hi=jnp.asarray(hi, jnp.float32),
+                       stack_size=-(-(tree.depth + 1) // 8) * 8, n_triangles=prims.n_triangles,
+                       n_primitives=prims.count, lanes=lanes, refill_every=refill_every)
 
 
 def _builder(build, kind):
     def build_accel(prims: PrimitiveRows, *, lanes: int = 1024, refill_every: int = 4, **params) -> SpatialTree:
-        return tree_accel(prims, build(prims, **params), kind, lanes=lanes, refill_every=refill_every)
+        return tree_accel(prims, build(prims, **params), lanes=lanes, refill_every=refill_every)
     build_accel.__doc__ = f"Host build of the {kind} (parameters of `{build.__name__}`) and its device arrays."
     build_accel.parameters = build  # whose keyword arguments are the structure's parameters
     return build_accel
