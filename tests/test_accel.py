@@ -62,7 +62,7 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
         np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max, cross_check=False))
 
 
-@pytest.mark.parametrize("name", ["bvh", "grid"])
+@pytest.mark.parametrize("name", ["bvh", "grid", "kdtree", "octree", "nested_grid", "bsp"])
 def test_structure_matches_brute_on_real_mesh(rng, name):
     v, f = load_mesh(shared_mesh("spot.obj"), "spot")
     prims = pack_primitives(v[f], np.zeros((0, 4)))

@@ -1,5 +1,6 @@
 """k-d tree, octree, nested grids and BSP return exactly the brute-force answer (same primitive,
-same t) on the cases the BVH and the uniform grid are held to; and their builds keep their promises."""
+same t) on the cases the BVH and the uniform grid are held to (the real-mesh case is in
+test_accel.py, parametrized over every structure); and their builds keep their promises."""
 
 import jax
 import numpy as np
@@ -7,10 +8,8 @@ import pytest
 
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
-from jaxrt.io.mesh import load_mesh
 
-from accel_oracle import any_hits, assert_same, closest, random_rays, soup, vertex_aimed_rays
-from conftest import shared_mesh
+from accel_oracle import any_hits, assert_same, closest, random_rays, soup
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
            ("octree", {}), ("octree", dict(keep_at_intermediate=True, keep_min_cells=2, max_leaf_size=2)),
@@ -47,24 +46,6 @@ def test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counte
     assert (c.prim_tests + c.box_tests <= c.steps).all()
     if not params.get("keep_at_intermediate"):  # kept, this soup's large triangles stay near the root (by design)
         assert c.prim_tests.mean() < 0.2 * prims.count
-
-
-@pytest.mark.parametrize("name", DEFAULTS)
-def test_matches_brute_on_real_mesh_and_rays_aimed_at_vertices(rng, name):
-    v, f = load_mesh(shared_mesh("spot.obj"), "spot")
-    prims = pack_primitives(v[f], np.zeros((0, 4)))
-    brute = build_accel("brute", prims)
-    accel = build_accel(name, prims)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    o, d = random_rays(rng, 2000, lo - 0.2, hi + 0.2)
-    o2, d2, target = vertex_aimed_rays(rng, v, 1000)
-    o, d = np.concatenate([o, o2]), np.concatenate([d, d2])
-    ref, got = closest(brute, o, d, cross_check=False), closest(accel, o, d, cross_check=False)
-    np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0)
-    hit = ref.prim >= 0
-    np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5)
-    for i in np.nonzero(got.prim != ref.prim)[0]:  # only at a vertex, and only between its triangles
-        assert i >= 2000 and target[i - 2000] in f[got.prim[i]] and target[i - 2000] in f[ref.prim[i]], i
 
 
 def test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes(rng):
