@@ -96,3 +96,20 @@ def vertex_aimed_rays(rng, v, n):
     o = (v[target] + rng.normal(size=(n, 3)) * 3).astype(np.float32)
     d = v[target] - o
     return o, (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32), target
+
+
+def moving_soup(rng, n_tri=300, n_sph=20):
+    """Triangles (70% of them moving) and moving spheres, packed with both poses (18-wide rows)."""
+    tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
+    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
+    moving = rng.random(n_tri) < 0.7
+    tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
+    sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
+    return tri, sph, tri_end, sph_end
+
+
+def static_at(prims, tau):
+    """The static scene (independently, in numpy) of moving `prims` at time `tau`."""
+    r32 = prims.rows.astype(np.float32)
+    at = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
+    return pack_primitives(at[:prims.n_triangles].reshape(-1, 3, 3), at[prims.n_triangles:, :4])

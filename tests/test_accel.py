@@ -13,6 +13,7 @@ from conftest import shared_mesh
 
 
 from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup, vertex_aimed_rays
+from accel_oracle import moving_soup, static_at
 
 
 STRUCTURES = [("bvh", dict(method="sah", max_leaf_size=2, lanes=64)), ("bvh", dict(method="midpoint", max_leaf_size=1)),
@@ -279,12 +280,7 @@ def test_bvh_from_the_modeling_hierarchy(rng):
 def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name, params):
     """Rows carry both poses; at time tau every structure finds what brute force finds in a static
     scene built (independently, in numpy) from the poses interpolated to tau."""
-    n_tri, n_sph = 300, 20
-    tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
-    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
-    moving = rng.random(n_tri) < 0.7
-    tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
-    sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
+    tri, sph, tri_end, sph_end = moving_soup(rng)
     prims = pack_primitives(tri, sph, tri_end, sph_end)
     assert prims.rows.shape[1] == 18
     # the bounds cover both poses (and so every pose in between, the motion being linear)
@@ -294,9 +290,7 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
     o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the 64-ray packets
     packets = jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))
     for tau in (0.0, 0.37, 1.0):
-        r32 = prims.rows.astype(np.float32)
-        at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
-        static = pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4])
+        static = static_at(prims, tau)
         ref = _closest(build_accel("brute", static, chunk=128), o, d, cross_check=False)
         got = _closest(accel, o, d, np.inf, tau)
         _assert_same(ref, got)

@@ -9,7 +9,7 @@ import pytest
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
 
-from accel_oracle import any_hits, assert_same, closest, random_rays, soup
+from accel_oracle import any_hits, assert_same, closest, moving_soup, random_rays, soup, static_at
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
            ("octree", {}), ("octree", dict(keep_at_intermediate=True, keep_min_cells=2, max_leaf_size=2)),
@@ -89,19 +89,11 @@ def test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes
 
 @pytest.mark.parametrize("name", DEFAULTS)
 def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name):
-    n_tri, n_sph = 300, 20
-    tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
-    sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
-    moving = rng.random(n_tri) < 0.7
-    tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
-    sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
-    prims = pack_primitives(tri, sph, tri_end, sph_end)
+    prims = pack_primitives(*moving_soup(rng))
     accel = build_accel(name, prims)
     o, d = random_rays(rng, 2048, -1.5, 1.5)
-    r32 = prims.rows.astype(np.float32)
     for tau in (0.0, 0.37, 1.0):
-        at_tau = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
-        static = build_accel("brute", pack_primitives(at_tau[:n_tri].reshape(-1, 3, 3), at_tau[n_tri:, :4]), chunk=128)
+        static = build_accel("brute", static_at(prims, tau), chunk=128)
         assert_same(closest(static, o, d, cross_check=False), closest(accel, o, d, np.inf, tau, cross_check=False))
         t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
         np.testing.assert_array_equal(any_hits(accel, o, d, t_max, tau, cross_check=False),

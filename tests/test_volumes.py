@@ -8,7 +8,7 @@ import pytest
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.geometry.volumes import KDOP_DIRECTIONS, VOLUME_KINDS, fit_volume, ray_hits_volume
 
-from accel_oracle import any_hits, assert_same, closest, random_rays, soup
+from accel_oracle import any_hits, assert_same, closest, random_rays, soup, static_at
 
 _hits = jax.jit(ray_hits_volume, static_argnums=0)
 
@@ -127,11 +127,9 @@ def test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positive
     sph = np.c_[rng.uniform(-1, 1, (10, 3)), rng.uniform(0.05, 0.15, 10)]
     moving = pack_primitives(tri, sph, tri + rng.normal(scale=0.3, size=(200, 1, 3)),
                              sph + np.c_[rng.normal(scale=0.3, size=(10, 3)), np.zeros(10)])
-    r32 = moving.rows.astype(np.float32)
     bvh = build_accel("bvh_stack", moving, volume=kind)
     for tau in (0.5, 1.0):  # times whose product is exact: the interpolated vertices agree bit for bit, FMA or not
-        at = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
-        static = build_accel("brute", pack_primitives(at[:200].reshape(-1, 3, 3), at[200:, :4]), chunk=128)
+        static = build_accel("brute", static_at(moving, tau), chunk=128)
         assert_same(closest(static, o, d, cross_check=False), closest(bvh, o, d, np.inf, tau, cross_check=False))
 
 

@@ -30,13 +30,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrt.accel.grid import MAILBOX
 from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, rows_by_id, mailboxed_test
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.accel.spatial_build import TreeArrays, build_bsp, build_kdtree, build_nested_grid, build_octree
-from jaxrt.geometry.slab import MIN_DIRECTION_COMPONENT, safe_inverse, slab_entry
+from jaxrt.geometry.slab import safe_denominator, safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
 
-MAILBOX = 8
 T_SLACK = 1e-5
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
 
@@ -113,8 +113,7 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
         is_leaf = far < 0
         dist = nrow[0] * s.o[0] + nrow[1] * s.o[1] + nrow[2] * s.o[2] - nrow[3]
         denom = nrow[0] * s.d[0] + nrow[1] * s.d[1] + nrow[2] * s.d[2]
-        safe = jnp.where(jnp.abs(denom) < MIN_DIRECTION_COMPONENT, jnp.where(denom < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, denom)
-        t_plane = -dist / safe
+        t_plane = -dist / safe_denominator(denom)
         below_first = (dist < 0) | ((dist == 0) & (denom <= 0))
         first = jnp.where(below_first, s.node + 1, far)
         second = jnp.where(below_first, far, s.node + 1)

@@ -13,10 +13,14 @@ SLAB_FAR_SCALE = float(1 + 2 * _GAMMA3)
 MIN_DIRECTION_COMPONENT = 1e-18
 
 
+def safe_denominator(x):
+    """`x` clamped away from zero (|x| >= 1e-18, sign kept), for divisions by a ray's direction."""
+    return jnp.where(jnp.abs(x) < MIN_DIRECTION_COMPONENT, jnp.where(x < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, x)
+
+
 def safe_inverse(d):
     """1/d with components clamped to |d| >= 1e-18, so slab products never make inf*0 = NaN."""
-    d = jnp.where(jnp.abs(d) < MIN_DIRECTION_COMPONENT, jnp.where(d < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, d)
-    return 1.0 / d
+    return 1.0 / safe_denominator(d)
 
 
 def slab_entry(ox, oy, oz, ix, iy, iz, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, t_max):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.geometry.slab import MIN_DIRECTION_COMPONENT, SLAB_FAR_SCALE, safe_inverse, slab_entry
+from jaxrt.geometry.slab import SLAB_FAR_SCALE, safe_denominator, safe_inverse, slab_entry
 
 VOLUME_KINDS = ("aabb", "sphere", "obb", "kdop")
 VOLUME_WIDTH = {"aabb": 6, "sphere": 4, "obb": 15, "kdop": 14}
@@ -114,8 +114,7 @@ def volume_entry(kind: str, v, o, d, inv, t_max):
         axes = [[v[3 + 3 * a + k] for k in range(3)] for a in range(3)]
         lo_ = [rel[0] * ax[0] + rel[1] * ax[1] + rel[2] * ax[2] for ax in axes]
         dl = [d[0] * ax[0] + d[1] * ax[1] + d[2] * ax[2] for ax in axes]
-        il = [1.0 / jnp.where(jnp.abs(x) < MIN_DIRECTION_COMPONENT, jnp.where(x < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, x)
-              for x in dl]
+        il = [1.0 / safe_denominator(x) for x in dl]
         h = [v[12 + a] for a in range(3)]
         return slab_entry(*lo_, *il, -h[0], -h[1], -h[2], h[0], h[1], h[2], t_max)
     # kdop: 7 slabs
@@ -123,7 +122,7 @@ def volume_entry(kind: str, v, o, d, inv, t_max):
     for k, n in enumerate(KDOP_DIRECTIONS):
         po = sum(float(n[j]) * o[j] for j in range(3) if n[j] != 0)
         pd = sum(float(n[j]) * d[j] for j in range(3) if n[j] != 0)
-        ip = 1.0 / jnp.where(jnp.abs(pd) < MIN_DIRECTION_COMPONENT, jnp.where(pd < 0, -1.0, 1.0) * MIN_DIRECTION_COMPONENT, pd)
+        ip = 1.0 / safe_denominator(pd)
         t0, t1 = (v[k] - po) * ip, (v[7 + k] - po) * ip
         near = jnp.maximum(near, jnp.minimum(t0, t1))
         far = jnp.minimum(far, jnp.maximum(t0, t1))
