@@ -24,7 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxrt.geometry.ray import normalize, offset_origin, reflect
+from jaxrt.geometry.ray import normalize, offset_origin, reflect, safe_sqrt
 from jaxrt.geometry.sphere import evaluate_sphere
 from jaxrt.geometry.triangle import evaluate_triangle
 from jaxrt.materials import brdf_times_cos, specular_children
@@ -113,8 +113,10 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         n_s = jnp.where(is_sph, n_sph, n_s)
         mat = jnp.where(is_sph, scene.sphere_material[k], mat)
         if textured:  # longitude, latitude
-            uv_s = jnp.stack([0.5 + jnp.arctan2(n_sph[2], n_sph[0]) / (2 * jnp.pi),
-                              0.5 + jnp.arcsin(jnp.clip(n_sph[1], -1.0, 1.0)) / jnp.pi])
+            # of the equator point on other lanes: arcsin's infinite slope at a clipped +-1 (and
+            # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
+            n_uv = jnp.where(is_sph & (jnp.abs(n_sph[1]) < 1.0), n_sph, jnp.array([1.0, 0.0, 0.0]))
+            uv_s = jnp.stack([0.5 + jnp.arctan2(n_uv[2], n_uv[0]) / (2 * jnp.pi), 0.5 + jnp.arcsin(n_uv[1]) / jnp.pi])
             uv = jnp.where(is_sph, uv_s, uv)
     entering = jnp.dot(d, n_g) < 0
     flip = jnp.where(entering, 1.0, -1.0)
@@ -142,13 +144,13 @@ def sample_area_light(kinds: tuple, row, kind, x, u):
             d2 = jnp.dot(dc, dc)
             outside = d2 > radius * radius
             sin2 = jnp.where(outside, radius * radius / jnp.where(d2 > 0, d2, 1.0), 1.0)
-            cos_max = jnp.sqrt(jnp.maximum(1.0 - sin2, 0.0))
+            cos_max = safe_sqrt(1.0 - sin2)
             one_minus = sin2 / (1.0 + cos_max)
             axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
             wi = normalize(to_world(uniform_cone(u, one_minus), axis))
             b = jnp.dot(wi, dc)
             perp = dc - b * wi  # not d2 - b^2, which cancels catastrophically for small, far spheres
-            dist = b - jnp.sqrt(jnp.maximum(radius * radius - jnp.dot(perp, perp), 0.0))
+            dist = b - safe_sqrt(radius * radius - jnp.dot(perp, perp))
             results.append((wi, dist, 2.0 * jnp.pi * one_minus, outside))
     wi, dist, factor, ok = results[0]
     for i, (w2, d2_, f2, ok2) in enumerate(results[1:], start=1):
@@ -165,7 +167,7 @@ def _unblocked(scene, s: Surface, target, lit, time):
     Lanes that need no shadow ray get t_max < 0 and end in one trip."""
     origin = offset_origin(s.p, s.n_geom, target - s.p)
     w = target - origin
-    dist = jnp.sqrt(jnp.dot(w, w))
+    dist = safe_sqrt(jnp.dot(w, w))
     direction = w / jnp.where(dist > 0, dist, 1.0)
     t_max = jnp.where(lit & (dist > 0), dist * (1.0 - SHADOW_SHORTEN), -1.0)
     return ~scene.accel.any_hit(origin, direction, t_max, time)
@@ -186,7 +188,7 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
             pos, intensity = light
             to_light = pos - s.p
             dist2 = jnp.dot(to_light, to_light)
-            dist = jnp.sqrt(dist2)
+            dist = safe_sqrt(dist2)
             wi = to_light / jnp.where(dist > 0, dist, 1.0)
             fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
             lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
@@ -291,7 +293,18 @@ def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
     first = jnp.concatenate([o, d, jnp.ones(3, jnp.float32)])
     init = _Stack(jnp.zeros((capacity, 9), jnp.float32).at[0].set(first),
                   jnp.zeros((capacity, 4), jnp.uint32).at[0].set(jnp.stack(node)), jnp.int32(1), jnp.zeros(3, jnp.float32))
+    if options.reverse_mode:
+        # A while_loop has no reverse-mode derivative; a loop of fixed trip count does. Every ray
+        # of the tree is one trip, so the full tree's size bounds the trips; finished lanes idle.
+        trips = tree_size(branching, options.max_depth)
+        idle = lambda st: st
+        return jax.lax.fori_loop(0, trips, lambda _, st: jax.lax.cond(st.size > 0, body, idle, st), init).radiance
     return jax.lax.while_loop(lambda st: st.size > 0, body, init).radiance
+
+
+def tree_size(branching: int, max_depth: int) -> int:
+    """Rays in a full ray tree: one camera ray, `branching` children per hit, `max_depth` levels."""
+    return max_depth if branching == 1 else (branching**max_depth - 1) // (branching - 1)
 
 
 def trace_ray(scene: SceneArrays, o, d, options: RenderOptions = RenderOptions(), key=None, *, pixel=0, sample=0, time=0.0):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxrt.geometry.ray import normalize, reflect
+from jaxrt.geometry.ray import normalize, reflect, safe_sqrt
 
 
 def brdf_times_cos(kd, ks, exponent, n, wo, wi):
@@ -33,10 +33,13 @@ def fresnel_dielectric(cos_i, eta):
     """Unpolarized Fresnel reflectance; `eta` = n_transmitted / n_incident. Returns (F, cos_t)."""
     sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
     tir = sin2_t >= 1.0
-    cos_t = jnp.sqrt(jnp.where(tir, 0.0, 1.0 - sin2_t))
-    rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
-    rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
-    f = jnp.where(tir, 1.0, 0.5 * (rs * rs + rp * rp))
+    cos_t = safe_sqrt(jnp.where(tir, 0.0, 1.0 - sin2_t))
+    # at grazing incidence with cos_t = 0 both denominators vanish (F -> 1); guarded, so that
+    # the masked 0 / 0 does not make NaN derivatives under reverse mode
+    grazing = tir | (cos_i + eta * cos_t <= 0)
+    rs = (cos_i - eta * cos_t) / jnp.where(grazing, 1.0, cos_i + eta * cos_t)
+    rp = (eta * cos_i - cos_t) / jnp.where(grazing, 1.0, eta * cos_i + cos_t)
+    f = jnp.where(grazing, 1.0, 0.5 * (rs * rs + rp * rp))
     return f, cos_t
 
 

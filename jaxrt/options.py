@@ -29,6 +29,10 @@ class RenderOptions:
       not depend on tile_size, tile order, batch or device count. `batch` must be a multiple of
       64: then no pixel falls in the scalar tail of a vector loop (a batch of 36 was measured to
       round one pixel differently; 64, 128 and 256 give the same bits, tested).
+    * reverse_mode: run the ray tree (mirror, glossy and refraction rays) as a loop of fixed trip
+      count (the full tree's size), so `jax.grad` / `jax.vjp` work through the render. The image
+      is the same; the cost is the full tree's trips for every pixel, not the longest path of a
+      batch. Forward mode (`jax.jvp`, `jax.jacfwd`) needs no such option.
     """
 
     spp: int = 4
@@ -40,11 +44,14 @@ class RenderOptions:
     filter: str = "box"
     light_samples: int = 1
     glossy_samples: int = 1
+    reverse_mode: bool = False
 
     def __post_init__(self):
         for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not isinstance(self.reverse_mode, bool):
+            raise ValueError(f"RenderOptions.reverse_mode must be True or False, got {self.reverse_mode!r}")
         if self.batch % 64:
             raise ValueError(f"RenderOptions.batch must be a multiple of 64, got {self.batch!r}")
         if self.sampler not in SAMPLERS:

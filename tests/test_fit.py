@@ -254,3 +254,50 @@ def test_forward_mode_derivatives_match_central_differences(path, h):
     assert smooth.sum() >= 0.5 * signal.sum() and smooth.sum() > 50
     rel = np.abs(tangent[smooth] - fd1[smooth]) / np.abs(fd1[smooth])
     assert rel.mean() <= 0.05, rel.mean()
+
+
+REVERSE_CASES = {  # scene: parameters differentiated at once (the features each scene adds are in its comment)
+    # thin lens, textures on a quad and a sphere, point lights
+    "textured_focus.toml": ("camera.focus_distance", "camera.aperture", "camera.fov", "lights[0].position",
+                            "materials.floor.diffuse"),
+    # the ray tree: mirror, glossy, dielectric rays (a fixed-trip loop under reverse_mode), Fresnel
+    "materials.toml": ("camera.fov", "lights[0].intensity", "materials.glass.ior", "materials.phong.exponent",
+                       "materials.mirror.mirror"),
+    # area lights (quad, disk, sphere), glossy floor, motion blur, depth of field
+    "distributed.toml": ("camera.aperture", "lights[0].radiance", "materials.floor.glossy", "materials.red.diffuse"),
+}
+
+
+@pytest.mark.parametrize("scene_file", sorted(REVERSE_CASES))
+def test_reverse_mode_gradients_equal_forward_mode(scene_file):
+    """jax.grad of a weighted image sum equals the forward-mode Jacobian (itself tested against
+    central differences above), component by component, and is finite: masked-out lanes (missed
+    spheres, total internal reflection, grazing Fresnel, clamped square roots) carry no NaN back.
+    Without `reverse_mode`, the ray tree's while_loop refuses reverse mode."""
+    c = jaxrt.compile_scene(jaxrt.load_scene(os.path.join(REPO, "scenes", scene_file)), width=8, height=8)
+    params = [jaxrt.parameter(c, path) for path in REVERSE_CASES[scene_file]]
+    x0 = [jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params]
+    weights = jax.random.uniform(jax.random.key(5), (8, 8, 3))
+    key = jax.random.key(2)
+
+    def objective(xs, options):
+        arrays, cam = c.arrays, c.camera
+        for p, x in zip(params, xs):
+            arrays, cam = p.set(arrays, cam, x)
+        return jnp.sum(weights * jaxrt.render(arrays, cam, key, options))
+
+    options = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, max_depth=3, reverse_mode=True)
+    reverse = jax.jit(jax.grad(lambda xs: objective(xs, options)))(x0)
+    forward = jax.jit(jax.jacfwd(lambda xs: objective(xs, options)))(x0)
+    for path, g, f in zip(REVERSE_CASES[scene_file], reverse, forward):
+        g, f = np.asarray(g), np.asarray(f)
+        assert np.all(np.isfinite(g)), path
+        assert np.abs(f).max() > 0, f"{path}: the image does not depend on it here; pick another parameter"
+        np.testing.assert_allclose(g, f, rtol=1e-3, atol=1e-5 * np.abs(f).max(), err_msg=path)
+    if scene_file == "materials.toml":
+        image = jax.jit(jaxrt.render, static_argnums=3)
+        plain = dataclasses.replace(options, reverse_mode=False)
+        np.testing.assert_allclose(image(c.arrays, c.camera, key, options), image(c.arrays, c.camera, key, plain),
+                                   rtol=1e-6, atol=1e-7)
+        with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
+            jax.grad(lambda xs: objective(xs, plain))(x0)

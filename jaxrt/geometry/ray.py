@@ -16,6 +16,13 @@ def offset_origin(p, n_geom, towards):
     return p + (side * scale) * n_geom
 
 
+def safe_sqrt(x):
+    """sqrt(x) for x > 0, else 0, with a zero derivative there: `jnp.sqrt(jnp.maximum(x, 0))` has an
+    infinite slope at 0, which turns the zero cotangent of a masked-out lane into NaN under reverse mode."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def normalize(v):
     n2 = jnp.dot(v, v)
     return v / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxrt.geometry.ray import safe_sqrt
+
 
 def _roots(o, d, c, r):
     fx, fy, fz = o[0] - c[0], o[1] - c[1], o[2] - c[2]
@@ -16,7 +18,7 @@ def _roots(o, d, c, r):
     lx, ly, lz = fx - b * d[0], fy - b * d[1], fz - b * d[2]
     disc = r * r - (lx * lx + ly * ly + lz * lz)
     ok = disc >= 0
-    q = -b - jnp.where(b >= 0, 1.0, -1.0) * jnp.sqrt(jnp.where(ok, disc, 0.0))
+    q = -b - jnp.where(b >= 0, 1.0, -1.0) * safe_sqrt(disc)
     q_safe = jnp.where(q == 0, 1.0, q)
     t0 = jnp.where(q == 0, 0.0, cc / q_safe)
     t1 = q

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax.scipy.special import ndtr, ndtri
 
-from jaxrt.geometry.ray import normalize
+from jaxrt.geometry.ray import normalize, safe_sqrt
 
 
 def concentric_disk(u):
@@ -54,7 +54,7 @@ def uniform_cone(u, one_minus_cos_max):
     """Direction uniform in solid angle within the cone about +z with 1 - cos(half angle) =
     `one_minus_cos_max` (given directly: it is tiny for small, far lights); pdf 1 / (2 pi (1 - cos_max))."""
     cos_t = 1.0 - u[0] * one_minus_cos_max
-    sin_t = jnp.sqrt(jnp.maximum(1.0 - cos_t * cos_t, 0.0))
+    sin_t = safe_sqrt(1.0 - cos_t * cos_t)
     phi = 2.0 * jnp.pi * u[1]
     return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t])
 
@@ -62,7 +62,7 @@ def uniform_cone(u, one_minus_cos_max):
 def phong_lobe(u, exponent):
     """Direction about +z with pdf (e + 1) / (2 pi) cos^e(theta) over the hemisphere."""
     cos_t = jnp.power(jnp.maximum(u[0], 1e-30), 1.0 / (exponent + 1.0))
-    sin_t = jnp.sqrt(jnp.maximum(1.0 - cos_t * cos_t, 0.0))
+    sin_t = safe_sqrt(1.0 - cos_t * cos_t)
     phi = 2.0 * jnp.pi * u[1]
     return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t])
 
