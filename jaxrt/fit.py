@@ -38,6 +38,7 @@ from jaxrt.scene.compile import CompiledScene
 from jaxrt.sweep import sweep
 
 POSITIVE = ("camera.focus_distance", "camera.aperture", "camera.fov")
+NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the summed squared residual
 DEFAULT_PARAMS = ("camera.focus_distance", "camera.aperture")
 
 
@@ -66,7 +67,7 @@ def _check_target(target, camera, where: str) -> np.ndarray:
 
 def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None, params=DEFAULT_PARAMS,
               bounds: dict | None = None, options: RenderOptions = RenderOptions(spp=4), multistart: int = 5,
-              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-6, pool: int = 1,
+              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-4, pool: int = 1,
               verbose: bool = True) -> FitResult:
     """Fit `params` (parameter paths, see `jaxrt.params`) so that the render matches `target`
     ((H, W, 3) linear radiance at the camera's resolution; compile the scene at that size).
@@ -75,7 +76,13 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     (init / 3, init * 3) (an aperture of 0 uses 0.04 as init for the bounds). `multistart` starting
     values per parameter (their grid is rendered as one sweep; 1 = start at `init`). `pool` > 1
     compares pool x pool block means instead of pixels: against a target rendered with other
-    samples, it averages away noise that otherwise biases the fit (toward less blur)."""
+    samples, it averages away noise that otherwise biases the fit (toward less blur).
+
+    Levenberg-Marquardt stops when a step changes every (log) parameter by less than
+    ``atol + rtol * |y|`` and every residual by less than ``atol + rtol * |r|`` (radiance units).
+    Against a target with other noise, the objective ripples at the noise scale near its minimum;
+    an `atol` of 1e-4 stops there (measured: after 19-24 steps from starts off by 2x, where 1e-6
+    dithered on to 28-31 steps without moving the result by more than 0.01%)."""
     if not isinstance(pool, int) or pool < 1:
         raise JaxrtError(f"fit pool: expected an integer >= 1, got {pool!r}")
     t0 = time.perf_counter()
@@ -154,18 +161,32 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     jac = np.asarray(jac)
     method, steps = "levenberg-marquardt", int(steps)
     informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+    if informative.all() and not bool(converged):
+        # once more from where it stopped (with fresh damping) before giving up on derivatives
+        if verbose:
+            print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
+        y, converged, more = solve(jnp.asarray(y))
+        y, steps = np.asarray(y), steps + int(more)
+        jac, (r, image) = jacobian(jnp.asarray(y))
+        jac = np.asarray(jac)
+        informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
     if not informative.all() or not bool(converged):
         # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
         why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
             if not informative.all() else "Levenberg-Marquardt did not converge"
         if verbose:
             print(f"derivative-free fallback (Nelder-Mead): {why}")
-        loss = jax.jit(lambda y, args: 0.5 * jnp.sum(residuals(y, args) ** 2))
+        # within the search bounds: unbounded, Nelder-Mead was measured to run the focus distance
+        # off to 2.9e4 (bounds 0.87..7.8) on a noisy objective
+        y_lo = jnp.asarray(to_y([bounds[p.path][0] for p in resolved]))
+        y_hi = jnp.asarray(to_y([bounds[p.path][1] for p in resolved]))
+        inside = lambda y: jnp.clip(y, y_lo, y_hi)
+        loss = jax.jit(lambda y, args: 0.5 * jnp.sum(residuals(inside(y), args) ** 2))
         # from wherever is better: the start, or where Levenberg-Marquardt stopped
-        y_nm = jnp.asarray(y) if float(loss(jnp.asarray(y), None)) < float(loss(y0, None)) else y0
-        nm = optx.NelderMead(rtol=rtol, atol=atol)
+        y_nm = inside(jnp.asarray(y)) if float(loss(jnp.asarray(y), None)) < float(loss(y0, None)) else inside(y0)
+        nm = optx.NelderMead(rtol=rtol, atol=NELDER_MEAD_ATOL)
         y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y_nm)
-        y = np.asarray(y)
+        y = np.asarray(inside(y))
         record(steps, float(loss(jnp.asarray(y), None)), y)
         jac, (r, image) = jacobian(jnp.asarray(y))
         jac = np.asarray(jac)
@@ -174,7 +195,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     r, image = np.asarray(r), np.asarray(image)
     values = to_values(y)
     stderr, corr = _stderr(jac, r, y, positive)
-    warnings = _diagnose([p.path for p in resolved], values, stderr, corr)
+    warnings = _diagnose([p.path for p in resolved], values, stderr, corr, [bounds[p.path] for p in resolved])
     if verbose:
         for w in warnings:
             print(f"warning: {w}")
@@ -189,12 +210,19 @@ POORLY_DETERMINED = 0.02
 CONFOUNDED = 0.98
 
 
-def _diagnose(paths, values, stderr, corr) -> list:
+def _diagnose(paths, values, stderr, corr, bounds=None) -> list:
     """Plain-language warnings where the image does not pin the parameters down: the fit then
     returns *a* minimum, which need not be the truth (textureless scenes, whose blur shows only at
     silhouettes that these derivatives do not see; an aperture near zero, where focus has no
     effect; every object on one side of the focus plane, where aperture and focus trade off)."""
     out = []
+    for path, v, (lo, hi) in zip(paths, values, bounds or [(-np.inf, np.inf)] * len(paths)):
+        if not lo / 3 <= v <= hi * 3 if lo > 0 else not lo - (hi - lo) <= v <= hi + (hi - lo):
+            out.append(f"{path} = {v:.4g} is far outside the search bounds ({lo:.4g}, {hi:.4g}): the fit diverged; "
+                       f"try multistart > 1 or a closer init")
+        elif min(abs(v - lo), abs(v - hi)) <= 1e-5 * max(abs(lo), abs(hi)):
+            out.append(f"{path} = {v:.4g} stopped at a search bound ({lo:.4g}, {hi:.4g}): the optimum may lie beyond "
+                       f"it; widen `bounds` or try multistart > 1")
     for path, v, se in zip(paths, values, stderr):
         if not np.isfinite(se):
             out.append(f"{path} is not determined by the image (its derivative is zero: a pinhole or near-pinhole "

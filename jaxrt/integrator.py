@@ -70,6 +70,7 @@ class Surface(NamedTuple):
     entering: jnp.ndarray  # the ray hit the front (outside) of the surface
     material: jnp.ndarray
     uv: jnp.ndarray = None  # texture coordinates (only computed when the scene has textures)
+    extent: jnp.ndarray = 0.0  # magnitude of the coordinates p is computed from (bounds its rounding)
 
 
 def _at_time(start_rows, end_rows, k, time, moving: bool):
@@ -86,6 +87,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     hit = prim >= 0
     zero3 = jnp.zeros(3, jnp.float32)
     p, n_g, n_s, mat = zero3, zero3 + jnp.array([0, 0, 1.0]), zero3 + jnp.array([0, 0, 1.0]), jnp.int32(0)
+    extent = jnp.float32(0.0)
     textured = bool(feats.texture_kinds)
     uv = jnp.zeros(2, jnp.float32)
     if feats.has_triangles:
@@ -99,6 +101,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         n_s = normalize(b0 * vn[0] + b1 * vn[1] + b2 * vn[2])
         n_s = jnp.where(jnp.dot(n_s, n_g) < 0, -n_s, n_s)
         mat = scene.triangle_material[k]
+        extent = jnp.max(jnp.abs(v))
         if textured:
             c = scene.triangle_uv[k].reshape(3, 2)
             uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
@@ -112,6 +115,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
         n_g = jnp.where(is_sph, n_sph, n_g)
         n_s = jnp.where(is_sph, n_sph, n_s)
         mat = jnp.where(is_sph, scene.sphere_material[k], mat)
+        extent = jnp.where(is_sph, jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), extent)
         if textured:  # longitude, latitude
             # of the equator point on other lanes: arcsin's infinite slope at a clipped +-1 (and
             # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
@@ -120,7 +124,7 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
             uv = jnp.where(is_sph, uv_s, uv)
     entering = jnp.dot(d, n_g) < 0
     flip = jnp.where(entering, 1.0, -1.0)
-    return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv)
+    return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv, extent)
 
 
 def sample_area_light(kinds: tuple, row, kind, x, u):
@@ -165,7 +169,7 @@ def _unblocked(scene, s: Surface, target, lit, time):
     of it. The ray is aimed from the offset origin: aimed from the hit point, the offset would carry
     it into an area light's surface before its end (measured: blocked at grazing offsets).
     Lanes that need no shadow ray get t_max < 0 and end in one trip."""
-    origin = offset_origin(s.p, s.n_geom, target - s.p)
+    origin = offset_origin(s.p, s.n_geom, target - s.p, s.extent)
     w = target - origin
     dist = safe_sqrt(jnp.dot(w, w))
     direction = w / jnp.where(dist > 0, dist, 1.0)
@@ -284,7 +288,7 @@ def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
             child_thr = thr * w
             push = s.hit & (child.depth < options.max_depth) & (jnp.max(child_thr) > options.min_throughput) & (size < capacity)
             slot = jnp.minimum(size, capacity - 1)
-            row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_), dir_, child_thr])
+            row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_, s.extent), dir_, child_thr])
             rays = jnp.where(push, rays.at[slot].set(row), rays)
             nodes = jnp.where(push, nodes.at[slot].set(jnp.stack(child)), nodes)
             size = size + push.astype(jnp.int32)

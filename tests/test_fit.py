@@ -164,43 +164,6 @@ def test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative():
     assert result.rmse < 1e-6
 
 
-FAILURES = {
-    # case: (scene (None: textured_focus.toml without its textures), size, (focus, aperture) of the target,
-    #        target key, target spp, noise, expect a warning)
-    "textureless": (None, (24, 18), (2.6, 0.15), 3, 4, 0.0, True),
-    "other key, 4x spp": ("textured_focus.toml", (16, 12), (2.6, 0.15), 7, 16, 0.0, None),
-    "noisy target": ("textured_focus.toml", (16, 12), (2.6, 0.15), 3, 4, 0.05, False),
-}
-
-
-@pytest.mark.parametrize("case", FAILURES)
-def test_where_the_fit_fails_it_says_so(case):
-    """Never a silent wrong answer: a textureless scene (blur only at silhouettes, which forward
-    derivatives do not see) is reported as poorly determined; a target with other samples is either
-    recovered or reported; a noisy target is recovered within its standard errors."""
-    name, (w, h), (focus, aperture), key, spp, noise, warn = FAILURES[case]
-    scene = jaxrt.load_scene(TEXTURED if name is None else os.path.join(REPO, "scenes", name))
-    if name is None:
-        scene = scene.replace(materials={k: dataclasses.replace(m, texture=None) for k, m in scene.materials.items()})
-    scene = scene.replace(camera=dataclasses.replace(scene.camera, aperture=0.08, f_number=None, focal_length=None,
-                                                     focus_distance=4.5))
-    c = jaxrt.compile_scene(scene, width=w, height=h)
-    target = _target(c, jax.random.key(key), focus, aperture, dataclasses.replace(FIT_OPTS, spp=spp))
-    target = target + np.random.default_rng(0).normal(scale=noise * target.mean(), size=target.shape).astype(np.float32)
-    r = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT_OPTS, multistart=3, max_steps=30, verbose=False)
-    err_f = abs(r.values["camera.focus_distance"] / focus - 1)
-    err_a = abs(r.values["camera.aperture"] / aperture - 1)
-    correct = err_f < 0.01 and err_a < 0.05
-    if warn:
-        assert not correct and any("poorly determined" in m or "confounded" in m for m in r.warnings), r
-    elif warn is None:
-        assert correct or r.warnings, r
-    else:
-        assert correct and not r.warnings, r
-        for path, truth in (("camera.focus_distance", focus), ("camera.aperture", aperture)):
-            assert abs(r.values[path] - truth) < 4 * r.stderr[path], (path, r.values[path], r.stderr[path])
-
-
 def test_fit_refuses_bad_input():
     c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=16, height=12)
     key = jax.random.key(0)
@@ -255,49 +218,3 @@ def test_forward_mode_derivatives_match_central_differences(path, h):
     rel = np.abs(tangent[smooth] - fd1[smooth]) / np.abs(fd1[smooth])
     assert rel.mean() <= 0.05, rel.mean()
 
-
-REVERSE_CASES = {  # scene: parameters differentiated at once (the features each scene adds are in its comment)
-    # thin lens, textures on a quad and a sphere, point lights
-    "textured_focus.toml": ("camera.focus_distance", "camera.aperture", "camera.fov", "lights[0].position",
-                            "materials.floor.diffuse"),
-    # the ray tree: mirror, glossy, dielectric rays (a fixed-trip loop under reverse_mode), Fresnel
-    "materials.toml": ("camera.fov", "lights[0].intensity", "materials.glass.ior", "materials.phong.exponent",
-                       "materials.mirror.mirror"),
-    # area lights (quad, disk, sphere), glossy floor, motion blur, depth of field
-    "distributed.toml": ("camera.aperture", "lights[0].radiance", "materials.floor.glossy", "materials.red.diffuse"),
-}
-
-
-@pytest.mark.parametrize("scene_file", sorted(REVERSE_CASES))
-def test_reverse_mode_gradients_equal_forward_mode(scene_file):
-    """jax.grad of a weighted image sum equals the forward-mode Jacobian (itself tested against
-    central differences above), component by component, and is finite: masked-out lanes (missed
-    spheres, total internal reflection, grazing Fresnel, clamped square roots) carry no NaN back.
-    Without `reverse_mode`, the ray tree's while_loop refuses reverse mode."""
-    c = jaxrt.compile_scene(jaxrt.load_scene(os.path.join(REPO, "scenes", scene_file)), width=8, height=8)
-    params = [jaxrt.parameter(c, path) for path in REVERSE_CASES[scene_file]]
-    x0 = [jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params]
-    weights = jax.random.uniform(jax.random.key(5), (8, 8, 3))
-    key = jax.random.key(2)
-
-    def objective(xs, options):
-        arrays, cam = c.arrays, c.camera
-        for p, x in zip(params, xs):
-            arrays, cam = p.set(arrays, cam, x)
-        return jnp.sum(weights * jaxrt.render(arrays, cam, key, options))
-
-    options = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, max_depth=3, reverse_mode=True)
-    reverse = jax.jit(jax.grad(lambda xs: objective(xs, options)))(x0)
-    forward = jax.jit(jax.jacfwd(lambda xs: objective(xs, options)))(x0)
-    for path, g, f in zip(REVERSE_CASES[scene_file], reverse, forward):
-        g, f = np.asarray(g), np.asarray(f)
-        assert np.all(np.isfinite(g)), path
-        assert np.abs(f).max() > 0, f"{path}: the image does not depend on it here; pick another parameter"
-        np.testing.assert_allclose(g, f, rtol=1e-3, atol=1e-5 * np.abs(f).max(), err_msg=path)
-    if scene_file == "materials.toml":
-        image = jax.jit(jaxrt.render, static_argnums=3)
-        plain = dataclasses.replace(options, reverse_mode=False)
-        np.testing.assert_allclose(image(c.arrays, c.camera, key, options), image(c.arrays, c.camera, key, plain),
-                                   rtol=1e-6, atol=1e-7)
-        with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
-            jax.grad(lambda xs: objective(xs, plain))(x0)

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-# Offset scale relative to the magnitude of the hit point (Mitsuba uses (1 + max|p|) * ~9e-5;
-# float32 spacing at |p| is about 6e-8 |p|, so this clears the rounding of p by ~1000x).
-RAY_OFFSET = 1e-4
+# Offset relative to the magnitude of the coordinates a hit point is computed from (the larger of
+# the hit point's and its primitive's vertices, or its sphere's |center| + radius). The rounding
+# error of p is a few float32 ulps (6e-8) of that magnitude (pbrt-v4 bounds it by gamma(7) sum
+# |b_i p_i|); RAY_OFFSET clears it by ~16x. There is no absolute floor: Mitsuba's
+# (1 + max|p|) * 1e-4, used here before, is 1e-4 in absolute terms, which leaked light through a
+# scene 1e-3 across (8% of pixels wrong), and 1000 ulps, which leaked through contact shadows at
+# coordinates 1e3 to 1e5 away from the origin (8-29% wrong): experiments/stability.py.
+RAY_OFFSET = 1e-6
 
 
-def offset_origin(p, n_geom, towards):
-    """Move hit point `p` off the surface along the geometric normal, to the side of `towards`."""
-    scale = (1.0 + jnp.max(jnp.abs(p))) * RAY_OFFSET
+def offset_origin(p, n_geom, towards, extent=0.0):
+    """Move hit point `p` off the surface along the geometric normal, to the side of `towards`.
+    `extent` is the magnitude of the coordinates p was computed from (see RAY_OFFSET)."""
+    scale = jnp.maximum(jnp.max(jnp.abs(p)), extent) * RAY_OFFSET
     side = jnp.where(jnp.dot(n_geom, towards) >= 0, 1.0, -1.0)
     return p + (side * scale) * n_geom
 

@@ -4,7 +4,10 @@ glass, an emissive panel, two point lights and hard shadows."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
+
+import numpy as np
 
 from jaxrt.scene.description import Camera, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, RenderSettings, Scene, Sphere
 
@@ -48,3 +51,17 @@ def default_scene() -> Scene:
             Sphere(center=(2.0, 0.35, 0.9), radius=0.35, material="red"),
         ),
     )
+
+
+def transformed_default_scene(scale: float, shift=(0.0, 0.0, 0.0)) -> Scene:
+    """The default scene scaled about the origin, then moved by `shift` (camera, lights and shapes
+    alike); point-light intensities scale with scale^2, so the image is the same. For tests of
+    scale and position invariance (tests/test_stability.py, experiments/stability.py)."""
+    base, shift = default_scene(), np.asarray(shift, float)
+    move = lambda p: tuple(float(x) for x in np.asarray(p) * scale + shift)
+    camera = dataclasses.replace(base.camera, position=move(base.camera.position), look_at=move(base.camera.look_at))
+    lights = tuple(dataclasses.replace(light, position=move(light.position),
+                                       intensity=tuple(float(x) for x in np.asarray(light.intensity) * scale**2))
+                   for light in base.lights)
+    group = Group(transform=({"scale": scale}, {"translate": tuple(float(x) for x in shift)}), children=base.shapes)
+    return base.replace(camera=camera, lights=lights, shapes=(group,))

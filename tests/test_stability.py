@@ -1,0 +1,158 @@
+"""Stability where methods fail (experiments/stability.py has the study): each test names the failing
+input, and pins the fixed behaviour.
+
+* Self-intersection and light leaking across scene scales: the secondary-ray offset is relative to
+  the magnitude of the coordinates a hit point is computed from. The former (1 + max|p|) * 1e-4 had
+  an absolute floor that leaked light through a scene 1e-3 across, and was 1000 float32 ulps, which
+  leaked through contact shadows 1e3 from the origin.
+* Watertightness: rays aimed at the shared edges and vertices of a closed mesh all hit it.
+* Degenerate and needle triangles: zero-area triangles are never hit, needles are hit where a
+  float64 test says so, and nothing is NaN.
+"""
+
+import jax
+import numpy as np
+import pytest
+import trimesh
+
+import jaxrt
+from jaxrt.accel import build_accel, pack_primitives
+from jaxrt.scene.default import default_scene, transformed_default_scene
+from jaxrt.scene.description import MeshAsset, MeshInstance, Quad, Sphere
+
+from accel_oracle import closest
+
+OPTIONS = jaxrt.RenderOptions(spp=2, tile_size=8, batch=256, max_depth=4)
+_render = jax.jit(jaxrt.render, static_argnums=3)
+
+
+def render_small(scene):
+    c = jaxrt.compile_scene(scene, width=32, height=24)
+    return np.asarray(_render(c.arrays, c.camera, jax.random.key(0), OPTIONS))
+
+
+def wrong_pixels(image, reference):
+    """Fraction of pixels off by more than 5% of the reference (plus a dark floor)."""
+    rel = np.abs(image - reference).max(axis=2) / (reference.max(axis=2) + 0.02)
+    return float((rel > 0.05).mean())
+
+
+@pytest.fixture(scope="module")
+def reference_image():
+    return render_small(transformed_default_scene(1.0))
+
+
+@pytest.mark.parametrize("scale,shift,allowed", [
+    (1e-3, 0.0, 0.0),  # the former offset: 8% of pixels wrong (light through contact shadows)
+    (1e5, 0.0, 0.0),
+    (1.0, 1e2, 0.0),  # the former offset: 1.8% wrong
+    # float32 itself: at 1e3 the spacing of coordinates is 6e-5 of the scene, and a few pixels
+    # along contact shadows change (0.3% measured at 64 x 48; 1.9% at 1e4 and 9% at 1e5, where the
+    # geometry itself is quantized: keep scenes near the origin)
+    (1.0, 1e3, 0.01),
+])
+def test_images_do_not_depend_on_the_scene_scale_or_position(reference_image, scale, shift, allowed):
+    image = render_small(transformed_default_scene(scale, (shift, 0.5 * shift, -shift)))
+    assert np.isfinite(image).all()
+    assert wrong_pixels(image, reference_image) <= allowed
+
+
+@pytest.mark.parametrize("structure,n", [("bvh", 1_000_000), ("grid", 100_000), ("kdtree", 100_000),
+                                         ("octree", 100_000)])
+def test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it(rng, structure, n):
+    """Rays aimed exactly at the vertices and edge midpoints of a closed icosphere, half from inside
+    and half from outside (entering at least 11 degrees from the tangent plane, so they cross the
+    surface there rather than touch a vertex): none slips through between triangles. The grid let
+    24 in 10^5 through before its cell lists were padded (vertices on cell corners)."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    accel = build_accel(structure, pack_primitives(mesh.vertices[mesh.faces], np.zeros((0, 4))))
+    targets = np.concatenate([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])
+    target = targets[rng.integers(0, len(targets), n)]
+    inside = np.arange(n) < n // 2
+    o = rng.uniform(-0.5, 0.5, (n, 3))
+    normal = target / np.linalg.norm(target, axis=1, keepdims=True)
+    away = rng.normal(size=(n, 3))
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
+    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0, -away, away)
+    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0.2, normal, away)
+    o[~inside] = (target + 2.0 * away)[~inside]
+    d = target - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit = closest(accel, o.astype(np.float32), d.astype(np.float32), cross_check=False)
+    assert (hit.prim >= 0).all(), f"{(hit.prim < 0).sum()} of {n} rays leaked"
+
+
+def _float64_hits(tris, o, d):
+    """(hit, t) per ray and triangle by Moller-Trumbore in float64, with how far inside the
+    triangle (in length units) the hit is, to leave out rays within rounding of an edge."""
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    p = np.cross(d[:, None], e2[None])
+    det = np.einsum("tk,rtk->rt", e1, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        s = o[:, None] - v0[None]
+        u = np.einsum("rtk,rtk->rt", s, p) * inv
+        q = np.cross(s, e1[None])
+        v = np.einsum("rk,rtk->rt", d, q) * inv
+        t = np.einsum("tk,rtk->rt", e2, q) * inv
+    margin = np.minimum(np.minimum(u, v), 1 - u - v)
+    hit = np.isfinite(t) & (margin >= 0) & (t > 0) & (det != 0)
+    # in length units: the barycentric margin times the triangle's smallest altitude
+    edges = np.stack([e1, e2, tris[:, 2] - tris[:, 1]], axis=1)
+    altitude = np.linalg.norm(np.cross(e1, e2), axis=1) / np.linalg.norm(edges, axis=2).max(axis=1)
+    return hit, np.where(hit, t, np.inf), np.where(t > 0, margin * altitude[None], np.nan)  # nan: behind the origin
+
+
+def test_degenerate_triangles_are_never_hit_and_needles_are_hit_where_float64_says(rng):
+    """Exactly degenerate triangles (two or three equal vertices) are never hit, by any structure.
+    Triangles made collinear in float64 are slivers after rounding to float32: they are needles,
+    hit like any other where a float64 test of the float32 vertices says so."""
+    good = rng.uniform(-1, 1, (40, 3, 3))
+    repeated = good[:10].copy()
+    repeated[:, 2] = repeated[:, 1]
+    point = np.repeat(good[20:25, :1], 3, axis=1)
+    collinear = good[10:20].copy()
+    collinear[:, 2] = 0.3 * collinear[:, 0] + 0.7 * collinear[:, 1]
+    needles = rng.uniform(-1, 1, (15, 3, 3))
+    needles[:, 2] = needles[:, 1] + rng.normal(size=(15, 3)) * 1e-4  # 1e-4 wide, ~1 long
+    tris = np.concatenate([good, repeated, point, collinear, needles]).astype(np.float32)
+    degenerate = np.zeros(len(tris), bool)
+    degenerate[40:55] = True
+    o = rng.uniform(-2, 2, (20000, 3))
+    # half the rays aimed inside the needles and slivers, the rest at the degenerate triangles' vertices
+    b = rng.dirichlet((2.0, 2.0, 2.0), len(o))
+    thin = tris[rng.integers(55, 80, len(o))].astype(np.float64)
+    aim = np.where((np.arange(len(o)) % 2 == 0)[:, None], np.einsum("rk,rkj->rj", b, thin),
+                   tris[rng.integers(40, 55, len(o)), rng.integers(0, 3, len(o))])
+    d = aim - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = o.astype(np.float32), d.astype(np.float32)
+    hit, t, margin = _float64_hits(tris.astype(np.float64), o.astype(np.float64), d.astype(np.float64))
+    best = np.argmin(t, axis=1)
+    expected = np.where(np.isfinite(t.min(axis=1)), best, -1)
+    # clear cases: the ray passes no triangle's plane (ahead of its origin) within 1e-5 of an edge,
+    # and a hit has no other within 1e-5 in t
+    t_sorted = np.sort(t, axis=1)
+    near_edge = np.any(np.abs(np.nan_to_num(margin[:, ~degenerate], nan=1.0)) < 1e-5, axis=1)
+    clear = ~near_edge & ((expected < 0) | (t_sorted[:, 1] - t_sorted[:, 0] > 1e-5))
+    assert clear.sum() > 2000 and (expected[clear] >= 65).sum() > 200
+    for name in ("bvh", "grid", "kdtree", "brute"):
+        got = closest(build_accel(name, pack_primitives(tris, np.zeros((0, 4)))), o, d, cross_check=False)
+        assert np.isfinite(got.b1[got.prim >= 0]).all() and not np.isnan(got.t).any(), name
+        assert not degenerate[got.prim[got.prim >= 0]].any(), f"{name}: a degenerate triangle was hit"
+        np.testing.assert_array_equal(got.prim[clear], expected[clear], err_msg=name)
+
+
+def test_degenerate_shapes_render_finite_or_are_refused_by_name():
+    """A mesh with repeated-vertex, zero-area and needle faces, and a camera inside a glass sphere,
+    render without NaN; a quad without area is refused with the field named."""
+    base = default_scene()
+    mesh = MeshAsset(vertices=((0, 1, 0), (1, 1, 0), (1, 1, 0), (0, 1.5, 0), (2, 1.5, 0), (1, 1.5 + 1e-6, 0),
+                               (0, 0.5, 1), (1, 1, 1)),
+                     faces=((0, 1, 2), (3, 4, 5), (0, 0, 0), (6, 7, 5), (0, 1, 7)))
+    shapes = base.shapes + (MeshInstance(mesh="odd", material="red"),
+                            Sphere(center=base.camera.position, radius=0.5, material="glass"))
+    image = render_small(base.replace(meshes={**base.meshes, "odd": mesh}, shapes=shapes))
+    assert np.isfinite(image).all() and image.max() > 0
+    with pytest.raises(jaxrt.SceneError, match="edge_v.*no area"):
+        Quad(corner=(0.0, 1.0, 0.0), edge_u=(1.0, 0.0, 0.0), edge_v=(2.0, 0.0, 0.0), material="red")
