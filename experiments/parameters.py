@@ -33,7 +33,7 @@ from jaxrt.io.mesh import load_mesh  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jaxrt", "data")
 SWEEPS = {  # structure -> [(parameter, values)]
-    "bvh": [("max_leaf_size", (1, 2, 4, 8, 16)), ("method", ("sah", "median", "midpoint"))],
+    "bvh": [("max_leaf_size", (1, 2, 4, 7)), ("method", ("sah", "median", "midpoint"))],  # leaves hold at most 7
     "grid": [("density", (0.25, 0.5, 1.0, 2.0, 4.0, 8.0))],
     "octree": [("max_depth", (3, 5, 7, 10)), ("max_leaf_size", (2, 8, 32))],
     "kdtree": [("intersection_cost", (5.0, 20.0, 80.0, 320.0)), ("max_leaf_size", (1, 4, 16))],

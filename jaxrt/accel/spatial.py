@@ -117,8 +117,10 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
         below_first = (dist < 0) | ((dist == 0) & (denom <= 0))
         first = jnp.where(below_first, s.node + 1, far)
         second = jnp.where(below_first, far, s.node + 1)
-        only_first = (t_plane > s.t_max) | (t_plane <= 0)
-        only_second = ~only_first & (t_plane < s.t_min)
+        # with the slack, a ray crossing the plane where it leaves (or enters) the node visits both
+        # children: rays through vertices on a node's corner were missed without it (12 in 2e5)
+        only_first = (t_plane > s.t_max * (1 + T_SLACK)) | (t_plane <= 0)
+        only_second = ~only_first & (t_plane * (1 + T_SLACK) < s.t_min)
         push = expand & ~is_leaf & ~only_first & ~only_second
         # inner node: the next node and its t-range
         in_node = jnp.where(only_second, second, first)

@@ -139,9 +139,9 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
         if axis < 0 or (cost > 4 * leaf_cost and len(ids) < 16) or bad_refines == 3:
             writer.leaf(ids)
             return 0
-        # touching the plane puts a primitive on that side too: a ray crossing the plane at one of
-        # its vertices may be in either child there
-        below, above = ids[plo[ids, axis] <= s], ids[phi[ids, axis] >= s]
+        # a primitive lying in the plane goes to both sides (with strict comparisons it went to none)
+        flat = (plo[ids, axis] == s) & (phi[ids, axis] == s)
+        below, above = ids[(plo[ids, axis] < s) | flat], ids[(phi[ids, axis] > s) | flat]
         s32 = np.float32(s)  # the plane as traced; bounds are float32, so s is exactly a bound value
         me = writer.split(AXES[axis], s32)
         hi_b, lo_a = hi.copy(), lo.copy()
