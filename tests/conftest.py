@@ -12,13 +12,6 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-# Many tests compile the same programs (the same scene at the same size, from separate jits or
-# fit calls, in other modules or on the other xdist worker): JAX's persistent cache shares them.
-# Entries are keyed on the program, the JAX version and the flags, so they are never stale.
-jax.config.update("jax_compilation_cache_dir", os.path.join(REPO, ".pytest_cache", "jax"))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
 SHARED_MESHES = os.path.join(os.path.dirname(REPO), "shared", "meshes")
 
 

@@ -178,11 +178,12 @@ def test_fit_refuses_bad_input():
 
 
 def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path):
+    # the target in-process (a subprocess costs a start and a compile): what `jaxrt render
+    # --width 24 --height 18 --spp 2 --seed 5 --focus-distance 2.8 --aperture 0.12` writes
     target = tmp_path / "target.exr"
-    common = ["--width", "24", "--height", "18", "--spp", "2", "--seed", "5"]
-    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", TEXTURED, "-o", str(target), "--focus-distance",
-                        "2.8", "--aperture", "0.12", "--no-progress", *common], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=24, height=18)
+    options, _ = jaxrt.options_from_settings(dataclasses.replace(jaxrt.load_scene(TEXTURED).render, spp=2))
+    jaxrt.write_exr(str(target), _target(c, jax.random.key(5), 2.8, 0.12, options))
     out = tmp_path / "fit.exr"
     fit = [sys.executable, "-m", "jaxrt.cli", "fit", TEXTURED, str(target), "--spp", "2", "--seed", "5",
            "--init", "camera.focus_distance=3.3", "--multistart", "1", "-o", str(out)]
