@@ -102,6 +102,20 @@ def record_or_replot(name: str, replot: bool, fill) -> dict:
     return record
 
 
+def study_main(name: str, fill, plot, add_arguments=None) -> None:
+    """A study's command line: run it (`fill(record, args)`) and write results/NAME.json, or
+    re-read that with --replot; then draw results/NAME.png with `plot(record, path)`."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--replot", action="store_true", help="redraw the chart from the saved results")
+    if add_arguments is not None:
+        add_arguments(ap)
+    args = ap.parse_args()
+    record = record_or_replot(name, args.replot, lambda record: fill(record, args))
+    plot(record, os.path.join(RESULTS, f"{name}.png"))
+
+
 def save_figure(fig, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)

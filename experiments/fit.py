@@ -13,7 +13,6 @@ most 30 steps. Writes experiments/results/fit.json and fit.png.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -22,7 +21,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from experiments.common import RESULTS, record_or_replot, save_figure  # noqa: E402
+from experiments.common import save_figure, study_main  # noqa: E402
 
 SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "textured_focus.toml")
 TRUTH = {"camera.focus_distance": 2.6, "camera.aperture": 0.15}
@@ -101,19 +100,11 @@ def plot(record, path):
     save_figure(fig, path)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--replot", action="store_true")
-    args = ap.parse_args()
-
-    def fill(record):
-        record.update(scene="scenes/textured_focus.toml", truth=TRUTH, size=[48, 36], target_spp=TARGET_SPP,
-                      fit_spp=FIT_SPP, pool=POOL)
-        run(record)
-
-    record = record_or_replot("fit", args.replot, fill)
-    plot(record, os.path.join(RESULTS, "fit.png"))
+def fill(record, args):
+    record.update(scene="scenes/textured_focus.toml", truth=TRUTH, size=[48, 36], target_spp=TARGET_SPP,
+                  fit_spp=FIT_SPP, pool=POOL)
+    run(record)
 
 
 if __name__ == "__main__":
-    main()
+    study_main("fit", fill, plot)

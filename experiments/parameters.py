@@ -15,7 +15,6 @@ per configuration, and R^2). Writes experiments/results/parameters.json and para
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -26,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
-from experiments.common import MESHES, RESULTS, best_of, incoherent_rays, record_or_replot, save_figure  # noqa: E402
+from experiments.common import MESHES, best_of, incoherent_rays, save_figure, study_main  # noqa: E402
 from experiments.traversal import compiled, queue  # noqa: E402
 from jaxrt.accel import build_accel, pack_primitives  # noqa: E402
 from jaxrt.io.mesh import load_mesh  # noqa: E402
@@ -119,21 +118,16 @@ def plot(record, path):
     save_figure(fig, path)
 
 
-def main():
-    ap = argparse.ArgumentParser()
+def fill(record, args):
+    record["results"] = []
+    for name in args.meshes:
+        run_mesh(name, args.rays, record)
+
+
+def add_arguments(ap):
     ap.add_argument("--meshes", nargs="+", default=["spot.obj"])
     ap.add_argument("--rays", type=int, default=16384)
-    ap.add_argument("--replot", action="store_true")
-    args = ap.parse_args()
-
-    def fill(record):
-        record["results"] = []
-        for name in args.meshes:
-            run_mesh(name, args.rays, record)
-
-    record = record_or_replot("parameters", args.replot, fill)
-    plot(record, os.path.join(RESULTS, "parameters.png"))
 
 
 if __name__ == "__main__":
-    main()
+    study_main("parameters", fill, plot, add_arguments)

@@ -20,7 +20,6 @@ Writes experiments/results/stability.json and stability.png.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -28,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from experiments.common import RESULTS, record_or_replot, save_figure  # noqa: E402
+from experiments.common import save_figure, study_main  # noqa: E402
 
 SCALES = (1e-3, 1e-2, 1e-1, 1.0, 1e1, 1e2, 1e3, 1e4, 1e5)
 SHIFTS = (0.0, 1e1, 1e2, 1e3, 1e4, 1e5)
@@ -149,19 +148,11 @@ def plot(record, path):
     save_figure(fig, path)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--replot", action="store_true")
-    args = ap.parse_args()
-
-    def fill(record):
-        record.update(size=list(SIZE), scales=list(SCALES), shifts=list(SHIFTS))
-        watertight_study(record)
-        offset_study(record)
-
-    record = record_or_replot("stability", args.replot, fill)
-    plot(record, os.path.join(RESULTS, "stability.png"))
+def fill(record, args):
+    record.update(size=list(SIZE), scales=list(SCALES), shifts=list(SHIFTS))
+    watertight_study(record)
+    offset_study(record)
 
 
 if __name__ == "__main__":
-    main()
+    study_main("stability", fill, plot)
