@@ -82,26 +82,13 @@ def offset_study(record):
 
 
 def watertight_study(record):
-    import trimesh
-
     from jaxrt.accel import build_accel, pack_primitives
-    from tests.accel_oracle import closest
+    from tests.accel_oracle import closed_mesh_rays, closest
 
     rng = np.random.default_rng(0)
-    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
-    prims = pack_primitives(mesh.vertices[mesh.faces], np.zeros((0, 4)))
-    targets = np.concatenate([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])
     n = 1_000_000
-    target = targets[rng.integers(0, len(targets), n)]
-    normal = target / np.linalg.norm(target, axis=1, keepdims=True)
-    inside = np.arange(n) < n // 2
-    o = rng.uniform(-0.5, 0.5, (n, 3))
-    away = rng.normal(size=(n, 3))
-    away /= np.linalg.norm(away, axis=1, keepdims=True)
-    cos = (away * normal).sum(axis=1, keepdims=True)
-    crossing = np.where(cos < 0, -away, away)
-    crossing = np.where(np.abs(cos) < 0.2, normal, crossing)
-    o[~inside] = (target + 2.0 * crossing)[~inside]
+    mesh, o, d_all, target, normal = closed_mesh_rays(rng, n)
+    prims = pack_primitives(mesh.vertices[mesh.faces], np.zeros((0, 4)))
     # touching: from far away, at the silhouette (perpendicular to the normal)
     tangent = np.cross(normal, rng.normal(size=(n, 3)))
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
@@ -112,8 +99,7 @@ def watertight_study(record):
             sel = slice(None, None, 10)
         else:
             sel = slice(None)
-        d = target[sel] - o[sel]
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d = d_all[sel]
         hit = closest(accel, o[sel].astype(np.float32), d.astype(np.float32), cross_check=False)
         touch_o = (target - 3.0 * tangent)[sel]
         touch = closest(accel, touch_o.astype(np.float32), tangent[sel].astype(np.float32), cross_check=False)

@@ -121,7 +121,11 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     residuals = lambda y, _: with_image(y)[0]
 
     # one program gives the Jacobian, the residuals and the render at a solution
-    jacobian = jax.jit(jax.jacfwd(with_image, has_aux=True))
+    jacobian_program = jax.jit(jax.jacfwd(with_image, has_aux=True))
+
+    def jacobian(y):
+        jac, (r, image) = jacobian_program(jnp.asarray(y))
+        return np.asarray(jac), np.asarray(r), np.asarray(image)
 
     # 1. multi-start: the grid of starts as one sweep
     start = [init[p.path] for p in resolved]
@@ -157,19 +161,17 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     solve = jax.jit(lambda y: summary(optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)))
     y, converged, steps = solve(y0)
     y = np.asarray(y)
-    jac, (r, image) = jacobian(jnp.asarray(y))
-    jac = np.asarray(jac)
+    jac, r, image = jacobian(y)
     method, steps = "levenberg-marquardt", int(steps)
-    informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+    informative = _informative(jac)
     if informative.all() and not bool(converged):
         # once more from where it stopped (with fresh damping) before giving up on derivatives
         if verbose:
             print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
         y, converged, more = solve(jnp.asarray(y))
         y, steps = np.asarray(y), steps + int(more)
-        jac, (r, image) = jacobian(jnp.asarray(y))
-        jac = np.asarray(jac)
-        informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+        jac, r, image = jacobian(y)
+        informative = _informative(jac)
     if not informative.all() or not bool(converged):
         # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
         why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
@@ -188,11 +190,9 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y_nm)
         y = np.asarray(inside(y))
         record(steps, float(loss(jnp.asarray(y), None)), y)
-        jac, (r, image) = jacobian(jnp.asarray(y))
-        jac = np.asarray(jac)
+        jac, r, image = jacobian(y)
         method, steps = "nelder-mead", int(steps)
 
-    r, image = np.asarray(r), np.asarray(image)
     values = to_values(y)
     stderr, corr = _stderr(jac, r, y, positive)
     warnings = _diagnose([p.path for p in resolved], values, stderr, corr, [bounds[p.path] for p in resolved])
@@ -217,7 +217,9 @@ def _diagnose(paths, values, stderr, corr, bounds=None) -> list:
     effect; every object on one side of the focus plane, where aperture and focus trade off)."""
     out = []
     for path, v, (lo, hi) in zip(paths, values, bounds or [(-np.inf, np.inf)] * len(paths)):
-        if not lo / 3 <= v <= hi * 3 if lo > 0 else not lo - (hi - lo) <= v <= hi + (hi - lo):
+        # "far": beyond 3x the bounds (positive parameters), or a bounds' width beyond them
+        far_lo, far_hi = (lo / 3, hi * 3) if lo > 0 else (lo - (hi - lo), hi + (hi - lo))
+        if not far_lo <= v <= far_hi:
             out.append(f"{path} = {v:.4g} is far outside the search bounds ({lo:.4g}, {hi:.4g}): the fit diverged; "
                        f"try multistart > 1 or a closer init")
         elif min(abs(v - lo), abs(v - hi)) <= 1e-5 * max(abs(lo), abs(hi)):
@@ -260,13 +262,18 @@ def _bounds(path, value, given):
     return value - 1.0, value + 1.0
 
 
+def _informative(jac):
+    """Per parameter: whether the image depends on it (a Jacobian column not negligibly small)."""
+    return np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+
+
 def _stderr(jac, r, y, positive):
     """Gauss-Newton standard errors (mapped from log space for positive parameters) and the
     correlation matrix of the estimates; nan where the Jacobian does not determine them."""
     n, p = jac.shape
     s2 = float(r @ r) / max(n - p, 1)
     jtj = jac.T.astype(np.float64) @ jac.astype(np.float64)
-    informative = np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
+    informative = _informative(jac)
     try:
         if not informative.all():
             raise np.linalg.LinAlgError

@@ -3,6 +3,7 @@ per-ray search, random rays, and the brute-force comparison that accepts only co
 
 import jax
 import numpy as np
+import trimesh
 
 from jaxrt.accel import pack_primitives
 
@@ -113,3 +114,37 @@ def static_at(prims, tau):
     r32 = prims.rows.astype(np.float32)
     at = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
     return pack_primitives(at[:prims.n_triangles].reshape(-1, 3, 3), at[prims.n_triangles:, :4])
+
+
+def moller_trumbore_f64(o, d, v0, v1, v2):
+    """Reference in float64 (independent formulation): t, b1, b2 and a hit flag. Broadcasts over
+    leading axes (rays against triangles: `o[:, None]` with `v0[None]`)."""
+    e1, e2 = v1 - v0, v2 - v0
+    p = np.cross(d, e2)
+    det = np.sum(e1 * p, -1)
+    s = o - v0
+    b1 = np.sum(s * p, -1) / det
+    q = np.cross(s, e1)
+    b2 = np.sum(d * q, -1) / det
+    t = np.sum(e2 * q, -1) / det
+    return t, b1, b2, (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0)
+
+
+def closed_mesh_rays(rng, n):
+    """A closed icosphere and n rays aimed exactly at its vertices and edge midpoints, half from
+    inside, half from outside entering at least 11 degrees from the tangent plane (so they cross the
+    surface there rather than touch a vertex). Returns the mesh, the origins and unit directions
+    (float64), and each ray's target point and its outward normal."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    targets = np.concatenate([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])
+    target = targets[rng.integers(0, len(targets), n)]
+    inside = np.arange(n) < n // 2
+    o = rng.uniform(-0.5, 0.5, (n, 3))
+    normal = target / np.linalg.norm(target, axis=1, keepdims=True)
+    away = rng.normal(size=(n, 3))
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
+    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0, -away, away)
+    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0.2, normal, away)
+    o[~inside] = (target + 2.0 * away)[~inside]
+    d = target - o
+    return mesh, o, d / np.linalg.norm(d, axis=1, keepdims=True), target, normal

@@ -11,23 +11,12 @@ from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.sphere import evaluate_sphere, intersect_sphere
 from jaxrt.geometry.triangle import evaluate_triangle, intersect_triangle, watertight_ray
 
+from accel_oracle import moller_trumbore_f64
+
 
 @jax.jit
 def _tri_batch(o, d, rows):
     return jax.vmap(lambda o, d, r: intersect_triangle(watertight_ray(o, d), r, jnp.inf))(o, d, rows)
-
-
-def _moller_trumbore_f64(o, d, v0, v1, v2):
-    """Reference in float64 (independent formulation): t, b1, b2 and a hit flag."""
-    e1, e2 = v1 - v0, v2 - v0
-    p = np.cross(d, e2)
-    det = np.sum(e1 * p, -1)
-    s = o - v0
-    b1 = np.sum(s * p, -1) / det
-    q = np.cross(s, e1)
-    b2 = np.sum(d * q, -1) / det
-    t = np.sum(e2 * q, -1) / det
-    return t, b1, b2, (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0)
 
 
 def test_triangle_matches_float64_reference(rng):
@@ -40,7 +29,7 @@ def test_triangle_matches_float64_reference(rng):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tri32, o32, d32 = (x.astype(np.float32) for x in (tri, o, d))
     hit, t, b1, b2 = (np.asarray(x) for x in _tri_batch(o32, d32, tri32.reshape(n, 9)))
-    rt, rb1, rb2, rhit = _moller_trumbore_f64(*(x.astype(np.float64) for x in (o32, d32, tri32[:, 0], tri32[:, 1], tri32[:, 2])))
+    rt, rb1, rb2, rhit = moller_trumbore_f64(*(x.astype(np.float64) for x in (o32, d32, tri32[:, 0], tri32[:, 1], tri32[:, 2])))
     # Away from the edges (barycentric margin 1e-4) the hit decision must agree exactly.
     margin = np.minimum(np.minimum(rb1, rb2), 1 - rb1 - rb2)
     clear = np.abs(margin) > 1e-4

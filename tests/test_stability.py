@@ -13,14 +13,13 @@ input, and pins the fixed behaviour.
 import jax
 import numpy as np
 import pytest
-import trimesh
 
 import jaxrt
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.scene.default import default_scene, transformed_default_scene
 from jaxrt.scene.description import MeshAsset, MeshInstance, Quad, Sphere
 
-from accel_oracle import closest
+from accel_oracle import closed_mesh_rays, closest, moller_trumbore_f64
 
 OPTIONS = jaxrt.RenderOptions(spp=2, tile_size=8, batch=256, max_depth=4)
 _render = jax.jit(jaxrt.render, static_argnums=3)
@@ -60,24 +59,11 @@ def test_images_do_not_depend_on_the_scene_scale_or_position(reference_image, sc
 @pytest.mark.parametrize("structure,n", [("bvh", 1_000_000), ("grid", 100_000), ("kdtree", 100_000),
                                          ("octree", 100_000)])
 def test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it(rng, structure, n):
-    """Rays aimed exactly at the vertices and edge midpoints of a closed icosphere, half from inside
-    and half from outside (entering at least 11 degrees from the tangent plane, so they cross the
-    surface there rather than touch a vertex): none slips through between triangles. The grid let
+    """Rays aimed exactly at the vertices and edge midpoints of a closed icosphere, from inside and
+    crossing it from outside (`closed_mesh_rays`): none slips through between triangles. The grid let
     24 in 10^5 through before its cell lists were padded (vertices on cell corners)."""
-    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    mesh, o, d, _, _ = closed_mesh_rays(rng, n)
     accel = build_accel(structure, pack_primitives(mesh.vertices[mesh.faces], np.zeros((0, 4))))
-    targets = np.concatenate([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])
-    target = targets[rng.integers(0, len(targets), n)]
-    inside = np.arange(n) < n // 2
-    o = rng.uniform(-0.5, 0.5, (n, 3))
-    normal = target / np.linalg.norm(target, axis=1, keepdims=True)
-    away = rng.normal(size=(n, 3))
-    away /= np.linalg.norm(away, axis=1, keepdims=True)
-    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0, -away, away)
-    away = np.where((away * normal).sum(axis=1, keepdims=True) < 0.2, normal, away)
-    o[~inside] = (target + 2.0 * away)[~inside]
-    d = target - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
     hit = closest(accel, o.astype(np.float32), d.astype(np.float32), cross_check=False)
     assert (hit.prim >= 0).all(), f"{(hit.prim < 0).sum()} of {n} rays leaked"
 
@@ -85,21 +71,14 @@ def test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it(rng, 
 def _float64_hits(tris, o, d):
     """(hit, t) per ray and triangle by Moller-Trumbore in float64, with how far inside the
     triangle (in length units) the hit is, to leave out rays within rounding of an edge."""
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    p = np.cross(d[:, None], e2[None])
-    det = np.einsum("tk,rtk->rt", e1, p)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / det
-        s = o[:, None] - v0[None]
-        u = np.einsum("rtk,rtk->rt", s, p) * inv
-        q = np.cross(s, e1[None])
-        v = np.einsum("rk,rtk->rt", d, q) * inv
-        t = np.einsum("tk,rtk->rt", e2, q) * inv
-    margin = np.minimum(np.minimum(u, v), 1 - u - v)
-    hit = np.isfinite(t) & (margin >= 0) & (t > 0) & (det != 0)
-    # in length units: the barycentric margin times the triangle's smallest altitude
+    e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
     edges = np.stack([e1, e2, tris[:, 2] - tris[:, 1]], axis=1)
-    altitude = np.linalg.norm(np.cross(e1, e2), axis=1) / np.linalg.norm(edges, axis=2).max(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # the degenerate triangles: det = 0, no altitude
+        t, u, v, _ = moller_trumbore_f64(o[:, None], d[:, None], tris[None, :, 0], tris[None, :, 1], tris[None, :, 2])
+        # in length units: the barycentric margin times the triangle's smallest altitude
+        altitude = np.linalg.norm(np.cross(e1, e2), axis=1) / np.linalg.norm(edges, axis=2).max(axis=1)
+    margin = np.minimum(np.minimum(u, v), 1 - u - v)
+    hit = np.isfinite(t) & (margin >= 0) & (t > 0)
     return hit, np.where(hit, t, np.inf), np.where(t > 0, margin * altitude[None], np.nan)  # nan: behind the origin
 
 
