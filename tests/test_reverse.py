@@ -107,8 +107,7 @@ PARAMS = ("camera.focus_distance", "camera.aperture", "camera.fov", "lights[0].p
 
 def test_reverse_mode_gradients_equal_forward_mode(tmp_path):
     """jax.grad of a weighted image sum equals the forward-mode Jacobian component by component and
-    is finite. The image is the same with and without `reverse_mode`; without it, the ray tree's
-    while_loop refuses reverse mode with JAX's message."""
+    is finite, and the image is the same with and without `reverse_mode`."""
     path = tmp_path / "reverse.toml"
     path.write_text(SCENE)
     c = jaxrt.compile_scene(jaxrt.load_scene(str(path)), width=8, height=8)
@@ -123,17 +122,33 @@ def test_reverse_mode_gradients_equal_forward_mode(tmp_path):
         arrays, cam = c.arrays, c.camera
         for p, x in zip(params, xs):
             arrays, cam = p.set(arrays, cam, x)
-        return jnp.sum(weights * jaxrt.render(arrays, cam, key, options))
+        image = jaxrt.render(arrays, cam, key, options)
+        return jnp.sum(weights * image), image
 
-    reverse = jax.jit(jax.grad(lambda xs: objective(xs, options)))(x0)
-    forward = jax.jit(jax.jacfwd(lambda xs: objective(xs, plain)))(x0)
+    # each program also returns its image, so the two loop forms' images are compared without
+    # compiling the render twice more
+    reverse, image_reverse = jax.jit(jax.grad(lambda xs: objective(xs, options), has_aux=True))(x0)
+    forward, image_forward = jax.jit(jax.jacfwd(lambda xs: objective(xs, plain), has_aux=True))(x0)
     for path, g, f in zip(PARAMS, reverse, forward):
         g, f = np.asarray(g), np.asarray(f)
         assert np.all(np.isfinite(g)), path
         assert np.abs(f).max() > 0, f"{path}: the image does not depend on it here; pick another parameter"
         np.testing.assert_allclose(g, f, rtol=1e-3, atol=1e-5 * np.abs(f).max(), err_msg=path)
-    image = jax.jit(jaxrt.render, static_argnums=3)
-    np.testing.assert_allclose(image(c.arrays, c.camera, key, options), image(c.arrays, c.camera, key, plain),
-                               rtol=1e-6, atol=1e-7)
+    assert np.abs(np.asarray(image_forward)).max() > 0
+    np.testing.assert_allclose(image_reverse, image_forward, rtol=1e-6, atol=1e-7)
+
+
+def test_without_the_option_the_ray_trees_while_loop_refuses_reverse_mode():
+    """A mirror is enough for the ray tree's while_loop (traced only: JAX refuses while
+    transposing, before anything runs)."""
+    cam = jaxrt.Camera(position=(0.0, 0.0, 3.0), look_at=(0.0, 0.0, 0.0), fov=40.0, width=4, height=4)
+    scene = jaxrt.Scene(camera=cam, materials={"chrome": jaxrt.Material(diffuse=0.1, mirror=0.8)},
+                        lights=(jaxrt.PointLight(position=(1.0, 2.0, 3.0), intensity=5.0),),
+                        shapes=(jaxrt.Sphere(center=(0.0, 0.0, 0.0), radius=1.0, material="chrome"),))
+    c = jaxrt.compile_scene(scene)
+    fov = jaxrt.parameter(c, "camera.fov")
+    options = jaxrt.RenderOptions(spp=1, tile_size=4, batch=64, max_depth=2)
+    loss = lambda x, o: jnp.sum(jaxrt.render(*fov.set(c.arrays, c.camera, x), jax.random.key(0), o))
     with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
-        jax.grad(lambda xs: objective(xs, plain))(x0)
+        jax.jit(jax.grad(lambda x: loss(x, options))).trace(jnp.float32(40.0))
+    jax.jit(jax.grad(lambda x: loss(x, dataclasses.replace(options, reverse_mode=True)))).trace(jnp.float32(40.0))
