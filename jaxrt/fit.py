@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -105,26 +106,14 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     options = dataclasses.replace(options, tile_size=min(options.tile_size, max(camera.width, camera.height)))
 
     to_y = lambda v: np.array([np.log(x) if pos else x for x, pos in zip(v, positive)], np.float32)
-    from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
     to_values = lambda y: [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
     pooled = lambda im: _pool(im, pool)
     target_j = pooled(jnp.asarray(target))
-
-    def render_at(y):
-        return render(*apply(resolved, arrays, cam, from_y(y)), key, options)
-
-    def with_image(y):
-        image = render_at(y)
-        r = (pooled(image) - target_j).ravel()
-        return r, (r, image)
-
-    residuals = lambda y, _: with_image(y)[0]
-
-    # one program gives the Jacobian, the residuals and the render at a solution
-    jacobian_program = jax.jit(jax.jacfwd(with_image, has_aux=True))
+    programs = _fit_programs(resolved, tuple(positive), options, pool, rtol, atol, max_steps)
+    args = (arrays, cam, key, target_j)
 
     def jacobian(y):
-        jac, (r, image) = jacobian_program(jnp.asarray(y))
+        jac, (r, image) = programs.jacobian(jnp.asarray(y), args)
         return np.asarray(jac), np.asarray(r), np.asarray(image)
 
     # 1. multi-start: the grid of starts as one sweep
@@ -150,48 +139,47 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         if verbose:
             print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(resolved, values)}", flush=True)
 
-    def printer(**kw):
-        jax.debug.callback(record, kw["num_steps"][1], kw["loss_this_step"][1], kw["y"][1])
-
-    # 2. Levenberg-Marquardt with forward-mode Jacobians
-    y0 = jnp.asarray(to_y(start))
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=printer)
-    # (the solver state holds a jaxpr, which jit cannot return: keep what is needed)
-    summary = lambda sol: (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
-    solve = jax.jit(lambda y: summary(optx.least_squares(residuals, solver, y, max_steps=max_steps, throw=False)))
-    y, converged, steps = solve(y0)
-    y = np.asarray(y)
-    jac, r, image = jacobian(y)
-    method, steps = "levenberg-marquardt", int(steps)
-    informative = _informative(jac)
-    if informative.all() and not bool(converged):
-        # once more from where it stopped (with fresh damping) before giving up on derivatives
-        if verbose:
-            print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
-        y, converged, more = solve(jnp.asarray(y))
-        y, steps = np.asarray(y), steps + int(more)
-        jac, r, image = jacobian(y)
-        informative = _informative(jac)
-    if not informative.all() or not bool(converged):
-        # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
-        why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
-            if not informative.all() else "Levenberg-Marquardt did not converge"
-        if verbose:
-            print(f"derivative-free fallback (Nelder-Mead): {why}")
-        # within the search bounds: unbounded, Nelder-Mead was measured to run the focus distance
-        # off to 2.9e4 (bounds 0.87..7.8) on a noisy objective
-        y_lo = jnp.asarray(to_y([bounds[p.path][0] for p in resolved]))
-        y_hi = jnp.asarray(to_y([bounds[p.path][1] for p in resolved]))
-        inside = lambda y: jnp.clip(y, y_lo, y_hi)
-        loss = jax.jit(lambda y, args: 0.5 * jnp.sum(residuals(inside(y), args) ** 2))
-        # from wherever is better: the start, or where Levenberg-Marquardt stopped
-        y_nm = inside(jnp.asarray(y)) if float(loss(jnp.asarray(y), None)) < float(loss(y0, None)) else inside(y0)
-        nm = optx.NelderMead(rtol=rtol, atol=NELDER_MEAD_ATOL)
-        y, _, steps = jax.jit(lambda y: summary(optx.minimise(loss, nm, y, max_steps=20 * max_steps, throw=False)))(y_nm)
-        y = np.asarray(inside(y))
-        record(steps, float(loss(jnp.asarray(y), None)), y)
-        jac, r, image = jacobian(y)
-        method, steps = "nelder-mead", int(steps)
+    _STEP_RECORDERS.append(record)
+    try:
+        # 2. Levenberg-Marquardt with forward-mode Jacobians, where they say something at the start
+        y0 = jnp.asarray(to_y(start))
+        jac, r, image = jacobian(y0)
+        informative, converged = _informative(jac), False
+        y, method, steps = np.asarray(y0), "levenberg-marquardt", 0
+        if informative.all():
+            y, converged, steps = programs.least_squares(y0, args)
+            y, steps = np.asarray(y), int(steps)
+            jac, r, image = jacobian(y)
+            informative = _informative(jac)
+        if informative.all() and not bool(converged):
+            # once more from where it stopped (with fresh damping) before giving up on derivatives
+            if verbose:
+                print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
+            y, converged, more = programs.least_squares(jnp.asarray(y), args)
+            y, steps = np.asarray(y), steps + int(more)
+            jac, r, image = jacobian(y)
+            informative = _informative(jac)
+        if not informative.all() or not bool(converged):
+            # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
+            why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
+                if not informative.all() else "Levenberg-Marquardt did not converge"
+            if verbose:
+                print(f"derivative-free fallback (Nelder-Mead): {why}")
+            # within the search bounds: unbounded, Nelder-Mead was measured to run the focus distance
+            # off to 2.9e4 (bounds 0.87..7.8) on a noisy objective
+            box = (jnp.asarray(to_y([bounds[p.path][0] for p in resolved])),
+                   jnp.asarray(to_y([bounds[p.path][1] for p in resolved])))
+            inside = lambda y: np.clip(np.asarray(y), *map(np.asarray, box))
+            # from wherever is better: the start, or where Levenberg-Marquardt stopped (its
+            # residuals are those of the Jacobian program, already compiled)
+            y_nm = inside(y) if np.sum(r**2) < np.sum(jacobian(y0)[1] ** 2) else inside(y0)
+            y, _, steps = programs.nelder_mead(jnp.asarray(y_nm), (args, box))
+            y = inside(y)
+            jac, r, image = jacobian(y)
+            record(steps, 0.5 * float(np.sum(r.astype(np.float64) ** 2)), y)
+            method, steps = "nelder-mead", int(steps)
+    finally:
+        _STEP_RECORDERS.pop()
 
     values = to_values(y)
     stderr, corr = _stderr(jac, r, y, positive)
@@ -202,6 +190,61 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
                      time.perf_counter() - t0, image, history, warnings)
+
+
+# Where the solvers' per-step callback reports (the innermost running fit): the compiled programs
+# are shared between fits, so the callback cannot close over one fit's history.
+_STEP_RECORDERS: list = []
+
+
+def _record_step(step, loss, y):
+    if _STEP_RECORDERS:
+        _STEP_RECORDERS[-1](step, loss, y)
+
+
+def _on_solver_step(**kw):
+    jax.debug.callback(_record_step, kw["num_steps"][1], kw["loss_this_step"][1], kw["y"][1])
+
+
+@dataclass(frozen=True)
+class _FitPrograms:
+    jacobian: Callable  # (y, args) -> (J, (residuals, image))
+    least_squares: Callable  # (y0, args) -> (y, converged, steps)
+    nelder_mead: Callable  # (y0, (args, box)) -> (y, converged, steps)
+
+
+_FIT_PROGRAMS: dict = {}
+
+
+def _fit_programs(resolved, positive, options, pool, rtol, atol, max_steps) -> _FitPrograms:
+    """The fit's jitted programs, shared by every fit of the same parameters, options and solver
+    settings: the scene's arrays, camera, key and target are arguments, so a second fit of a scene
+    with the same structure and sizes (another target, start or key) compiles nothing."""
+    cache_key = (tuple((p.path, p.ident) for p in resolved), positive, options, pool, rtol, atol, max_steps)
+    if cache_key in _FIT_PROGRAMS:
+        return _FIT_PROGRAMS[cache_key]
+    from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
+
+    def with_image(y, args):
+        arrays, cam, key, target = args
+        image = render(*apply(resolved, arrays, cam, from_y(y)), key, options)
+        r = (_pool(image, pool) - target).ravel()
+        return r, (r, image)
+
+    residuals = lambda y, args: with_image(y, args)[0]
+    bounded_loss = lambda y, a: 0.5 * jnp.sum(residuals(jnp.clip(y, *a[1]), a[0]) ** 2)
+    # (the solver state holds a jaxpr, which jit cannot return: keep what is needed)
+    summary = lambda sol: (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
+    lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_on_solver_step)
+    nm = optx.NelderMead(rtol=rtol, atol=NELDER_MEAD_ATOL)
+    programs = _FitPrograms(
+        jax.jit(jax.jacfwd(with_image, has_aux=True)),  # one program: Jacobian, residuals and render
+        jax.jit(lambda y, a: summary(optx.least_squares(residuals, lm, y, a, max_steps=max_steps, throw=False))),
+        jax.jit(lambda y, a: summary(optx.minimise(bounded_loss, nm, y, a, max_steps=20 * max_steps, throw=False))))
+    _FIT_PROGRAMS[cache_key] = programs
+    while len(_FIT_PROGRAMS) > 4:
+        _FIT_PROGRAMS.pop(next(iter(_FIT_PROGRAMS)))
+    return programs
 
 
 # A value whose standard error exceeds this fraction of it is reported as poorly determined, and

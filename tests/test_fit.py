@@ -197,25 +197,38 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path):
     assert bad.returncode == 2 and "--init" in bad.stderr and "Traceback" not in bad.stderr
 
 
-@pytest.mark.parametrize("path,h", [("camera.fov", 0.05), ("lights[0].position", 0.01), ("materials.floor.diffuse", 0.01)])
-def test_forward_mode_derivatives_match_central_differences(path, h):
-    """Pixel derivatives by jax.jvp against central differences at the same key. Visibility changes
-    (a shadow edge or silhouette crossing a pixel's samples) are discontinuities the derivative does
-    not see, so pixels where the differences at h and h/2 disagree are left out; the rest are compared."""
-    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=24, height=18)
-    p = jaxrt.parameter(c, path)
-    key = jax.random.key(2)
-    x0 = jnp.asarray(p.get(c.arrays, c.camera), jnp.float32)
-    direction = jnp.zeros_like(x0).at[0].set(1.0) if x0.ndim else jnp.float32(1.0)
-    image = jax.jit(lambda x: jaxrt.render(*p.set(c.arrays, c.camera, x), key, FIT_OPTS))
-    _, tangent = jax.jit(lambda x, t: jax.jvp(lambda y: image(y), (x,), (t,)))(x0, direction)
-    fd = lambda step: (np.asarray(image(x0 + step * direction)) - np.asarray(image(x0 - step * direction))) / (2 * step)
-    fd1, fd2 = fd(h), fd(h / 2)
-    tangent = np.asarray(tangent)
-    scale = np.abs(fd1).max()
-    signal = np.abs(fd1) > 0.02 * scale
-    smooth = signal & (np.abs(fd1 - fd2) <= 0.1 * np.abs(fd1))
-    assert smooth.sum() >= 0.5 * signal.sum() and smooth.sum() > 50
-    rel = np.abs(tangent[smooth] - fd1[smooth]) / np.abs(fd1[smooth])
-    assert rel.mean() <= 0.05, rel.mean()
+CENTRAL_DIFFERENCES = {"camera.fov": 0.05, "lights[0].position": 0.01, "materials.floor.diffuse": 0.01}  # path: step
 
+
+def test_forward_mode_derivatives_match_central_differences():
+    """Pixel derivatives by jax.jvp against central differences at the same key, for each path of
+    CENTRAL_DIFFERENCES (one image program and one jvp program serve them all: the tangent is
+    nonzero in one path's first component at a time). Visibility changes (a shadow edge or
+    silhouette crossing a pixel's samples) are discontinuities the derivative does not see, so
+    pixels where the differences at h and h/2 disagree are left out; the rest are compared."""
+    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=24, height=18)
+    params = [jaxrt.parameter(c, path) for path in CENTRAL_DIFFERENCES]
+    key = jax.random.key(2)
+
+    def render_at(xs):
+        arrays, cam = c.arrays, c.camera
+        for p, x in zip(params, xs):
+            arrays, cam = p.set(arrays, cam, x)
+        return jaxrt.render(arrays, cam, key, FIT_OPTS)
+
+    image = jax.jit(render_at)
+    jvp = jax.jit(lambda xs, ts: jax.jvp(render_at, (xs,), (ts,))[1])
+    x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
+    for i, (path, h) in enumerate(CENTRAL_DIFFERENCES.items()):
+        direction = tuple((jnp.zeros_like(x).at[0].set(1.0) if x.ndim else jnp.float32(1.0)) if j == i
+                          else jnp.zeros_like(x) for j, x in enumerate(x0))
+        tangent = np.asarray(jvp(x0, direction))
+        shifted = lambda step: tuple(x + step * d for x, d in zip(x0, direction))
+        fd = lambda step: (np.asarray(image(shifted(step))) - np.asarray(image(shifted(-step)))) / (2 * step)
+        fd1, fd2 = fd(h), fd(h / 2)
+        scale = np.abs(fd1).max()
+        signal = np.abs(fd1) > 0.02 * scale
+        smooth = signal & (np.abs(fd1 - fd2) <= 0.1 * np.abs(fd1))
+        assert smooth.sum() >= 0.5 * signal.sum() and smooth.sum() > 50, path
+        rel = np.abs(tangent[smooth] - fd1[smooth]) / np.abs(fd1[smooth])
+        assert rel.mean() <= 0.05, (path, rel.mean())
