@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from experiments.common import MESHES, best_of, camera_rays, incoherent_rays, machine_record, write_results  # noqa: E402
+from experiments.common import MESHES, RESULTS, best_of, camera_rays, incoherent_rays, machine_record, record_or_replot, write_results  # noqa: E402
 from jaxrt.accel import build_accel, pack_primitives  # noqa: E402
 from jaxrt.io.mesh import load_mesh  # noqa: E402
 
@@ -241,11 +241,17 @@ def main():
     p.add_argument("--devices", type=int, default=1)
     p.add_argument("--scaling-levels", type=int, nargs="*", default=[4, 5, 6, 7, 8],
                    help="icosphere subdivision levels (5k .. 1.3M triangles); none to skip")
+    p.add_argument("--replot", action="store_true", help="redraw the charts from the results files, measure nothing")
     args = p.parse_args()
+    suffix = "" if args.devices == 1 else f"_{args.devices}dev"
+    if args.replot:
+        plot(record_or_replot(f"traversal{suffix}", True, None), os.path.join(RESULTS, f"traversal{suffix}.png"))
+        if args.devices == 1:
+            plot_scaling(record_or_replot("traversal_scaling", True, None), os.path.join(RESULTS, "traversal_scaling.png"))
+        return
     args.rays = args.rays // TILE * TILE
     record = machine_record()
     record.update(rays=args.rays, devices=jax.local_device_count(), results=[])
-    suffix = "" if args.devices == 1 else f"_{args.devices}dev"
     study(args, record)
     path = write_results(f"traversal{suffix}", record)
     plot(record, path.replace(".json", ".png"))

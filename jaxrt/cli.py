@@ -12,7 +12,7 @@ import os
 import sys
 
 # jaxrt.accel.ACCEL_BUILDERS' names, spelt out so that building the parser does not import jax (tested equal)
-ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute")
+ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")
 
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -64,7 +64,27 @@ def _parser() -> argparse.ArgumentParser:
                    "of the result goes beside it)")
     _add_scene_options(f)
     _add_host_options(f)
+    b = sub.add_parser("bench", help="run the studies of experiments/ (a source checkout's): results/NAME.json "
+                       "and NAME.png each")
+    b.add_argument("studies", nargs="*", metavar="STUDY", help=f"studies to run (default: all): {', '.join(BENCH_STUDIES)}")
+    b.add_argument("--replot", action="store_true", help="redraw the charts from the saved results")
+    b.add_argument("--list", action="store_true", help="list the studies and what each measures")
     return p
+
+
+# experiments/NAME.py -> what it measures (about how long it takes on a 2-core machine)
+BENCH_STUDIES = {
+    "traversal": "traversal formulations against Embree, and build/per-ray scaling 1k..1M triangles (~15 min)",
+    "structures": "every structure and bounding volume against Embree on real meshes (~10 min)",
+    "parameters": "cost per ray against each structure's parameters; the cost model b*B + i*I (~5 min)",
+    "choice": "the teapot in a stadium, evenly spread and clumped primitives; accel='auto' against the best (~8 min)",
+    "accuracy": "RMSE against time for every sampler and structure, 8 seeds, 3 scenes; equal-time images (~10 min)",
+    "fewer_rays": "adaptive depth control, any-hit shadow rays and adaptive sampling at equal time (~5 min)",
+    "distributed": "convergence of the samplers, adaptive sampling, what each feature costs to compile (~5 min)",
+    "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
+    "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
+    "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
+}
 
 
 def _add_scene_options(p) -> None:
@@ -76,7 +96,7 @@ def _add_scene_options(p) -> None:
     p.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
     p.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
     p.add_argument("--accel", choices=ACCEL_NAMES,
-                   help="acceleration structure (default: the scene's, else bvh)")
+                   help="acceleration structure (default: the scene's, else bvh); auto: chosen per scene by a cost model")
     p.add_argument("--accel-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a parameter of the structure's build, e.g. intersection_cost=40 (kdtree), max_leaf_size=4 "
                    "(octree), keep_at_intermediate=true; repeatable (see README, Acceleration structures)")
@@ -108,6 +128,11 @@ def _positive(name, value):
 
     if value is not None and value < 1:
         raise JaxrtError(f"--{name}: expected an integer >= 1, got {value}")
+
+
+def _built(compiled) -> dict:
+    """The structure that was built and its parameters (what accel "auto" chose)."""
+    return {"name": compiled.accel_name, "params": compiled.accel_params}
 
 
 def _accel_param_args(items) -> dict:
@@ -209,7 +234,7 @@ def _render(args) -> int:
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
                "render_seconds": result.render_seconds},
-        extra={"accel": scene.render.accel, "complete": result.complete,
+        extra={"accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
                "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())}))
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
@@ -220,7 +245,8 @@ def _render(args) -> int:
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
-    print(f"{cam.width}x{cam.height}, {spp}, accel {scene.render.accel}: "
+    built = " ".join([compiled.accel_name] + [f"{k}={v}" for k, v in compiled.accel_params.items()])
+    print(f"{cam.width}x{cam.height}, {spp}, accel {built}{' (auto)' if scene.render.accel == 'auto' else ''}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
@@ -328,7 +354,7 @@ def _sweep(args) -> int:
                "render_seconds": result.render_seconds},
         extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
                          "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
-               "accel": scene.render.accel, "complete": result.complete,
+               "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
                "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices}))
     if result.interrupted:
         print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "
@@ -401,6 +427,36 @@ def _fmt(v) -> str:
     return ",".join(f"{x:.4g}" for x in v)
 
 
+def _bench(args) -> int:
+    """Each study is a script of the source checkout's experiments/ (they are not installed: they
+    need its results/ folder and the bench extras), run one after another in its own process."""
+    if args.list:
+        for name, what in BENCH_STUDIES.items():
+            print(f"{name:12s} {what}")
+        return 0
+    from jaxrt.errors import JaxrtError
+
+    unknown = [s for s in args.studies if s not in BENCH_STUDIES]
+    if unknown:
+        raise JaxrtError(f"bench: unknown study {', '.join(unknown)}; expected some of {', '.join(BENCH_STUDIES)}")
+    folder = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments")
+    if not os.path.isdir(folder):
+        raise JaxrtError(f"bench: no experiments/ folder beside the jaxrt package ({folder}); run it from a source "
+                         "checkout installed with `pip install -e \".[bench]\"`")
+    import subprocess
+
+    failed = []
+    for name in args.studies or list(BENCH_STUDIES):
+        command = [sys.executable, os.path.join(folder, f"{name}.py")] + (["--replot"] if args.replot else [])
+        print(f"jaxrt bench: {name}: {' '.join(command)}", flush=True)
+        if subprocess.run(command).returncode != 0:
+            failed.append(name)
+    if failed:
+        print(f"jaxrt bench: failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _configure_host(args) -> None:
     """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have."""
     from jaxrt.devices import configure_host
@@ -423,13 +479,16 @@ def main(argv=None) -> int:
     from jaxrt.errors import JaxrtError
 
     try:
-        _configure_host(args)
+        if args.command != "bench":
+            _configure_host(args)
         if args.command == "render":
             return _render(args)
         if args.command == "sweep":
             return _sweep(args)
         if args.command == "fit":
             return _fit(args)
+        if args.command == "bench":
+            return _bench(args)
     except JaxrtError as e:
         print(f"jaxrt: error: {e}", file=sys.stderr)
         return EXIT_INPUT_ERROR

@@ -242,6 +242,15 @@ def test_cost_counters_are_consistent(rng, name):
     _, brute_c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(
         build_accel("brute", prims), o, d))
     assert (brute_c.prim_tests == prims.count).all()
+    if hasattr(accel, "any_hit_batch_counted"):  # the work-queue structures
+        # an any-hit search stops at the first blocker: never more work than the closest hit's
+        # search up to the same t_max, and the same answer as any_hit_batch
+        t_max = np.where(hit.prim >= 0, hit.t * 1.5, 10.0).astype(np.float32)
+        _, c_closest = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_batch_counted(o, d, t))(accel, o, d, t_max))
+        blocked, c_any = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.any_hit_batch_counted(o, d, t))(accel, o, d, t_max))
+        np.testing.assert_array_equal(blocked, hit.prim >= 0)
+        assert (c_any.prim_tests <= c_closest.prim_tests).all() and (c_any.box_tests <= c_closest.box_tests).all()
+        assert c_any.prim_tests.sum() < c_closest.prim_tests.sum()
 
 
 def test_bvh_from_the_modeling_hierarchy(rng):

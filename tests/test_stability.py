@@ -135,3 +135,60 @@ def test_degenerate_shapes_render_finite_or_are_refused_by_name():
     assert np.isfinite(image).all() and image.max() > 0
     with pytest.raises(jaxrt.SceneError, match="edge_v.*no area"):
         Quad(corner=(0.0, 1.0, 0.0), edge_u=(1.0, 0.0, 0.0), edge_v=(2.0, 0.0, 0.0), material="red")
+
+
+def test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_exact(rng):
+    """Median splits put half the primitives on each side wherever they are: on centroids spread
+    log-normally (most near 0, a few out to ~700) the boxes of the sparse half span the empty space,
+    and a random line tests twice the boxes of the SAH tree (the default split), while on uniform
+    centroids the two are alike. Every split still finds the brute-force hits."""
+    from jaxrt.accel.auto import bvh_terms
+    from accel_oracle import assert_same, random_rays
+
+    n = 4000
+    def tris(x):
+        c = np.stack([x, rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)], 1)
+        return pack_primitives((c[:, None, :] + rng.uniform(-0.05, 0.05, (n, 3, 3))).astype(np.float32), np.zeros((0, 4)))
+
+    skewed, uniform = tris(rng.lognormal(0.0, 2.0, n)), tris(rng.uniform(0, 2, n))
+    boxes = lambda p, m: bvh_terms(p, method=m)[0]
+    assert boxes(skewed, "median") > 1.8 * boxes(skewed, "sah")
+    assert boxes(uniform, "median") < 1.3 * boxes(uniform, "sah")
+    assert jaxrt.RenderSettings().bvh_split == "sah"
+    o, d = random_rays(rng, 3000, np.array([-0.5, -1.2, -1.2]), np.array([8.0, 1.2, 1.2]))
+    ref = closest(build_accel("brute", skewed), o, d, cross_check=False)
+    assert (ref.prim >= 0).mean() > 0.2
+    for method in ("sah", "median", "midpoint"):
+        assert_same(ref, closest(build_accel("bvh", skewed, method=method), o, d, cross_check=False), skewed, o, d)
+
+
+def test_grazing_rays_over_a_tessellated_floor_find_the_brute_force_hits(rng):
+    """Rays that skim a floor of 2x40x40 triangles at slopes 1e-7..1e-2 (and exactly in its plane):
+    slab tests divide by the tiny direction component and the DDA steps across many cells between
+    events, where rounding once lost hits. Every structure agrees with brute force (ties at the
+    shared edges confirmed by float64), and nothing is NaN."""
+    from accel_oracle import assert_same
+
+    g = np.linspace(-4, 4, 41)
+    x0, z0 = np.meshgrid(g[:-1], g[:-1])
+    x1, z1 = x0 + 0.2, z0 + 0.2
+    y = np.zeros_like(x0)
+    quad = lambda a, b, c: np.stack([a, b, c], -2).reshape(-1, 3, 3)
+    p00, p10, p01, p11 = (np.stack(v, -1) for v in ((x0, y, z0), (x1, y, z0), (x0, y, z1), (x1, y, z1)))
+    floor = np.concatenate([quad(p00, p10, p11), quad(p00, p11, p01)]).astype(np.float32)
+    prims = pack_primitives(floor, np.zeros((0, 4)))
+    m = 6000
+    slope = 10.0 ** rng.uniform(-7, -2, m) * rng.choice([-1.0, 1.0], m)
+    slope[: m // 10] = 0.0  # exactly in the plane: never a hit
+    heading = rng.uniform(0, 2 * np.pi, m)
+    d = np.stack([np.cos(heading), slope, np.sin(heading)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.stack([rng.uniform(-5, 5, m), -slope * rng.uniform(0.5, 6.0, m), rng.uniform(-5, 5, m)], 1)
+    o[: m // 10, 1] = rng.choice([0.0, 1e-3], m // 10)
+    o, d = o.astype(np.float32), d.astype(np.float32)
+    ref = closest(build_accel("brute", prims), o, d, cross_check=False)
+    assert 0.3 < (ref.prim >= 0).mean() < 0.95 and (ref.prim[: m // 10] < 0).all()
+    for name in ("bvh", "grid", "kdtree", "octree"):
+        got = closest(build_accel(name, prims), o, d, cross_check=False)
+        assert not np.isnan(got.t).any(), name
+        assert_same(ref, got, prims, o, d, max_tie_fraction=0.02)

@@ -22,6 +22,7 @@ ACCEL_BUILDERS = {
     "octree": build_octree_accel,
     "nested_grid": build_nested_grid_accel,
     "bsp": build_bsp_accel,
+    "auto": None,  # chosen per scene by the cost model of `jaxrt.accel.auto` (see `build_accel`)
 }
 
 
@@ -29,6 +30,8 @@ def accel_parameters(name: str) -> dict:
     """The keyword parameters of structure `name`'s build, with their defaults (None: computed)."""
     build = ACCEL_BUILDERS[name]
     params = {}
+    if build is None:  # auto: no parameters of its own
+        return params
     for fn in (getattr(build, "parameters", None), build):  # spatial trees: the tree build's, then the queue's
         if fn is not None:
             params.update({p.name: p.default for p in inspect.signature(fn).parameters.values()
@@ -40,6 +43,13 @@ def build_accel(name: str, prims: PrimitiveRows, **params) -> AbstractAccel:
     """Build the structure `name` (a key of `ACCEL_BUILDERS`) over `prims` with its parameters."""
     if name not in ACCEL_BUILDERS:
         raise ValueError(f"unknown acceleration structure {name!r}; expected one of {sorted(ACCEL_BUILDERS)}")
+    if name == "auto":
+        if params:
+            raise ValueError(f"accel 'auto' takes no parameters (it chooses them), got {sorted(params)}")
+        from jaxrt.accel.auto import choose_accel
+
+        choice = choose_accel(prims)
+        return ACCEL_BUILDERS[choice.name](prims, **choice.params)
     return ACCEL_BUILDERS[name](prims, **params)
 
 

@@ -101,3 +101,7 @@ class AbstractQueuedAccel(AbstractAccel):
 
     def any_hit_batch(self, o, d, t_max, time=0.0):
         return self._batch(o, d, t_max, time, True, lambda s: s.prim >= 0)
+
+    def any_hit_batch_counted(self, o, d, t_max, time=0.0):
+        """`any_hit_batch` with the tests each ray made before its first blocker (or its end)."""
+        return self._batch(o, d, t_max, time, True, lambda s: (s.prim >= 0, self._counters(s)))

@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxrt.accel import AbstractAccel, build_accel, pack_primitives
 from jaxrt.camera import ThinLensCamera
+from jaxrt.errors import JaxrtError
 from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight
 from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.textures import TEXTURE_KINDS, pack_textures
@@ -91,6 +92,8 @@ class CompiledScene:
     camera: ThinLensCamera
     scene: Scene
     build_seconds: float
+    accel_name: str = ""  # the structure built (with accel "auto": the one it chose)
+    accel_params: dict = None  # its build parameters (those given; the chosen ones with "auto")
 
 
 def _nonempty(a: np.ndarray, shape) -> jax.Array:
@@ -146,7 +149,15 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         accel_params = {**legacy.get(name, {}), **(r.accel_params if name == r.accel else {})}
     moving = flat.moving
     prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
-    structure = build_accel(name, prims._replace(hierarchy=flat.hierarchy), **accel_params)
+    prims = prims._replace(hierarchy=flat.hierarchy)
+    if name == "auto":
+        from jaxrt.accel.auto import choose_accel
+
+        if accel_params:
+            raise JaxrtError(f"compile_scene: accel 'auto' chooses its own parameters, got {sorted(accel_params)}")
+        choice = choose_accel(prims)
+        name, accel_params = choice.name, choice.params
+    structure = build_accel(name, prims, **accel_params)
     mats = list(flat.materials)
     arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))
     tex_names, tex_rows, images, image_size = pack_textures(scene.textures, scene.source)
@@ -195,4 +206,5 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         image_size=jnp.asarray(image_size),
         features=features,
     )
-    return CompiledScene(arrays, make_camera(scene, width, height), scene, time.perf_counter() - start)
+    return CompiledScene(arrays, make_camera(scene, width, height), scene, time.perf_counter() - start, name,
+                         dict(accel_params))
