@@ -84,7 +84,7 @@ def errors(image, ref):
 def run_scene(name, record):
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", f"{name}.toml"))
     base, _ = jaxrt.options_from_settings(scene.render)
-    base = dataclasses.replace(base, tile_size=8, batch=256)
+    base = dataclasses.replace(base, tile_size=8, batch=SIZE[0] * SIZE[1])  # one call per pass
     out = {"scene": name, "size": SIZE, "options": str(base), "samplers": {}, "structures": {}}
     compiled = {s: jaxrt.compile_scene(scene, accel=s, width=SIZE[0], height=SIZE[1]) for s in STRUCTURES}
     t0 = time.perf_counter()

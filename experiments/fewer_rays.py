@@ -51,7 +51,7 @@ def depth_control(record):
     rows = []
     for m in THRESHOLDS:
         r = PassRenderer(c, jaxrt.RenderOptions(spp=1, max_depth=64, min_throughput=m, sampler="independent",
-                                                tile_size=8, batch=256))
+                                                tile_size=8, batch=1024))  # one call per pass
         r.render(jax.random.key(0), 1)
         image, _ = r.render(jax.random.key(0), 4)
         seconds = best_of(lambda: r.render(jax.random.key(0), 4), 2)
@@ -66,7 +66,7 @@ def depth_control(record):
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
     c = jaxrt.compile_scene(scene, width=48, height=36)
     base, _ = jaxrt.options_from_settings(scene.render)
-    base = dataclasses.replace(base, tile_size=8, batch=256)
+    base = dataclasses.replace(base, tile_size=8, batch=48 * 36)  # one call per pass
     ref, _ = PassRenderer(c, dataclasses.replace(base, min_throughput=0.0)).render(jax.random.key(99), 1024)
     renderers = {m: PassRenderer(c, dataclasses.replace(base, min_throughput=m)) for m in THRESHOLDS}
     per_sample = {}

@@ -90,7 +90,7 @@ def test_auto_picks_the_least_predicted_candidate_and_avoids_the_grid_for_a_teap
 def test_compile_scene_records_what_auto_built_and_refuses_parameters(tmp_path):
     path = tmp_path / "auto.toml"
     path.write_text('[camera]\nposition = [0, 0, 3]\nlook_at = [0, 0, 0]\n[render]\naccel = "auto"\n'
-                    '[[shapes]]\ntype = "sphere"\ncenter = [0, 0, 0]\nradius = 1.0\n')
+                    '[materials.m]\ndiffuse = 0.5\n[[shapes]]\ntype = "sphere"\ncenter = [0, 0, 0]\nradius = 1.0\nmaterial = "m"\n')
     c = jaxrt.compile_scene(jaxrt.load_scene(str(path)))
     assert (c.accel_name, c.accel_params) in [(n, p) for n, p in CANDIDATES]
     assert type(c.arrays.accel).__name__ == {"bvh": "BVH", "grid": "UniformGrid"}[c.accel_name]
@@ -100,3 +100,18 @@ def test_compile_scene_records_what_auto_built_and_refuses_parameters(tmp_path):
     bad.write_text(path.read_text() + '[render.accel_params]\ndensity = 2.0\n')
     with pytest.raises(jaxrt.SceneError, match=r"render.accel_params.density.*not a parameter of accel 'auto'"):
         jaxrt.load_scene(str(bad))
+
+
+def test_bench_lists_every_study_script_and_refuses_an_unknown_one(capsys):
+    import os
+
+    from jaxrt.cli import BENCH_STUDIES, main
+
+    assert main(["bench", "--list"]) == 0
+    listed = capsys.readouterr().out
+    folder = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments")
+    for name in BENCH_STUDIES:
+        assert name in listed and os.path.exists(os.path.join(folder, f"{name}.py")), name
+    assert main(["bench", "nonsense"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown study nonsense" in err and "Traceback" not in err

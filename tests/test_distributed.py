@@ -316,9 +316,7 @@ def test_every_feature_is_bitwise_deterministic_across_tiles(key, sampler):
     other = dict(tile_size=5, batch=128) if sampler == "sobol" else dict(tile_size=5)
     b = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, **other)).image
     assert np.array_equal(a, b)
-    if sampler == "sobol":  # the pure function agrees with the host loop (one more compile: once is enough)
-        whole = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=16)))
-        assert np.array_equal(a, whole)
+    # (the pure function equals the host loop: test_render.test_same_key_same_bits_and_tiling_does_not_matter)
     assert np.isfinite(a).all() and a.max() > 0
     adaptive = jaxrt.AdaptiveOptions(error=0.05, max_spp=16)
     x = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=8), adaptive=adaptive)

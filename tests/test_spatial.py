@@ -203,3 +203,5 @@ def test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_the
     manifest = json.loads((tmp_path / "o.json").read_text())
     assert manifest["render"]["accel"] == "octree"
     assert manifest["render"]["accel_params"] == {"keep_at_intermediate": True, "max_leaf_size": 3}
+    # what was built (with accel "auto", the structure and parameters it chose)
+    assert manifest["accel_built"] == {"name": "octree", "params": {"keep_at_intermediate": True, "max_leaf_size": 3}}

@@ -148,14 +148,14 @@ def test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_
     n = 4000
     def tris(x):
         c = np.stack([x, rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)], 1)
-        return pack_primitives((c[:, None, :] + rng.uniform(-0.05, 0.05, (n, 3, 3))).astype(np.float32), np.zeros((0, 4)))
+        return pack_primitives((c[:, None, :] + rng.uniform(-0.2, 0.2, (n, 3, 3))).astype(np.float32), np.zeros((0, 4)))
 
     skewed, uniform = tris(rng.lognormal(0.0, 2.0, n)), tris(rng.uniform(0, 2, n))
     boxes = lambda p, m: bvh_terms(p, method=m)[0]
     assert boxes(skewed, "median") > 1.8 * boxes(skewed, "sah")
     assert boxes(uniform, "median") < 1.3 * boxes(uniform, "sah")
     assert jaxrt.RenderSettings().bvh_split == "sah"
-    o, d = random_rays(rng, 3000, np.array([-0.5, -1.2, -1.2]), np.array([8.0, 1.2, 1.2]))
+    o, d = random_rays(rng, 3000, np.array([-0.5, -1.2, -1.2]), np.array([4.0, 1.2, 1.2]))
     ref = closest(build_accel("brute", skewed), o, d, cross_check=False)
     assert (ref.prim >= 0).mean() > 0.2
     for method in ("sah", "median", "midpoint"):

@@ -76,8 +76,9 @@ def cell_overlaps(rows: np.ndarray, n_triangles: int, ids: np.ndarray, lo: np.nd
     # a cell boundary must reach the cell beyond it (measured: rays aimed at icosphere vertices on
     # cell corners went through the grid untouched, 24 in 10^5, before the padding)
     pad = 0.5e-5 * size + 1e-7 * np.maximum(np.abs(lo), np.abs(hi)).max(axis=1, keepdims=True)
-    i0 = np.clip(np.floor((lo - pad - g_lo) / size).astype(np.int64), 0, res - 1)
-    i1 = np.clip(np.floor((hi + pad - g_lo) / size).astype(np.int64), 0, res - 1)
+    # clipped before the cast: a flat scene's denormal cell height sends the quotient past int64
+    i0 = np.clip(np.floor((lo - pad - g_lo) / size), 0, res - 1).astype(np.int64)
+    i1 = np.clip(np.floor((hi + pad - g_lo) / size), 0, res - 1).astype(np.int64)
     span = i1 - i0 + 1
     count = np.prod(span, axis=1) if len(ids) else np.zeros(0, np.int64)
     starts = np.cumsum(np.r_[0, count])
