@@ -2,6 +2,7 @@
 
     python experiments/choice.py            # ~8 minutes
     python experiments/choice.py --replot
+    python experiments/choice.py --refit     # the model's terms again, on the saved times
 
 Scenes: spot and the bunny (closed meshes), the teapot in a stadium (the 6k-triangle teapot, one
 unit across, at the centre of a 400-unit floor inside a ring of 192 large stand triangles),
@@ -20,6 +21,7 @@ fixed choice measured. Writes experiments/results/choice.json and choice.png.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -30,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
-from experiments.common import MESHES, best_of, camera_rays, incoherent_rays, save_figure, study_main  # noqa: E402
+from experiments.common import MESHES, RESULTS, best_of, camera_rays, incoherent_rays, save_figure, study_main, write_results  # noqa: E402
 from experiments.traversal import compiled, queue  # noqa: E402
 from jaxrt.accel import build_accel, pack_primitives  # noqa: E402
 from jaxrt.accel.auto import CANDIDATES, TERMS, choose_accel, label  # noqa: E402
@@ -188,9 +190,31 @@ def fill(record, args):
     print("COST_NS for jaxrt/accel/auto.py:", {k: tuple(round(x, 1) for x in v) for k, v in record["cost_ns"].items()})
 
 
+def refit():
+    """The model's terms recomputed from the same scenes (rebuilt: the scenes are seeded) and the
+    choices re-evaluated against the saved times: a change to the model, without remeasuring."""
+    path = os.path.join(RESULTS, "choice.json")
+    with open(path) as f:
+        record = json.load(f)
+    built = scenes(np.random.default_rng(0))
+    for s in record["scenes"]:
+        prims = pack_primitives(built[s["scene"]][0].astype(np.float32), np.zeros((0, 4)))
+        for row in s["configs"]:
+            if row["candidate"]:
+                row["terms"] = TERMS[row["structure"]](prims, **row["params"])
+    evaluate(record)
+    record["refit"] = {"command": " ".join(sys.argv), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    write_results("choice", record)
+    print("COST_NS for jaxrt/accel/auto.py:", {k: tuple(round(x, 1) for x in v) for k, v in record["cost_ns"].items()})
+    plot(record, path.replace(".json", ".png"))
+
+
 def add_arguments(ap):
     ap.add_argument("--rays", type=int, default=16384)
 
 
 if __name__ == "__main__":
-    study_main("choice", fill, plot, add_arguments)
+    if "--refit" in sys.argv:
+        refit()
+    else:
+        study_main("choice", fill, plot, add_arguments)

@@ -6,7 +6,7 @@ import pytest
 
 import jaxrt
 from jaxrt.accel import pack_primitives
-from jaxrt.accel.auto import CANDIDATES, bvh_terms, choose_accel, grid_terms, label
+from jaxrt.accel.auto import CANDIDATES, bvh_line_terms, bvh_start_terms, choose_accel, grid_line_terms, grid_start_terms, label
 from jaxrt.accel.bvh_build import make_tree
 from jaxrt.accel.grid_build import build_grid
 
@@ -43,8 +43,9 @@ def slab_hits(o, d, lo, hi):
 
 
 def test_the_geometric_terms_are_the_expected_tests_of_random_lines(rng):
-    """B and I of a BVH and of a grid equal the tests a random line makes when it is traced along
-    its whole length (counted with float64 slab tests over 20000 isotropic lines)."""
+    """The line terms (B and I) of a BVH and of a grid equal the tests a random line makes when it
+    is traced along its whole length (counted with float64 slab tests over 20000 isotropic lines);
+    the start terms are the work where a ray leaving a random primitive starts."""
     prims = soup(rng)
     o, d = isotropic_lines(rng, prims.lo.min(0).astype(np.float64), prims.hi.max(0).astype(np.float64), 20000)
     tree = make_tree(prims.lo, prims.hi, method="sah", max_leaf_size=2)
@@ -53,9 +54,14 @@ def test_the_geometric_terms_are_the_expected_tests_of_random_lines(rng):
     parent_hit = np.ones_like(hits)  # the root's box is tested by every line
     parent_hit[:, tree.left[inner]] = hits[:, inner]
     parent_hit[:, tree.right[inner]] = hits[:, inner]
-    boxes, slots = bvh_terms(prims, max_leaf_size=2)
+    boxes, slots = bvh_line_terms(tree)
     np.testing.assert_allclose(parent_hit.sum(1).mean(), boxes, rtol=0.03)
     np.testing.assert_allclose((hits[:, ~inner] * tree.max_leaf_size).sum(1).mean(), slots, rtol=0.03)
+    # a ray leaving primitive p starts in p's leaf: both children's boxes on each level above it
+    leaf_of = np.zeros(prims.count, np.int64)
+    for leaf in np.nonzero(~inner)[0]:
+        leaf_of[tree.order[tree.first[leaf]:tree.first[leaf] + tree.count[leaf]]] = leaf
+    np.testing.assert_allclose(bvh_start_terms(tree), (1.0 + 2.0 * tree.level[leaf_of].mean(), 2.0), rtol=1e-12)
 
     g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=1.0)
     size = (g.hi.astype(np.float64) - g.lo) / g.resolution
@@ -63,9 +69,12 @@ def test_the_geometric_terms_are_the_expected_tests_of_random_lines(rng):
     cells = idx[np.lexsort((idx[:, 0], idx[:, 1], idx[:, 2]))]  # x fastest, as the CSR lists
     o2, d2 = isotropic_lines(rng, g.lo.astype(np.float64), g.hi.astype(np.float64), 4000)
     cell_hits = slab_hits(o2, d2, g.lo + cells * size, g.lo + (cells + 1) * size)
-    cells_visited, refs = grid_terms(prims, density=1.0)
+    cells_visited, refs = grid_line_terms(g)
     np.testing.assert_allclose(cell_hits.sum(1).mean(), cells_visited, rtol=0.03)
     np.testing.assert_allclose((cell_hits * np.diff(g.cell_start)).sum(1).mean(), refs, rtol=0.03)
+    # the references of the cell of a random reference
+    cell_of_ref = np.repeat(np.arange(g.n_cells), np.diff(g.cell_start))
+    np.testing.assert_allclose(grid_start_terms(g)[1], np.diff(g.cell_start)[cell_of_ref].mean(), rtol=1e-12)
 
 
 def test_auto_picks_the_least_predicted_candidate_and_avoids_the_grid_for_a_teapot_in_a_stadium(rng):
@@ -80,7 +89,7 @@ def test_auto_picks_the_least_predicted_candidate_and_avoids_the_grid_for_a_teap
     assert choice.predicted_ns[label(choice.name, choice.params)] == min(choice.predicted_ns.values())
     grids = [v for k, v in choice.terms.items() if k.startswith("grid")]
     bvhs = [v for k, v in choice.terms.items() if k.startswith("bvh")]
-    assert min(i for _, i in grids) > 10 * min(i for _, i in bvhs)  # the grid's collapse, in its own terms
+    assert min(i for _, i in grids) > 10 * max(i for _, i in bvhs)  # the grid's collapse, in its own terms
     # evenly spread primitives: the grid's references per ray stay small
     even = pack_primitives((rng.uniform(-10, 10, (4200, 1, 3)) + rng.uniform(-0.3, 0.3, (4200, 3, 3))).astype(np.float32),
                            np.zeros((0, 4)))
