@@ -158,7 +158,11 @@ def plot(record, path):
         ax.set_yscale("log")
         ax.set_xlabel("render seconds (compile apart)")
         ax.set_ylabel(f"RMSE vs {REFERENCE_SPP}-spp reference ({SEEDS} seeds)")
-        comp = ", ".join(f"{k} {v['sobol']['compile_seconds']:.1f}" for k, v in s["structures"].items())
+        # a program already compiled for the same options is reused (compile 0): the largest over
+        # the samplers is the structure's compile (the BVH's also ran the sampler study first)
+        compile_s = {k: max(x["compile_seconds"] for x in v.values()) for k, v in s["structures"].items()}
+        compile_s["bvh"] = max([compile_s["bvh"]] + [v["compile_seconds"] for v in s["samplers"].values()])
+        comp = ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items())
         ax.set_title(f"{s['scene']} {s['size'][0]}x{s['size'][1]}, spp {list(COUNTS)}\ncompile s: {comp}", fontsize=8)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)

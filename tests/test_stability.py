@@ -142,7 +142,8 @@ def test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_
     log-normally (most near 0, a few out to ~700) the boxes of the sparse half span the empty space,
     and a random line tests twice the boxes of the SAH tree (the default split), while on uniform
     centroids the two are alike. Every split still finds the brute-force hits."""
-    from jaxrt.accel.auto import bvh_terms
+    from jaxrt.accel.auto import bvh_line_terms
+    from jaxrt.accel.bvh_build import make_tree
     from accel_oracle import assert_same, random_rays
 
     n = 4000
@@ -151,7 +152,7 @@ def test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_
         return pack_primitives((c[:, None, :] + rng.uniform(-0.2, 0.2, (n, 3, 3))).astype(np.float32), np.zeros((0, 4)))
 
     skewed, uniform = tris(rng.lognormal(0.0, 2.0, n)), tris(rng.uniform(0, 2, n))
-    boxes = lambda p, m: bvh_terms(p, method=m)[0]
+    boxes = lambda p, m: bvh_line_terms(make_tree(p.lo, p.hi, method=m, max_leaf_size=2))[0]
     assert boxes(skewed, "median") > 1.8 * boxes(skewed, "sah")
     assert boxes(uniform, "median") < 1.3 * boxes(uniform, "sah")
     assert jaxrt.RenderSettings().bvh_split == "sah"
