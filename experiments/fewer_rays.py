@@ -3,12 +3,13 @@ and the error they add, at equal time.
 
     python experiments/fewer_rays.py            # ~6 minutes
     python experiments/fewer_rays.py --replot
+    python experiments/fewer_rays.py --parts hall_of_mirrors   # one part again, the rest kept
 
 1. Adaptive depth control (`min_throughput`: a child ray is traced only above it).
    * scenes/hall_of_mirrors.toml (two facing mirrors of reflectance 0.8 glowing 0.1, up to 64
-     bounces): every pixel is exactly 0.1 / (1 - 0.8) = 0.5 at infinite depth, and a path cut
-     after n surfaces leaves 0.5 * 0.8^n out, so the bias is known in closed form; time per
-     image against the threshold.
+     bounces): a pixel whose path stays on the mirrors is 0.1 / (1 - 0.8) = 0.5 at infinite
+     depth, and a path cut after n surfaces leaves 0.5 * 0.8^n out, so the bias is known in
+     closed form (measured on the central pixels); time per image against the threshold.
    * scenes/materials.toml (mirror, glass, Phong, Lambert): RMSE against a 1024-spp reference
      without depth control, at equal time (each threshold gets the samples that fit in the time
      of 16 spp without it).
@@ -24,6 +25,7 @@ Writes experiments/results/fewer_rays.json and fewer_rays.png.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 
@@ -35,7 +37,7 @@ import jax  # noqa: E402
 
 import jaxrt  # noqa: E402
 from experiments.accuracy import PassRenderer, errors  # noqa: E402
-from experiments.common import MESHES, best_of, camera_rays, save_figure, study_main  # noqa: E402
+from experiments.common import MESHES, RESULTS, best_of, camera_rays, save_figure, study_main  # noqa: E402
 from experiments.distributed import adaptive_study  # noqa: E402
 from experiments.traversal import compiled  # noqa: E402
 from jaxrt.accel import build_accel, pack_primitives  # noqa: E402
@@ -45,7 +47,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 THRESHOLDS = (0.0, 1e-3, 1e-2, 0.05, 0.2)
 
 
-def depth_control(record):
+def hall_of_mirrors(record):
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "hall_of_mirrors.toml"))
     c = jaxrt.compile_scene(scene, width=32, height=32)
     rows = []
@@ -57,12 +59,18 @@ def depth_control(record):
         seconds = best_of(lambda: r.render(jax.random.key(0), 4), 2)
         # surfaces per path: the first bounce whose throughput 0.8^k falls to m or below stops
         n = 64 if m == 0 else min(64, int(np.floor(np.log(m) / np.log(0.8))) + 1)
-        rows.append({"min_throughput": m, "seconds": seconds, "mean": float(image.mean()),
-                     "bias": float(0.5 - image.mean()), "predicted_bias": 0.5 * 0.8 ** n, "surfaces": n})
+        # the closed form holds where paths stay on the mirrors (+-10) for all 64 bounces: the
+        # central 8 x 8 pixels (within 4 degrees of the axis, 8.4 units of drift); further out,
+        # paths leave the mirrors' edges after 25 or more bounces whatever the threshold
+        centre = float(image[12:20, 12:20].mean())
+        rows.append({"min_throughput": m, "seconds": seconds, "mean": float(image.mean()), "centre_mean": centre,
+                     "bias": float(0.5 - centre), "predicted_bias": 0.5 * 0.8 ** n, "surfaces": n})
         print(f"hall of mirrors, min_throughput {m:g}: {seconds:.3f} s, bias {rows[-1]['bias']:.2e} "
               f"(0.5 * 0.8^{n} = {0.5 * 0.8 ** n:.2e})", flush=True)
     record["hall_of_mirrors"] = rows
 
+
+def depth_control(record):
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "materials.toml"))
     c = jaxrt.compile_scene(scene, width=48, height=36)
     base, _ = jaxrt.options_from_settings(scene.render)
@@ -177,11 +185,23 @@ def plot(record, path):
     save_figure(fig, path)
 
 
+PARTS = {"hall_of_mirrors": hall_of_mirrors, "materials": depth_control, "shadow_rays": shadow_rays,
+         "adaptive": lambda record: record.update(adaptive=adaptive_study(jaxrt, jax, quick=True))}
+
+
 def fill(record, args):
-    depth_control(record)
-    shadow_rays(record)
-    record["adaptive"] = adaptive_study(jaxrt, jax, quick=True)
+    """Every part, or (--parts) the ones named, the others kept from the saved results."""
+    if args.parts:
+        with open(os.path.join(RESULTS, "fewer_rays.json")) as f:
+            saved = json.load(f)
+        record.update({k: v for k, v in saved.items() if k in PARTS and k not in args.parts})
+    for name in args.parts or PARTS:
+        PARTS[name](record)
+
+
+def add_arguments(ap):
+    ap.add_argument("--parts", nargs="*", choices=list(PARTS), help="run only these parts (default: all)")
 
 
 if __name__ == "__main__":
-    study_main("fewer_rays", fill, plot)
+    study_main("fewer_rays", fill, plot, add_arguments)
