@@ -1,7 +1,7 @@
 """Speed against accuracy: RMSE against render time for every sampler and structure, 8 seeds, on
 three scenes, with equal-time images.
 
-    python experiments/accuracy.py            # ~10 minutes
+    python experiments/accuracy.py            # ~36 minutes (most of it the distributed scene's reference)
     python experiments/accuracy.py --replot
 
 Scenes (scenes/): cornell_area_light (area light, interreflection to depth 3), soft_shadows

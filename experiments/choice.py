@@ -1,6 +1,6 @@
 """The teapot in a stadium, and choosing the structure automatically.
 
-    python experiments/choice.py            # ~8 minutes
+    python experiments/choice.py            # ~12 minutes
     python experiments/choice.py --replot
     python experiments/choice.py --refit     # the model's terms again, on the saved times
 

@@ -77,9 +77,9 @@ BENCH_STUDIES = {
     "traversal": "traversal formulations against Embree, and build/per-ray scaling 1k..1M triangles (~15 min)",
     "structures": "every structure and bounding volume against Embree on real meshes (~10 min)",
     "parameters": "cost per ray against each structure's parameters; the cost model b*B + i*I (~5 min)",
-    "choice": "the teapot in a stadium, evenly spread and clumped primitives; accel='auto' against the best (~8 min)",
-    "accuracy": "RMSE against time for every sampler and structure, 8 seeds, 3 scenes; equal-time images (~10 min)",
-    "fewer_rays": "adaptive depth control, any-hit shadow rays and adaptive sampling at equal time (~5 min)",
+    "choice": "the teapot in a stadium, evenly spread and clumped primitives; accel='auto' against the best (~12 min)",
+    "accuracy": "RMSE against time for every sampler and structure, 8 seeds, 3 scenes; equal-time images (~36 min)",
+    "fewer_rays": "adaptive depth control, any-hit shadow rays and adaptive sampling at equal time (~6 min)",
     "distributed": "convergence of the samplers, adaptive sampling, what each feature costs to compile (~5 min)",
     "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
@@ -245,7 +245,9 @@ def _render(args) -> int:
         return EXIT_INTERRUPTED
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
-    built = " ".join([compiled.accel_name] + [f"{k}={v}" for k, v in compiled.accel_params.items()])
+    from jaxrt.accel.auto import label
+
+    built = label(compiled.accel_name, compiled.accel_params)
     print(f"{cam.width}x{cam.height}, {spp}, accel {built}{' (auto)' if scene.render.accel == 'auto' else ''}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"

@@ -43,14 +43,20 @@ def build_accel(name: str, prims: PrimitiveRows, **params) -> AbstractAccel:
     """Build the structure `name` (a key of `ACCEL_BUILDERS`) over `prims` with its parameters."""
     if name not in ACCEL_BUILDERS:
         raise ValueError(f"unknown acceleration structure {name!r}; expected one of {sorted(ACCEL_BUILDERS)}")
-    if name == "auto":
-        if params:
-            raise ValueError(f"accel 'auto' takes no parameters (it chooses them), got {sorted(params)}")
-        from jaxrt.accel.auto import choose_accel
-
-        choice = choose_accel(prims)
-        return ACCEL_BUILDERS[choice.name](prims, **choice.params)
+    name, params = resolve_auto(name, prims, params)
     return ACCEL_BUILDERS[name](prims, **params)
 
 
-__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "SpatialTree", "accel_parameters", "build_accel", "pack_primitives"]
+def resolve_auto(name: str, prims: PrimitiveRows, params: dict) -> tuple[str, dict]:
+    """(name, params) as given, or for "auto" the structure and parameters its cost model chooses."""
+    if name != "auto":
+        return name, params
+    if params:
+        raise ValueError(f"accel 'auto' chooses its own parameters, got {sorted(params)}")
+    from jaxrt.accel.auto import choose_accel
+
+    choice = choose_accel(prims)
+    return choice.name, dict(choice.params)
+
+
+__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "SpatialTree", "accel_parameters", "build_accel", "pack_primitives", "resolve_auto"]

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel import AbstractAccel, build_accel, pack_primitives
+from jaxrt.accel import AbstractAccel, build_accel, pack_primitives, resolve_auto
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError
 from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight
@@ -150,13 +150,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     moving = flat.moving
     prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
     prims = prims._replace(hierarchy=flat.hierarchy)
-    if name == "auto":
-        from jaxrt.accel.auto import choose_accel
-
-        if accel_params:
-            raise JaxrtError(f"compile_scene: accel 'auto' chooses its own parameters, got {sorted(accel_params)}")
-        choice = choose_accel(prims)
-        name, accel_params = choice.name, choice.params
+    try:  # "auto": what its cost model chooses, recorded in the CompiledScene
+        name, accel_params = resolve_auto(name, prims, accel_params)
+    except ValueError as e:
+        raise JaxrtError(f"compile_scene: {e}") from None
     structure = build_accel(name, prims, **accel_params)
     mats = list(flat.materials)
     arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))
