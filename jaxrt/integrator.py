@@ -224,10 +224,15 @@ def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, nod
     return total
 
 
-def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
-    """Trace one ray: (radiance at this hit, Surface)."""
-    h = scene.accel.closest_hit(o, d, jnp.inf, ctx.time)
-    s = evaluate_hit(scene, o, d, h.prim, h.t, ctx.time)
+def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions, prim=None):
+    """Trace one ray: (radiance at this hit, Surface). With `prim` the ray is known to reach that
+    primitive first (beam tracing found it), so there is no search; a sphere's nearer root is taken."""
+    if prim is None:
+        h = scene.accel.closest_hit(o, d, jnp.inf, ctx.time)
+        prim, t_search = h.prim, h.t
+    else:
+        t_search = jnp.float32(0.0)
+    s = evaluate_hit(scene, o, d, prim, t_search, ctx.time)
     m = scene.materials
     feats = scene.features
     radiance = jnp.where(s.hit, 0.0, scene.background)
@@ -268,13 +273,27 @@ def _children(scene: SceneArrays, d, s: Surface, node: Node, ctx: Context, optio
     return out
 
 
-def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
-    """Radiance along the camera ray (o, d): the ray tree as a loop over a ray stack."""
+def _push_children(scene, rays, nodes, size, capacity: int, d, s: Surface, node: Node, thr, ctx, options):
+    """Push the rays hit `s` spawns (those deep and bright enough) onto the ray stack."""
+    for dir_, w, child in _children(scene, d, s, node, ctx, options):
+        child_thr = thr * w
+        push = s.hit & (child.depth < options.max_depth) & (jnp.max(child_thr) > options.min_throughput) & (size < capacity)
+        slot = jnp.minimum(size, capacity - 1)
+        row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_, s.extent), dir_, child_thr])
+        rays = jnp.where(push, rays.at[slot].set(row), rays)
+        nodes = jnp.where(push, nodes.at[slot].set(jnp.stack(child)), nodes)
+        size = size + push.astype(jnp.int32)
+    return rays, nodes, size
+
+
+def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions, prim=None):
+    """Radiance along the camera ray (o, d): the ray tree as a loop over a ray stack. With `prim`,
+    the camera ray's first hit is known to be that primitive (see `shade`)."""
     feats = scene.features
     branching = int(feats.has_mirror or feats.has_dielectric) + int(feats.has_dielectric)
     branching += options.glossy_samples if feats.has_glossy else 0
     if options.max_depth <= 1 or branching == 0:
-        return shade(scene, o, d, ctx, node, options)[0]
+        return shade(scene, o, d, ctx, node, options, prim)[0]
     capacity = options.max_depth * branching + 1  # depth first: each level leaves < branching rays
 
     def body(st: _Stack):
@@ -283,20 +302,19 @@ def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
         o_, d_, thr = ray[:3], ray[3:6], ray[6:9]
         here = Node(*(nd[k] for k in range(4)))
         radiance, s = shade(scene, o_, d_, ctx, here, options)
-        rays, nodes, size = st.rays, st.nodes, top
-        for dir_, w, child in _children(scene, d_, s, here, ctx, options):
-            child_thr = thr * w
-            push = s.hit & (child.depth < options.max_depth) & (jnp.max(child_thr) > options.min_throughput) & (size < capacity)
-            slot = jnp.minimum(size, capacity - 1)
-            row = jnp.concatenate([offset_origin(s.p, s.n_geom, dir_, s.extent), dir_, child_thr])
-            rays = jnp.where(push, rays.at[slot].set(row), rays)
-            nodes = jnp.where(push, nodes.at[slot].set(jnp.stack(child)), nodes)
-            size = size + push.astype(jnp.int32)
+        rays, nodes, size = _push_children(scene, st.rays, st.nodes, top, capacity, d_, s, here, thr, ctx, options)
         return _Stack(rays, nodes, size, st.radiance + thr * radiance)
 
-    first = jnp.concatenate([o, d, jnp.ones(3, jnp.float32)])
-    init = _Stack(jnp.zeros((capacity, 9), jnp.float32).at[0].set(first),
-                  jnp.zeros((capacity, 4), jnp.uint32).at[0].set(jnp.stack(node)), jnp.int32(1), jnp.zeros(3, jnp.float32))
+    rays = jnp.zeros((capacity, 9), jnp.float32)
+    nodes = jnp.zeros((capacity, 4), jnp.uint32)
+    if prim is None:
+        first = jnp.concatenate([o, d, jnp.ones(3, jnp.float32)])
+        init = _Stack(rays.at[0].set(first), nodes.at[0].set(jnp.stack(node)), jnp.int32(1), jnp.zeros(3, jnp.float32))
+    else:  # the camera ray is shaded here, on its known primitive; the loop traces its children
+        radiance, s = shade(scene, o, d, ctx, node, options, prim)
+        rays, nodes, size = _push_children(scene, rays, nodes, jnp.int32(0), capacity, d, s, node, jnp.ones(3, jnp.float32),
+                                           ctx, options)
+        init = _Stack(rays, nodes, size, radiance)
     if options.reverse_mode:
         # A while_loop has no reverse-mode derivative; a loop of fixed trip count does. Every ray
         # of the tree is one trip, so the full tree's size bounds the trips; finished lanes idle.

@@ -1,0 +1,552 @@
+"""Generalized rays: beam tracing of primary visibility, with analytic pixel coverage.
+
+A pixel's beam is the pyramid from the pinhole through the pixel's square. Inside it:
+
+* A triangle's image is the intersection of three half-planes of the film: the planes through the
+  pinhole and each edge (homogeneous rasterization, Olano & Greer 1997). A film point sees the
+  triangle iff its direction is a positive combination of the three vertices, so triangles that
+  reach behind the camera need no clipping, and the depth is exact: 1/z is affine on the film.
+* A sphere's image is an ellipse (the cone of directions that meet it, cut by the film). Its
+  coverage of the pixel is computed on a convex polygon that follows the ellipse where the pixel
+  is: `sphere_vertices` points on the arc the pixel subtends, placed at the radius that makes each
+  chord's area equal its arc's (the pixel-sized error is second order in the arc's angle).
+* Visibility inside the pixel is resolved exactly for polygons (Catmull's 1978 area-sampling
+  hidden-surface algorithm, per pixel). The pixel's still uncovered part is kept as up to
+  `pieces` convex polygons. The `layers` nearest primitives that overlap the pixel (by depth at
+  the centroid of their coverage) are taken nearest first: each takes the part of every piece it
+  covers and leaves the rest, split into convex pieces. So two triangles that share an edge (a
+  quad's diagonal, the corner of two walls) cover the pixel exactly once; coverage used as alpha
+  (Amanatides' cone tracing) would let the background through such edges.
+
+The pixel is ``sum_j A_j L_j + A_rest * background``: A_j is primitive j's visible area (the box
+filter's weight) and L_j the radiance the integrator computes on primitive j along the ray
+through the centroid of its visible part (lights, shadows, mirrors, glass as for any camera ray).
+That is the box-filtered pixel exactly where each visible part's radiance is affine in the film
+point. What is not resolved: radiance that is not affine across a visible part (a shadow edge or
+a texture inside it, a highlight), primitives whose depth order changes inside a pixel (they
+intersect there), more than `layers` primitives in one pixel or more than `pieces` pieces. The
+last two are measured: `BeamImage.unresolved` is the area per pixel they may have got wrong.
+
+Primary visibility only: a pinhole camera (no lens samples), static scenes (no shutter time), box
+filter. Every primitive is tested against every pixel, so the cost grows with the primitive
+count; this is for scenes of spheres and planar primitives, not meshes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.camera import ThinLensCamera
+from jaxrt.errors import JaxrtError
+from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
+from jaxrt.options import RenderOptions
+from jaxrt.sampling.keys import pixel_seed
+from jaxrt.scene.compile import SceneArrays
+
+# A triangle seen within this relative margin of edge-on covers nothing (its edge planes coincide).
+_EDGE_ON = 1e-7
+_INSIDE = (0.0, 0.0, 1.0)  # a half-plane that holds everything (pads a polygon's edge list)
+_OUTSIDE = (0.0, 0.0, -1.0)  # a half-plane that holds nothing
+_CORNERS = ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))  # the pixel's square, pixel-local, counter-clockwise
+
+
+@dataclass(frozen=True)
+class BeamOptions:
+    """How a pixel's beam is resolved.
+
+    * layers: nearest primitives taken per pixel; a pixel that more overlap gets the rest's
+      uncovered area counted as unresolved.
+    * pieces: convex pieces the pixel's uncovered part is kept in; splitting beyond it drops the
+      smallest (counted as unresolved).
+    * vertices: most vertices of a piece (a pixel square cut by a few edges needs 4 + one per cut).
+    * sphere_vertices: points on a sphere's arc per pixel.
+    * batch: pixels per step (a multiple of edge_batch); large, so that the edge pixels of a
+      batch fill their vectorized steps (memory grows with batch times the primitive count).
+    * edge_batch: edge pixels (those no one primitive covers wholly) resolved per vectorized step.
+    """
+
+    layers: int = 4
+    pieces: int = 4
+    vertices: int = 10
+    sphere_vertices: int = 4
+    batch: int = 4096
+    edge_batch: int = 64
+
+    def __post_init__(self):
+        for name, least in (("layers", 1), ("pieces", 1), ("vertices", 4), ("sphere_vertices", 3), ("batch", 1),
+                            ("edge_batch", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < least:
+                raise ValueError(f"BeamOptions.{name} must be an integer >= {least}, got {value!r}")
+        if self.batch % self.edge_batch:
+            raise ValueError(f"BeamOptions.batch ({self.batch}) must be a multiple of edge_batch ({self.edge_batch})")
+
+
+class BeamImage(NamedTuple):
+    image: jax.Array  # (H, W, 3) linear radiance, box-filtered
+    unresolved: jax.Array  # (H, W) pixel area whose visibility the layer / piece limits may have got wrong
+    layers_used: jax.Array  # (H, W) primitives that overlap the pixel (capped at `layers`)
+
+
+# ---------------------------------------------------------------------------------------------
+# Convex polygons of fixed capacity: (V, 2) vertices, of which the first `count` are used.
+
+
+def clip_polygon(poly, count, plane):
+    """Sutherland-Hodgman: the part of convex `poly` where ``a*x + b*y + c >= 0``.
+    Returns (vertices, count, overflow); on overflow the vertices beyond capacity are lost."""
+    cap = poly.shape[0]
+    idx = jnp.arange(cap)
+    valid = idx < count
+    nxt = jnp.where(idx + 1 < count, idx + 1, 0)
+    p, q = poly, poly[nxt]
+    sp = p @ plane[:2] + plane[2]
+    sq = q @ plane[:2] + plane[2]
+    keep_p = valid & (sp >= 0)
+    crosses = valid & ((sp >= 0) != (sq >= 0))
+    denom = sp - sq
+    x = p + (sp / jnp.where(denom != 0, denom, 1.0))[:, None] * (q - p)
+    cand = jnp.stack([p, x], axis=1).reshape(2 * cap, 2)
+    mask = jnp.stack([keep_p, crosses], axis=1).reshape(2 * cap)
+    n_out = jnp.sum(mask.astype(jnp.int32))
+    slot = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    # Compaction as a one-hot product: dense arithmetic, no scatter, in a vmapped loop body.
+    pick = (mask[:, None] & (slot[:, None] == idx[None, :])).astype(poly.dtype)
+    return jnp.einsum("kv,kd->vd", pick, cand), jnp.minimum(n_out, cap), n_out > cap
+
+
+def polygon_area_centroid(poly, count):
+    """Area (>= 0 for counter-clockwise polygons) and centroid of the first `count` vertices."""
+    cap = poly.shape[0]
+    idx = jnp.arange(cap)
+    nxt = jnp.where(idx + 1 < count, idx + 1, 0)
+    q = poly[nxt]
+    cr = jnp.where(idx < count, poly[:, 0] * q[:, 1] - q[:, 0] * poly[:, 1], 0.0)
+    area = 0.5 * jnp.sum(cr)
+    safe = jnp.where(jnp.abs(area) > 0, area, 1.0)
+    centroid = jnp.sum((poly + q) * cr[:, None], axis=0) / (6.0 * safe)
+    ok = (count >= 3) & (area > 0)
+    return jnp.where(ok, area, 0.0), jnp.where(ok, centroid, 0.0)
+
+
+def polygon_planes(vertices):
+    """Half-planes (E, 3) whose intersection is the counter-clockwise convex polygon `vertices` (E, 2)."""
+    nxt = jnp.roll(vertices, -1, axis=0)
+    e = nxt - vertices
+    length = jnp.linalg.norm(e, axis=1)
+    a, b = -e[:, 1], e[:, 0]
+    c = e[:, 1] * vertices[:, 0] - e[:, 0] * vertices[:, 1]
+    planes = jnp.stack([a, b, c], axis=1) / jnp.where(length > 0, length, 1.0)[:, None]
+    return jnp.where((length > 0)[:, None], planes, jnp.array(_INSIDE, planes.dtype)[None, :])
+
+
+def _square(cap: int):
+    """The pixel's square in pixel-local coordinates (center 0), counter-clockwise."""
+    return jnp.zeros((cap, 2), jnp.float32).at[:4].set(jnp.array(_CORNERS, jnp.float32))
+
+
+def _clip_all(poly, count, planes):
+    """`poly` cut by every half-plane of `planes` (E, 3): (vertices, count, overflow)."""
+    def step(carry, plane):
+        p, n, ovf = carry
+        p, n, o = clip_polygon(p, n, plane)
+        return (p, n, ovf | o), None
+
+    return jax.lax.scan(step, (poly, count, jnp.bool_(False)), planes)[0]
+
+
+def split_polygon(poly, count, planes):
+    """`poly` against convex region `planes` (E, 3): the part inside it, and the part outside as E
+    convex pieces (piece j: inside planes 0..j-1, outside plane j). Returns
+    (inside, inside_count, outside (E, V, 2), outside_counts (E,), overflow)."""
+    def step(carry, plane):
+        p, n, ovf = carry
+        out, n_out, o1 = clip_polygon(p, n, -plane)
+        p, n, o2 = clip_polygon(p, n, plane)
+        return (p, n, ovf | o1 | o2), (out, n_out)
+
+    (inside, n_in, ovf), (outside, n_outside) = jax.lax.scan(step, (poly, count, jnp.bool_(False)), planes)
+    return inside, n_in, outside, n_outside, ovf
+
+
+# ---------------------------------------------------------------------------------------------
+# The primitives as film-space regions.
+
+
+class _View(NamedTuple):
+    """The pinhole's rays: a film point (x, y) in pixels looks along origin_dir + x*du + y*dv
+    (a direction whose component along the view axis is 1, so ray parameter = depth)."""
+
+    position: jax.Array
+    forward: jax.Array
+    origin_dir: jax.Array
+    du: jax.Array
+    dv: jax.Array
+
+
+def _view(camera: ThinLensCamera) -> _View:
+    forward, right, up = camera.basis()
+    tx, ty = camera.half_extent()
+    du = (2.0 * tx / camera.width) * right
+    dv = (-2.0 * ty / camera.height) * up
+    return _View(camera.position, forward, forward - tx * right + ty * up, du, dv)
+
+
+class _Triangles(NamedTuple):
+    planes: jax.Array  # (T, 3, 3) edge half-planes in film coordinates (unnormalized)
+    det: jax.Array  # (T,) signed volume of (pinhole, vertices); 0 when edge-on
+    depth_normal: jax.Array  # (T, 3): depth at a film point's direction d is det / dot(depth_normal, d)
+
+
+def _triangles(view: _View, tris) -> _Triangles:
+    v = tris.reshape(-1, 3, 3) - view.position[None, None, :]
+    p, q, r = v[:, 0], v[:, 1], v[:, 2]
+    normals = jnp.stack([jnp.cross(q, r), jnp.cross(r, p), jnp.cross(p, q)], axis=1)  # barycentric weights
+    det = jnp.sum(p * normals[:, 0], axis=1)
+    scale = jnp.linalg.norm(p, axis=1) * jnp.linalg.norm(q, axis=1) * jnp.linalg.norm(r, axis=1)
+    det = jnp.where(jnp.abs(det) > _EDGE_ON * scale, det, 0.0)
+    s = jnp.sign(det)[:, None, None]
+    basis = jnp.stack([view.du, view.dv, view.origin_dir], axis=1)  # (3, 3): columns du, dv, origin_dir
+    planes = s * (normals @ basis)  # a*x + b*y + c = sign(det) * dot(N_i, d(x, y))
+    # edge-on: nothing inside (the plane -1 holds nowhere)
+    planes = jnp.where(det[:, None, None] == 0, jnp.array(_OUTSIDE)[None, None, :], planes)
+    return _Triangles(planes, det, jnp.sum(normals, axis=1))
+
+
+class _Spheres(NamedTuple):
+    center: jax.Array  # (S, 2) film-space center of the image ellipse
+    chol: jax.Array  # (S, 3): l11, l21, l22 of the ellipse matrix A = L L^T, |L^T (x - center)| <= 1
+    rel: jax.Array  # (S, 3) sphere center relative to the pinhole
+    k: jax.Array  # (S,) |rel|^2 - r^2
+    visible: jax.Array  # (S,) wholly in front of the camera plane
+    unsupported: jax.Array  # (S,) the camera is inside or the sphere crosses the camera plane
+
+
+def _spheres(view: _View, spheres) -> _Spheres:
+    rel = spheres[:, :3] - view.position[None, :]
+    radius = spheres[:, 3]
+    k = jnp.sum(rel * rel, axis=1) - radius * radius
+    m = jnp.stack([view.du, view.dv, view.origin_dir], axis=1)  # direction = m @ (x, y, 1)
+    # directions that meet the sphere: dot(d, c)^2 - |d|^2 k >= 0; as a conic of (x, y, 1): G
+    mc = rel @ m  # (S, 3): dot(m_col, c)
+    mm = m.T @ m
+    g = mc[:, :, None] * mc[:, None, :] - k[:, None, None] * mm[None, :, :]
+    g2, g1, g0 = g[:, :2, :2], g[:, :2, 2], g[:, 2, 2]
+    det2 = g2[:, 0, 0] * g2[:, 1, 1] - g2[:, 0, 1] * g2[:, 1, 0]
+    safe_det = jnp.where(det2 != 0, det2, 1.0)
+    inv = jnp.stack([jnp.stack([g2[:, 1, 1], -g2[:, 0, 1]], -1), jnp.stack([-g2[:, 1, 0], g2[:, 0, 0]], -1)], 1) / safe_det[:, None, None]
+    center = -jnp.einsum("sij,sj->si", inv, g1)
+    value = g0 + jnp.sum(g1 * center, axis=1)
+    depth_c = rel @ view.forward
+    visible = (depth_c > radius) & (value > 0) & (det2 > 0) & (g2[:, 0, 0] < 0)
+    a = -g2 / jnp.where(visible, value, 1.0)[:, None, None]
+    l11 = jnp.sqrt(jnp.where(visible, a[:, 0, 0], 1.0))
+    l21 = a[:, 1, 0] / l11
+    l22 = jnp.sqrt(jnp.where(visible, jnp.maximum(a[:, 1, 1] - l21 * l21, 1e-30), 1.0))
+    unsupported = (k <= 0) | (jnp.abs(depth_c) <= radius)
+    return _Spheres(center, jnp.stack([l11, l21, l22], axis=1), rel, k, visible, unsupported)
+
+
+def _sphere_polygon(center_local, chol, n: int):
+    """The convex polygon (n + 1, 2), pixel-local, that follows the unit-circle image of a sphere
+    where the pixel is: the sector the pixel subtends from the ellipse's center, or the whole
+    ellipse when the center is inside the pixel."""
+    l11, l21, l22 = chol[0], chol[1], chol[2]
+    to_circle = lambda x: jnp.stack([l11 * x[..., 0] + l21 * x[..., 1], l22 * x[..., 1]], axis=-1)  # L^T x
+    from_circle = lambda w: jnp.stack([w[..., 0] / l11 - w[..., 1] * l21 / (l11 * l22), w[..., 1] / l22], axis=-1)
+    corners = to_circle(jnp.array(_CORNERS, jnp.float32) - center_local[None, :])
+    edges = jnp.roll(corners, -1, axis=0) - corners
+    center_inside = jnp.all(edges[:, 0] * (-corners[:, 1]) - edges[:, 1] * (-corners[:, 0]) >= 0)
+    mid = jnp.mean(corners, axis=0)
+    phi_mid = jnp.arctan2(mid[1], mid[0])
+    turn = jnp.arctan2(corners[:, 1], corners[:, 0]) - phi_mid
+    rel = jnp.arctan2(jnp.sin(turn), jnp.cos(turn))  # wrapped to (-pi, pi]
+    lo, hi = jnp.min(rel) - 1e-6, jnp.max(rel) + 1e-6
+
+    def fan(start, span, points):
+        step = span / (points - 1 if points > 1 else 1)
+        # each chord's triangle from the center has the area of its sector: radius^2 sin(step) = step
+        ratio = jnp.where(step > 1e-4, step / jnp.sin(jnp.where(step > 1e-4, step, 1.0)), 1.0)
+        angles = start + step * jnp.arange(points)
+        return jnp.sqrt(ratio) * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+    full = fan(0.0, 2 * jnp.pi * n / (n + 1), n + 1)
+    sector = jnp.concatenate([jnp.zeros((1, 2)), fan(phi_mid + lo, hi - lo, n)], axis=0)
+    w = jnp.where(center_inside, full, sector)
+    return center_local[None, :] + from_circle(w)
+
+
+def _sphere_depth(rel, k, direction):
+    """Depth along the view axis where `direction` (view-axis component 1) first meets the
+    sphere (its closest approach when it grazes past)."""
+    b = jnp.dot(direction, rel)
+    a = jnp.dot(direction, direction)
+    disc = b * b - a * k
+    return (b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class _Geometry(NamedTuple):
+    view: _View
+    tri: _Triangles | None
+    sph: _Spheres | None
+    n_tri: int  # triangles in the tables (global ids: triangles first, then spheres)
+    n_edges: int  # half-planes per primitive region (triangles are padded with always-inside ones)
+    n_layers: int
+
+
+def _triangle_planes(g: _Geometry, rows, xy):
+    """Edge half-planes of triangles (their `_Triangles.planes` rows) in pixel-local coordinates,
+    scaled to distances in pixels, padded to `n_edges`."""
+    planes = rows.at[..., 2].add(xy[0] * rows[..., 0] + xy[1] * rows[..., 1])
+    norm = jnp.linalg.norm(planes[..., :2], axis=-1, keepdims=True)
+    planes = planes / jnp.where(norm > 0, norm, 1.0)
+    pad = jnp.broadcast_to(jnp.array(_INSIDE, jnp.float32), planes.shape[:-2] + (g.n_edges - 3, 3))
+    return jnp.concatenate([planes, pad], axis=-2)
+
+
+def _sphere_planes(g: _Geometry, centers, chols, visible, xy, n_vertices: int):
+    local = centers - xy[None, :]
+    polys = jax.vmap(lambda c, l: _sphere_polygon(c, l, n_vertices))(local, chols)
+    planes = jax.vmap(polygon_planes)(polys)
+    return jnp.where(visible[:, None, None], planes, jnp.array(_OUTSIDE)[None, None, :])
+
+
+def _coverage(planes, cap: int):
+    poly, n, _ = _clip_all(_square(cap), jnp.int32(4), planes)
+    return polygon_area_centroid(poly, n)
+
+
+class _Candidates(NamedTuple):
+    order: jax.Array  # (K,) global ids of the nearest primitives that may overlap the pixel, nearest first
+    active: jax.Array  # (K,) the slot holds one
+    overlapping: jax.Array  # primitives that may overlap the pixel
+    simple: jax.Array  # none overlaps, or the nearest covers the whole pixel
+
+
+def _candidates(g: _Geometry, xy) -> _Candidates:
+    """Which primitives may overlap the pixel, and whether the nearest covers it wholly, from tests
+    at the pixel's corners and depths at its center: no clipping, so every pixel can afford it."""
+    corners = jnp.array(_CORNERS, jnp.float32)
+    centre_dir = g.view.origin_dir + xy[0] * g.view.du + xy[1] * g.view.dv
+    overlaps, covers, depths = [], [], []
+    if g.tri is not None:
+        planes = _triangle_planes(g, g.tri.planes, xy)[:, :3]  # (T, 3, 3)
+        f = planes[:, :, None, 0] * corners[None, None, :, 0] + planes[:, :, None, 1] * corners[None, None, :, 1] + planes[:, :, None, 2]
+        overlaps.append(~jnp.any(jnp.all(f < 0, axis=2), axis=1))  # no edge has every corner outside
+        covers.append(jnp.all(f >= 0, axis=(1, 2)))
+        w = jnp.sum(g.tri.depth_normal * centre_dir[None, :], axis=1) / jnp.where(g.tri.det != 0, g.tri.det, 1.0)
+        depths.append(jnp.where(w > 0, 1.0 / jnp.where(w > 0, w, 1.0), jnp.inf))  # 1/depth is affine on the film
+    if g.sph is not None:
+        s = g.sph
+        l11, l21, l22 = s.chol[:, 0:1], s.chol[:, 1:2], s.chol[:, 2:3]
+        rel = corners[None] - (s.center - xy[None, :])[:, None, :]  # (S, 4, 2)
+        w = jnp.stack([l11 * rel[..., 0] + l21 * rel[..., 1], l22 * rel[..., 1]], axis=-1)  # the ellipse as a unit circle
+        covers.append(s.visible & jnp.all(jnp.sum(w * w, axis=-1) <= 1.0, axis=1))
+        overlaps.append(s.visible & (jax.vmap(_distance_to_quad)(w) <= 1.0))
+        depths.append(jax.vmap(lambda r, k: _sphere_depth(r, k, centre_dir))(s.rel, s.k))
+    overlap, cover, depth = (jnp.concatenate(x) for x in (overlaps, covers, depths))
+    # overlapping primitives first, nearest first (an extrapolated depth may be inf: it still counts)
+    rank = jnp.where(overlap, jnp.minimum(depth, jnp.finfo(jnp.float32).max), jnp.inf)
+    neg_rank, order = jax.lax.top_k(-rank, g.n_layers)
+    active = jnp.isfinite(neg_rank)
+    simple = ~active[0] | cover[order[0]]
+    return _Candidates(order, active, jnp.sum(overlap), simple)
+
+
+def _distance_to_quad(quad):
+    """Distance from the origin to the convex counter-clockwise quadrilateral `quad` (4, 2) (0 inside)."""
+    e = jnp.roll(quad, -1, axis=0) - quad
+    inside = jnp.all(e[:, 0] * (-quad[:, 1]) - e[:, 1] * (-quad[:, 0]) >= 0)
+    t = jnp.clip(-jnp.sum(quad * e, axis=1) / jnp.maximum(jnp.sum(e * e, axis=1), 1e-30), 0.0, 1.0)
+    closest = quad + t[:, None] * e
+    return jnp.where(inside, 0.0, jnp.sqrt(jnp.min(jnp.sum(closest * closest, axis=1))))
+
+
+def _region_planes(g: _Geometry, ids, xy, beam: BeamOptions):
+    """Half-planes (K, n_edges, 3), pixel-local, of the primitives `ids`."""
+    planes = _triangle_planes(g, g.tri.planes[jnp.clip(ids, 0, g.n_tri - 1)], xy) if g.tri is not None else None
+    if g.sph is not None:
+        s, k = g.sph, jnp.clip(ids - g.n_tri, 0, g.sph.center.shape[0] - 1)
+        sph_planes = _sphere_planes(g, s.center[k], s.chol[k], s.visible[k], xy, beam.sphere_vertices)
+        planes = sph_planes if planes is None else jnp.where((ids >= g.n_tri)[:, None, None], sph_planes, planes)
+    return planes
+
+
+def _depths(g: _Geometry, ids, directions):
+    """Depth along the view axis where each direction (view-axis component 1) meets primitive ids[i]."""
+    depth = None
+    if g.tri is not None:
+        k = jnp.clip(ids, 0, g.n_tri - 1)
+        w = jnp.sum(g.tri.depth_normal[k] * directions, axis=1)
+        depth = g.tri.det[k] / jnp.where(w != 0, w, 1.0)
+    if g.sph is not None:
+        k = jnp.clip(ids - g.n_tri, 0, g.sph.center.shape[0] - 1)
+        sph_depth = jax.vmap(_sphere_depth)(g.sph.rel[k], g.sph.k[k], directions)
+        depth = sph_depth if depth is None else jnp.where(ids >= g.n_tri, sph_depth, depth)
+    return depth
+
+
+def _resolve(g: _Geometry, xy, cand: _Candidates, beam: BeamOptions):
+    """Exact visibility of the candidates inside the pixel. Returns their global ids, nearest first
+    by depth at the centroid of their coverage; their visible areas (K,) and the pixel-local
+    centroids (K, 2) of their visible parts; the uncovered area; the unresolved area."""
+    cap = beam.vertices
+    planes = _region_planes(g, cand.order, xy, beam)
+    area, centroid = jax.vmap(lambda pl: _coverage(pl, cap))(planes)
+    view = g.view
+    directions = view.origin_dir[None, :] + (xy[0] + centroid[:, 0:1]) * view.du[None, :] + (xy[1] + centroid[:, 1:2]) * view.dv[None, :]
+    on = cand.active & (area > 0)
+    sort = jnp.argsort(jnp.where(on, _depths(g, cand.order, directions), jnp.inf))
+    ids, planes, on = cand.order[sort], planes[sort], on[sort]
+    square = _square(cap)
+    pieces = jnp.zeros((beam.pieces, cap, 2), jnp.float32).at[0].set(square)
+    counts = jnp.zeros(beam.pieces, jnp.int32).at[0].set(4)
+    areas_of = jax.vmap(lambda p, n: polygon_area_centroid(p, n)[0])
+
+    def layer(carry, item):
+        pieces, counts, lost = carry
+        prim_planes, on = item
+        inside, n_in, outside, n_out, ovf = jax.vmap(lambda p, n: split_polygon(p, n, prim_planes))(pieces, counts)
+        a_in, c_in = jax.vmap(polygon_area_centroid)(inside, n_in)
+        area = jnp.sum(a_in)
+        centroid = jnp.sum(a_in[:, None] * c_in, axis=0) / jnp.where(area > 0, area, 1.0)
+        outside, n_out = outside.reshape(-1, cap, 2), n_out.reshape(-1)
+        a_out = areas_of(outside, n_out)
+        kept_area, kept = jax.lax.top_k(a_out, beam.pieces)  # the largest pieces stay; the rest is lost
+        lost_here = jnp.sum(a_out) - jnp.sum(kept_area) + jnp.sum(jnp.where(ovf, areas_of(pieces, counts), 0.0))
+        new_counts = jnp.where(kept_area > 0, n_out[kept], 0)
+        carry = (jnp.where(on, outside[kept], pieces), jnp.where(on, new_counts, counts), lost + jnp.where(on, lost_here, 0.0))
+        return carry, (jnp.where(on, area, 0.0), centroid)
+
+    (pieces, counts, lost), (areas, centroids) = jax.lax.scan(layer, (pieces, counts, jnp.float32(0.0)), (planes, on))
+    rest = jnp.sum(areas_of(pieces, counts))
+    unresolved = lost + jnp.where(cand.overlapping > g.n_layers, rest, 0.0)
+    return ids, areas, centroids, rest, jnp.maximum(unresolved, 0.0)
+
+
+def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions = RenderOptions(),
+                beam: BeamOptions = BeamOptions()):
+    """Pixels `pixel_ids` (row-major; a multiple of `beam.batch` of them; negative = padding) with
+    one beam each: (radiance (N, 3), unresolved area (N,), primitives overlapping (N,), capped at
+    `layers`). A pure function of its inputs and `key`; a pixel's value does not depend on which
+    other pixels are in the call.
+
+    Pixels go in batches of `beam.batch`: every pixel's coverage by every primitive is computed,
+    and a pixel that one primitive covers wholly (or none touches) is shaded once. The others
+    (edges) are gathered and resolved `beam.edge_batch` at a time, so their cost follows their count.
+    """
+    check_beam_inputs(scene, camera, options)
+    view = _view(camera)
+    feats = scene.features
+    n_tri = scene.accel.n_triangles if feats.has_triangles else 0
+    n_sph = scene.spheres.shape[0] if feats.has_spheres else 0
+    tri = _triangles(view, scene.triangles[:n_tri]) if n_tri else None
+    sph = _spheres(view, scene.spheres) if n_sph else None
+    n_edges = max(3 if n_tri else 0, beam.sphere_vertices + 1 if n_sph else 0)
+    g = _Geometry(view, tri, sph, n_tri, n_edges, min(beam.layers, n_tri + n_sph))
+    width, height = camera.width, camera.height
+    n_pixels = width * height
+    batch = beam.batch
+    if pixel_ids.shape[0] % batch:
+        raise ValueError(f"beam_pixels: {pixel_ids.shape[0]} pixel ids is not a multiple of BeamOptions.batch ({batch})")
+    unsupported = jnp.any(sph.unsupported) if sph is not None else jnp.bool_(False)
+
+    def shade(pid, slot, prim, film_xy, n_points):
+        ctx = Context(pixel_seed(key, pid), jnp.float32(0.0))
+        o, d = camera.generate_ray(film_xy[0], film_xy[1])
+        node = Node(jnp.uint32(0), jnp.asarray(slot, jnp.uint32), jnp.uint32(n_points), jnp.uint32(ROOT_DIMENSION))
+        return trace(scene, o, d, ctx, node, options, prim)
+
+    def pixel_xy(pid):
+        return jnp.stack([(pid % width).astype(jnp.float32) + 0.5, (pid // width).astype(jnp.float32) + 0.5])
+
+    def simple_pixel(pid, cand: _Candidates):  # wholly covered by its nearest primitive, or by none
+        radiance = shade(pid, 0, cand.order[0], pixel_xy(pid), 1)
+        return jnp.where(cand.active[0], radiance, scene.background), jnp.float32(0.0)
+
+    def edge_pixel(pid, cand: _Candidates):
+        xy = pixel_xy(pid)
+        ids, areas, centroids, rest, unresolved = _resolve(g, xy, cand, beam)
+        radiance = jax.vmap(lambda j, prim, c: shade(pid, j, prim, xy + c, g.n_layers))(
+            jnp.arange(g.n_layers), ids, centroids)
+        value = jnp.sum(jnp.where((areas > 0)[:, None], areas[:, None] * radiance, 0.0), axis=0) + rest * scene.background
+        return value, unresolved
+
+    def one_batch(pids):
+        pids = jnp.clip(pids, 0, n_pixels - 1)
+        if g.n_layers == 0:  # an empty scene
+            return jnp.broadcast_to(scene.background, (batch, 3)), jnp.zeros(batch), jnp.zeros(batch, jnp.int32)
+        cand = jax.vmap(lambda p: _candidates(g, pixel_xy(p)))(pids)
+        value, unresolved = jax.vmap(simple_pixel)(pids, cand)
+        # the edge pixels first, then resolved edge_batch at a time
+        n_edge = jnp.sum(~cand.simple)
+        order = jnp.argsort(cand.simple, stable=True)
+        step = beam.edge_batch
+
+        def edge_round(state):
+            r, value, unresolved = state
+            at = order[r * step + jnp.arange(step)]
+            real = r * step + jnp.arange(step) < n_edge
+            v, u = jax.vmap(edge_pixel)(pids[at], jax.tree.map(lambda a: a[at], cand))
+            value = value.at[at].set(jnp.where(real[:, None], v, value[at]))
+            unresolved = unresolved.at[at].set(jnp.where(real, u, unresolved[at]))
+            return r + 1, value, unresolved
+
+        _, value, unresolved = jax.lax.while_loop(lambda st: st[0] * step < n_edge, edge_round,
+                                                  (jnp.int32(0), value, unresolved))
+        unresolved = jnp.where(unsupported, 1.0, unresolved)
+        return value, jnp.minimum(unresolved, 1.0), jnp.minimum(cand.overlapping, g.n_layers)
+
+    values, unresolved, used = jax.lax.map(one_batch, pixel_ids.reshape(-1, batch))
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])
+    return flat(values), flat(unresolved), flat(used)
+
+
+def padded_pixel_ids(n_pixels: int, batch: int):
+    """Row-major ids 0 .. n_pixels - 1, padded with -1 to a multiple of `batch`."""
+    n = -(-n_pixels // batch) * batch
+    return jnp.where(jnp.arange(n) < n_pixels, jnp.arange(n, dtype=jnp.int32), -1)
+
+
+def render_beams(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(),
+                 beam: BeamOptions = BeamOptions()) -> BeamImage:
+    """The whole image with one beam per pixel (see `beam_pixels`; jit / vmap it).
+
+    `options` sets the shading of the visible surfaces (max_depth, min_throughput, light_samples,
+    glossy_samples, sampler); its spp and filter play no part (the pixel's box is integrated)."""
+    n_pixels = camera.width * camera.height
+    values, unresolved, used = beam_pixels(scene, camera, key, padded_pixel_ids(n_pixels, beam.batch), options, beam)
+    shape = lambda a: a[:n_pixels].reshape((camera.height, camera.width) + a.shape[1:])
+    return BeamImage(shape(values), shape(unresolved), shape(used))
+
+
+def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: RenderOptions):
+    """Refuse what beam tracing does not model, naming the setting (raises JaxrtError)."""
+    if camera.thin_lens:
+        raise JaxrtError("beam tracing renders through a pinhole: set the camera's aperture to 0 "
+                         "(depth of field needs lens samples; render with rays instead)")
+    if scene.features.has_motion:
+        raise JaxrtError("beam tracing renders static scenes: this scene has moving primitives "
+                         "(motion blur needs time samples; render with rays instead)")
+    if options.filter != "box":
+        raise JaxrtError(f"beam tracing integrates the pixel's box: RenderOptions.filter must be 'box', got {options.filter!r}")
+    if not scene.features.has_spheres:
+        return
+    try:  # concrete inputs only: under jit the pixels are marked unresolved instead
+        spheres = np.asarray(scene.spheres, np.float64)
+        rel = spheres[:, :3] - np.asarray(camera.position, np.float64)
+        forward = np.asarray(camera.basis()[0], np.float64)
+    except jax.errors.TracerArrayConversionError:
+        return
+    bad = np.nonzero(np.abs(rel @ forward) <= spheres[:, 3])[0]
+    if len(bad):
+        raise JaxrtError(f"beam tracing needs every sphere wholly in front of or behind the camera: sphere {int(bad[0])} "
+                         "crosses the camera's plane (or holds the camera)")
