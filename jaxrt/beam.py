@@ -550,3 +550,84 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
     if len(bad):
         raise JaxrtError(f"beam tracing needs every sphere wholly in front of or behind the camera: sphere {int(bad[0])} "
                          "crosses the camera's plane (or holds the camera)")
+
+
+@dataclass
+class BeamRender:
+    """What `render_beams_host` produced; a Ctrl-C keeps the finished batches (`complete` False)."""
+
+    image: np.ndarray  # (H, W, 3); pixels not rendered are 0
+    unresolved: np.ndarray  # (H, W)
+    done: np.ndarray  # (H, W) bool
+    compile_seconds: float
+    render_seconds: float
+    batches_done: int
+    batches_total: int
+    interrupted: bool
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.done.all())
+
+
+def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(),
+                      beam: BeamOptions = BeamOptions(), *, progress: bool = False, on_batch=None) -> BeamRender:
+    """`render_beams` batch by batch on the host: one compile (timed apart), a progress bar, and
+    Ctrl-C keeps the batches already done. `on_batch(done, total)` follows each batch."""
+    import time
+
+    check_beam_inputs(scene, camera, options)
+    n_pixels = camera.width * camera.height
+    ids = np.asarray(padded_pixel_ids(n_pixels, beam.batch)).reshape(-1, beam.batch)
+    t0 = time.perf_counter()
+    program = jax.jit(lambda a, cam, k, i: beam_pixels(a, cam, k, i, options, beam)).lower(
+        scene, camera, key, jnp.asarray(ids[0])).compile()
+    compile_seconds = time.perf_counter() - t0
+    image = np.zeros((n_pixels, 3), np.float32)
+    unresolved = np.zeros(n_pixels, np.float32)
+    done = np.zeros(n_pixels, bool)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ids), unit="batch", desc="beams", leave=False)
+    n_done, interrupted = 0, False
+    t1 = time.perf_counter()
+    try:
+        for batch_ids in ids:
+            values, unres, _ = program(scene, camera, key, jnp.asarray(batch_ids))
+            keep = batch_ids >= 0
+            image[batch_ids[keep]] = np.asarray(values)[keep]
+            unresolved[batch_ids[keep]] = np.asarray(unres)[keep]
+            done[batch_ids[keep]] = True
+            n_done += 1
+            if bar is not None:
+                bar.update(1)
+            if on_batch is not None:
+                on_batch(n_done, len(ids))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    shape = (camera.height, camera.width)
+    return BeamRender(image.reshape(shape + (3,)), unresolved.reshape(shape), done.reshape(shape), compile_seconds,
+                      time.perf_counter() - t1, n_done, len(ids), interrupted)
+
+
+def beam_options_from_args(items) -> BeamOptions:
+    """BeamOptions from ``NAME=VALUE`` strings (the CLI's --beam-option), naming a bad one."""
+    fields = {f: getattr(BeamOptions(), f) for f in BeamOptions.__dataclass_fields__}
+    values = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields:
+            raise JaxrtError(f"--beam-option {item!r}: expected NAME=VALUE with NAME one of {', '.join(fields)}")
+        try:
+            values[name] = int(text)
+        except ValueError:
+            raise JaxrtError(f"--beam-option {name}: expected an integer, got {text!r}") from None
+    try:
+        return BeamOptions(**values)
+    except ValueError as e:
+        raise JaxrtError(f"--beam-option: {e}") from None

@@ -31,6 +31,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--beams", action="store_true", help="primary visibility by beam tracing: one beam per pixel "
+                   "with analytic coverage of spheres and planar primitives (pinhole, static scene, box filter; "
+                   "--spp does not apply); the EXR gains a beam_unresolved channel")
+    r.add_argument("--beam-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="with --beams: layers, pieces, vertices, sphere_vertices, batch or edge_batch (see README)")
     w = sub.add_parser("sweep", help="render variants of a scene from one compiled program: one EXR per variant "
                        "and a contact sheet")
     w.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
@@ -205,6 +210,8 @@ def _render(args) -> int:
         record = read_manifest(args.manifest)
         scene = scene_from_manifest(args.manifest, record)
         args.scene, args.seed, args.width, args.height = record["scene"], record["seed"], record["width"], record["height"]
+        if record.get("primary") == "beams":
+            args.beams, args.beam_option = True, [f"{k}={v}" for k, v in record["beam_options"].items()]
         mismatch = version_mismatch(record)
         if mismatch:
             print(f"jaxrt: warning: {args.manifest}: versions differ ({mismatch}); the image may differ in the last bits",
@@ -216,6 +223,10 @@ def _render(args) -> int:
     options, adaptive = jaxrt.options_from_settings(scene.render)
     cam = compiled.camera
     key = jax.random.key(args.seed)
+    if args.beams:
+        return _render_beams(args, scene, compiled, options, adaptive, key, out, png)
+    if args.beam_option:
+        raise JaxrtError("--beam-option: only with --beams")
     result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress,
                                 devices=args.devices or "all")
     attributes = {
@@ -252,6 +263,48 @@ def _render(args) -> int:
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
+    return 0
+
+
+def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> int:
+    import dataclasses
+
+    import numpy as np
+
+    import jaxrt
+    from jaxrt.beam import beam_options_from_args, render_beams_host
+    from jaxrt.errors import JaxrtError
+    from jaxrt.manifest import make_manifest, write_manifest
+
+    if adaptive is not None:
+        raise JaxrtError("--beams: adaptive sampling does not apply to one beam per pixel (set adaptive_error to 0)")
+    beam = beam_options_from_args(args.beam_option)
+    cam = compiled.camera
+    result = render_beams_host(compiled.arrays, cam, key, options, beam, progress=not args.no_progress)
+    attributes = {"jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
+                  "jaxrt_primary": "beams", "jaxrt_partial": int(not result.complete),
+                  "jaxrt_batches_done": f"{result.batches_done}/{result.batches_total}"}
+    jaxrt.write_exr(out, result.image, extra_channels={"beam_unresolved": result.unresolved}, attributes=attributes)
+    if png:
+        jaxrt.write_png(png, result.image, args.exposure)
+    manifest_path = os.path.splitext(out)[0] + ".json"
+    write_manifest(manifest_path, make_manifest(
+        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
+        outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
+        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
+               "render_seconds": result.render_seconds},
+        extra={"primary": "beams", "beam_options": dataclasses.asdict(beam), "complete": result.complete,
+               "batches_done": f"{result.batches_done}/{result.batches_total}",
+               "unresolved_area": float(result.unresolved.sum())}))
+    written = out + (f", {png}" if png else "") + f" and {manifest_path}"
+    if result.interrupted:
+        print(f"jaxrt: interrupted after {result.batches_done}/{result.batches_total} batches; "
+              f"wrote the finished batches to {written} (marked partial)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finite = bool(np.isfinite(result.image).all())
+    unresolved = float(result.unresolved.sum())
+    print(f"{cam.width}x{cam.height}, beams: compile {result.compile_seconds:.2f} s, render {result.render_seconds:.2f} s, "
+          f"unresolved area {unresolved:.3g} px -> {written}" + ("" if finite else "  WARNING: the image has non-finite pixels"))
     return 0
 
 
