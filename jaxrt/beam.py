@@ -10,21 +10,27 @@ A pixel's beam is the pyramid from the pinhole through the pixel's square. Insid
   coverage of the pixel is computed on a convex polygon that follows the ellipse where the pixel
   is: `sphere_vertices` points on the arc the pixel subtends, placed at the radius that makes each
   chord's area equal its arc's (the pixel-sized error is second order in the arc's angle).
-* Visibility inside the pixel is resolved exactly for polygons (Catmull's 1978 area-sampling
-  hidden-surface algorithm, per pixel). The pixel's still uncovered part is kept as up to
-  `pieces` convex polygons. The `layers` nearest primitives that overlap the pixel (by depth at
-  the centroid of their coverage) are taken nearest first: each takes the part of every piece it
-  covers and leaves the rest, split into convex pieces. So two triangles that share an edge (a
-  quad's diagonal, the corner of two walls) cover the pixel exactly once; coverage used as alpha
-  (Amanatides' cone tracing) would let the background through such edges.
+* Visibility inside the pixel is resolved exactly for polygons, with no depth sort. 1/depth of a
+  plane is affine on the film, so the part of the film where plane Y is in front of plane X is a
+  half-plane. Primitive X is seen where it covers the pixel minus, for every other candidate Y,
+  the convex set "Y's region and that half-plane" (kept as up to `pieces` convex polygons).
+  So the depth order may change inside a pixel: a panel standing on a floor that runs on behind
+  it, primitives that cross. Two triangles that share an edge (a quad's diagonal, the corner of
+  two walls) cover the pixel exactly once; coverage used as alpha (Amanatides' cone tracing)
+  would let the background through such edges. Spheres take part with their tangent plane at
+  the centroid of their coverage: right wherever a sphere is wholly in front of or behind the
+  other primitive within the pixel.
+* Most pixels need none of that: one primitive covers them and is in front of every other's
+  plane at all four corners (then across the whole square). Those are shaded once at their
+  center; the others (edges) are gathered and resolved in vectorized rounds.
 
 The pixel is ``sum_j A_j L_j + A_rest * background``: A_j is primitive j's visible area (the box
 filter's weight) and L_j the radiance the integrator computes on primitive j along the ray
 through the centroid of its visible part (lights, shadows, mirrors, glass as for any camera ray).
 That is the box-filtered pixel exactly where each visible part's radiance is affine in the film
 point. What is not resolved: radiance that is not affine across a visible part (a shadow edge or
-a texture inside it, a highlight), primitives whose depth order changes inside a pixel (they
-intersect there), more than `layers` primitives in one pixel or more than `pieces` pieces. The
+a texture inside it, a highlight), a sphere's curved depth against a plane that cuts it inside
+a pixel, more than `layers` primitives in one pixel or more than `pieces` pieces. The
 last two are measured: `BeamImage.unresolved` is the area per pixel they may have got wrong.
 
 Primary visibility only: a pinhole camera (no lens samples), static scenes (no shutter time), box
@@ -59,9 +65,9 @@ _CORNERS = ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))  # the pixel's s
 class BeamOptions:
     """How a pixel's beam is resolved.
 
-    * layers: nearest primitives taken per pixel; a pixel that more overlap gets the rest's
-      uncovered area counted as unresolved.
-    * pieces: convex pieces the pixel's uncovered part is kept in; splitting beyond it drops the
+    * layers: candidates per pixel (those that overlap it, nearest at its center first); a pixel
+      that more overlap gets its uncovered area counted as unresolved.
+    * pieces: convex pieces a candidate's visible part is kept in; splitting beyond it drops the
       smallest (counted as unresolved).
     * vertices: most vertices of a piece (a pixel square cut by a few edges needs 4 + one per cut).
     * sphere_vertices: points on a sphere's arc per pixel.
@@ -222,6 +228,7 @@ class _Spheres(NamedTuple):
     center: jax.Array  # (S, 2) film-space center of the image ellipse
     chol: jax.Array  # (S, 3): l11, l21, l22 of the ellipse matrix A = L L^T, |L^T (x - center)| <= 1
     rel: jax.Array  # (S, 3) sphere center relative to the pinhole
+    radius: jax.Array  # (S,)
     k: jax.Array  # (S,) |rel|^2 - r^2
     visible: jax.Array  # (S,) wholly in front of the camera plane
     unsupported: jax.Array  # (S,) the camera is inside or the sphere crosses the camera plane
@@ -249,7 +256,7 @@ def _spheres(view: _View, spheres) -> _Spheres:
     l21 = a[:, 1, 0] / l11
     l22 = jnp.sqrt(jnp.where(visible, jnp.maximum(a[:, 1, 1] - l21 * l21, 1e-30), 1.0))
     unsupported = (k <= 0) | (jnp.abs(depth_c) <= radius)
-    return _Spheres(center, jnp.stack([l11, l21, l22], axis=1), rel, k, visible, unsupported)
+    return _Spheres(center, jnp.stack([l11, l21, l22], axis=1), rel, radius, k, visible, unsupported)
 
 
 def _sphere_polygon(center_local, chol, n: int):
@@ -319,31 +326,48 @@ def _sphere_planes(g: _Geometry, centers, chols, visible, xy, n_vertices: int):
     return jnp.where(visible[:, None, None], planes, jnp.array(_OUTSIDE)[None, None, :])
 
 
-def _coverage(planes, cap: int):
-    poly, n, _ = _clip_all(_square(cap), jnp.int32(4), planes)
-    return polygon_area_centroid(poly, n)
-
-
 class _Candidates(NamedTuple):
-    order: jax.Array  # (K,) global ids of the nearest primitives that may overlap the pixel, nearest first
+    order: jax.Array  # (K,) global ids of the nearest primitives that may overlap the pixel (depth at its center)
     active: jax.Array  # (K,) the slot holds one
     overlapping: jax.Array  # primitives that may overlap the pixel
-    simple: jax.Array  # none overlaps, or the nearest covers the whole pixel
+    simple: jax.Array  # none overlaps, or one covers it wholly and is in front of every other that overlaps
+    front: jax.Array  # that one (-1 if none)
+
+
+def _inverse_depth_rows(g: _Geometry, ids, directions):
+    """Each primitive's plane as inverse depth, ``1 / depth = dot(u, d)`` for a direction d
+    (view-axis component 1): exact for a triangle (affine on the film), a sphere's tangent plane
+    where directions[i] meets it (or passes closest)."""
+    u = None
+    if g.tri is not None:
+        k = jnp.clip(ids, 0, g.n_tri - 1)
+        det = g.tri.det[k]
+        u = g.tri.depth_normal[k] / jnp.where(det != 0, det, 1.0)[:, None]
+    if g.sph is not None:
+        k = jnp.clip(ids - g.n_tri, 0, g.sph.center.shape[0] - 1)
+        rel = g.sph.rel[k]
+        t = jax.vmap(_sphere_depth)(rel, g.sph.k[k], directions)
+        p = t[:, None] * directions
+        n = p - rel  # outward normal (unnormalized); the tangent plane is dot(n, q) = dot(n, p)
+        np_ = jnp.sum(n * p, axis=1)
+        u_s = n / jnp.where(np_ != 0, np_, 1.0)[:, None]
+        u = u_s if u is None else jnp.where((ids >= g.n_tri)[:, None], u_s, u)
+    return u
 
 
 def _candidates(g: _Geometry, xy) -> _Candidates:
-    """Which primitives may overlap the pixel, and whether the nearest covers it wholly, from tests
-    at the pixel's corners and depths at its center: no clipping, so every pixel can afford it."""
+    """Which primitives may overlap the pixel, and whether one covers it wholly in front of all
+    the others, from tests at the pixel's corners: no clipping, so every pixel can afford it."""
     corners = jnp.array(_CORNERS, jnp.float32)
-    centre_dir = g.view.origin_dir + xy[0] * g.view.du + xy[1] * g.view.dv
-    overlaps, covers, depths = [], [], []
+    view = g.view
+    centre_dir = view.origin_dir + xy[0] * view.du + xy[1] * view.dv
+    corner_dirs = centre_dir[None, :] + corners[:, 0:1] * view.du[None, :] + corners[:, 1:2] * view.dv[None, :]
+    overlaps, covers = [], []
     if g.tri is not None:
         planes = _triangle_planes(g, g.tri.planes, xy)[:, :3]  # (T, 3, 3)
         f = planes[:, :, None, 0] * corners[None, None, :, 0] + planes[:, :, None, 1] * corners[None, None, :, 1] + planes[:, :, None, 2]
         overlaps.append(~jnp.any(jnp.all(f < 0, axis=2), axis=1))  # no edge has every corner outside
         covers.append(jnp.all(f >= 0, axis=(1, 2)))
-        w = jnp.sum(g.tri.depth_normal * centre_dir[None, :], axis=1) / jnp.where(g.tri.det != 0, g.tri.det, 1.0)
-        depths.append(jnp.where(w > 0, 1.0 / jnp.where(w > 0, w, 1.0), jnp.inf))  # 1/depth is affine on the film
     if g.sph is not None:
         s = g.sph
         l11, l21, l22 = s.chol[:, 0:1], s.chol[:, 1:2], s.chol[:, 2:3]
@@ -351,14 +375,27 @@ def _candidates(g: _Geometry, xy) -> _Candidates:
         w = jnp.stack([l11 * rel[..., 0] + l21 * rel[..., 1], l22 * rel[..., 1]], axis=-1)  # the ellipse as a unit circle
         covers.append(s.visible & jnp.all(jnp.sum(w * w, axis=-1) <= 1.0, axis=1))
         overlaps.append(s.visible & (jax.vmap(_distance_to_quad)(w) <= 1.0))
-        depths.append(jax.vmap(lambda r, k: _sphere_depth(r, k, centre_dir))(s.rel, s.k))
-    overlap, cover, depth = (jnp.concatenate(x) for x in (overlaps, covers, depths))
-    # overlapping primitives first, nearest first (an extrapolated depth may be inf: it still counts)
-    rank = jnp.where(overlap, jnp.minimum(depth, jnp.finfo(jnp.float32).max), jnp.inf)
+    overlap, cover = jnp.concatenate(overlaps), jnp.concatenate(covers)
+    n_prims = overlap.shape[0]
+    ids = jnp.arange(n_prims)
+    inv_depth = _inverse_depth_rows(g, ids, jnp.broadcast_to(centre_dir, (n_prims, 3))) @ corner_dirs.T  # (P, 4)
+    centre_inv = jnp.mean(inv_depth, axis=1)  # affine: the mean of the corners is the center
+    # the candidates to resolve: the overlapping ones nearest at the center
+    rank = jnp.where(overlap, -centre_inv, jnp.inf)
     neg_rank, order = jax.lax.top_k(-rank, g.n_layers)
     active = jnp.isfinite(neg_rank)
-    simple = ~active[0] | cover[order[0]]
-    return _Candidates(order, active, jnp.sum(overlap), simple)
+    # the whole pixel is one primitive's if it covers it and is in front of every other's plane at
+    # all four corners (inverse depth is affine, so then across the whole square)
+    front_score = jnp.where(cover, jnp.min(inv_depth, axis=1), -jnp.inf)
+    front = jnp.argmax(front_score)
+    nearest = inv_depth  # a triangle's plane; for a sphere, its nearest point's depth (center depth - radius)
+    if g.sph is not None:
+        sph_near = 1.0 / jnp.maximum(g.sph.rel @ view.forward - g.sph.radius, 1e-30)
+        nearest = nearest.at[g.n_tri:].set(jnp.broadcast_to(sph_near[:, None], (sph_near.shape[0], 4)))
+    ahead = jnp.all(inv_depth[front][None, :] > nearest, axis=1) | (ids == front) | ~overlap
+    any_overlap = jnp.any(overlap)
+    simple = ~any_overlap | (cover[front] & jnp.all(ahead))
+    return _Candidates(order, active, jnp.sum(overlap), simple, jnp.where(any_overlap & cover[front], front, -1))
 
 
 def _distance_to_quad(quad):
@@ -380,55 +417,68 @@ def _region_planes(g: _Geometry, ids, xy, beam: BeamOptions):
     return planes
 
 
-def _depths(g: _Geometry, ids, directions):
-    """Depth along the view axis where each direction (view-axis component 1) meets primitive ids[i]."""
-    depth = None
-    if g.tri is not None:
-        k = jnp.clip(ids, 0, g.n_tri - 1)
-        w = jnp.sum(g.tri.depth_normal[k] * directions, axis=1)
-        depth = g.tri.det[k] / jnp.where(w != 0, w, 1.0)
-    if g.sph is not None:
-        k = jnp.clip(ids - g.n_tri, 0, g.sph.center.shape[0] - 1)
-        sph_depth = jax.vmap(_sphere_depth)(g.sph.rel[k], g.sph.k[k], directions)
-        depth = sph_depth if depth is None else jnp.where(ids >= g.n_tri, sph_depth, depth)
-    return depth
+def _subtract(pieces, counts, planes, on, n_keep: int):
+    """Pieces minus the convex region `planes` (where `on`): (pieces, counts, area dropped)."""
+    cap = pieces.shape[1]
+    areas_of = jax.vmap(lambda p, n: polygon_area_centroid(p, n)[0])
+    _, _, outside, n_out, ovf = jax.vmap(lambda p, n: split_polygon(p, n, planes))(pieces, counts)
+    outside, n_out = outside.reshape(-1, cap, 2), n_out.reshape(-1)
+    a_out = areas_of(outside, n_out)
+    kept_area, kept = jax.lax.top_k(a_out, n_keep)  # the largest pieces stay; the rest is lost
+    lost = jnp.sum(a_out) - jnp.sum(kept_area) + jnp.sum(jnp.where(ovf, areas_of(pieces, counts), 0.0))
+    new_counts = jnp.where(kept_area > 0, n_out[kept], 0)
+    return jnp.where(on, outside[kept], pieces), jnp.where(on, new_counts, counts), jnp.where(on, lost, 0.0)
 
 
 def _resolve(g: _Geometry, xy, cand: _Candidates, beam: BeamOptions):
-    """Exact visibility of the candidates inside the pixel. Returns their global ids, nearest first
-    by depth at the centroid of their coverage; their visible areas (K,) and the pixel-local
-    centroids (K, 2) of their visible parts; the uncovered area; the unresolved area."""
-    cap = beam.vertices
-    planes = _region_planes(g, cand.order, xy, beam)
-    area, centroid = jax.vmap(lambda pl: _coverage(pl, cap))(planes)
+    """Exact visibility of the candidates inside the pixel, for planar primitives: primitive X is
+    seen where it covers the pixel minus, for every other Y, the part of Y's region where Y's plane
+    is in front of X's (inverse depth is affine on the film, so that part is convex: Y's region
+    and one half-plane). Depth order may change inside the pixel (a panel standing on a floor,
+    primitives that cross), and there is no sort. Spheres enter with their tangent plane where the
+    centroid of their coverage looks. Returns the candidates' visible areas (K,), the pixel-local
+    centroids (K, 2) of their visible parts, the uncovered area and the unresolved area."""
+    cap, n_keep = beam.vertices, beam.pieces
     view = g.view
-    directions = view.origin_dir[None, :] + (xy[0] + centroid[:, 0:1]) * view.du[None, :] + (xy[1] + centroid[:, 1:2]) * view.dv[None, :]
+    ids = cand.order
+    planes = _region_planes(g, ids, xy, beam)
+    covered, n_covered, _ = jax.vmap(lambda pl: _clip_all(_square(cap), jnp.int32(4), pl))(planes)
+    area, centroid = jax.vmap(polygon_area_centroid)(covered, n_covered)
     on = cand.active & (area > 0)
-    sort = jnp.argsort(jnp.where(on, _depths(g, cand.order, directions), jnp.inf))
-    ids, planes, on = cand.order[sort], planes[sort], on[sort]
-    square = _square(cap)
-    pieces = jnp.zeros((beam.pieces, cap, 2), jnp.float32).at[0].set(square)
-    counts = jnp.zeros(beam.pieces, jnp.int32).at[0].set(4)
-    areas_of = jax.vmap(lambda p, n: polygon_area_centroid(p, n)[0])
+    local_dir = lambda c: view.origin_dir[None, :] + (xy[0] + c[:, 0:1]) * view.du[None, :] + (xy[1] + c[:, 1:2]) * view.dv[None, :]
+    u = _inverse_depth_rows(g, ids, local_dir(centroid))  # (K, 3)
+    centre_dir = view.origin_dir + xy[0] * view.du + xy[1] * view.dv
+    n_slots = ids.shape[0]
+    # the ordered pairs (x, y), x != y, by max(x, y): the first n (n - 1) are those of the first n
+    # slots, so the loop runs only over the pairs of the candidates there are (active come first)
+    pairs = jnp.array(sorted(((x, y) for x in range(n_slots) for y in range(n_slots) if x != y), key=lambda q: max(q)),
+                      jnp.int32).reshape(-1, 2)
+    n_on = jnp.sum(on.astype(jnp.int32))
+    pieces = jnp.zeros((n_slots, n_keep, cap, 2), jnp.float32).at[:, 0].set(covered)
+    counts = jnp.zeros((n_slots, n_keep), jnp.int32).at[:, 0].set(n_covered)
 
-    def layer(carry, item):
-        pieces, counts, lost = carry
-        prim_planes, on = item
-        inside, n_in, outside, n_out, ovf = jax.vmap(lambda p, n: split_polygon(p, n, prim_planes))(pieces, counts)
-        a_in, c_in = jax.vmap(polygon_area_centroid)(inside, n_in)
-        area = jnp.sum(a_in)
-        centroid = jnp.sum(a_in[:, None] * c_in, axis=0) / jnp.where(area > 0, area, 1.0)
-        outside, n_out = outside.reshape(-1, cap, 2), n_out.reshape(-1)
-        a_out = areas_of(outside, n_out)
-        kept_area, kept = jax.lax.top_k(a_out, beam.pieces)  # the largest pieces stay; the rest is lost
-        lost_here = jnp.sum(a_out) - jnp.sum(kept_area) + jnp.sum(jnp.where(ovf, areas_of(pieces, counts), 0.0))
-        new_counts = jnp.where(kept_area > 0, n_out[kept], 0)
-        carry = (jnp.where(on, outside[kept], pieces), jnp.where(on, new_counts, counts), lost + jnp.where(on, lost_here, 0.0))
-        return carry, (jnp.where(on, area, 0.0), centroid)
+    def minus(state):
+        p, pieces, counts, lost = state
+        x, y = pairs[p, 0], pairs[p, 1]
+        v = u[y] - u[x]  # Y is in front of X where dot(v, d) > 0
+        plane = jnp.stack([jnp.dot(v, view.du), jnp.dot(v, view.dv), jnp.dot(v, centre_dir)])
+        norm = jnp.hypot(plane[0], plane[1])
+        tie = jnp.array([0.0, 0.0, 1.0]) * jnp.where(y < x, 1.0, -1.0)  # coplanar: the lower slot in front
+        plane = jnp.where(norm > 0, plane / jnp.where(norm > 0, norm, 1.0), jnp.where(plane[2] != 0, plane, tie))
+        region = jnp.concatenate([planes[y], plane[None, :]])
+        new_pieces, new_counts, dropped = _subtract(pieces[x], counts[x], region, on[x] & on[y], n_keep)
+        return p + 1, pieces.at[x].set(new_pieces), counts.at[x].set(new_counts), lost.at[x].add(dropped)
 
-    (pieces, counts, lost), (areas, centroids) = jax.lax.scan(layer, (pieces, counts, jnp.float32(0.0)), (planes, on))
-    rest = jnp.sum(areas_of(pieces, counts))
-    unresolved = lost + jnp.where(cand.overlapping > g.n_layers, rest, 0.0)
+    state = (jnp.int32(0), pieces, counts, jnp.zeros(n_slots, jnp.float32))
+    if n_slots > 1:
+        _, pieces, counts, lost = jax.lax.while_loop(lambda st: st[0] < n_on * (n_on - 1), minus, state)
+    else:
+        lost = state[3]
+    a, c = jax.vmap(jax.vmap(polygon_area_centroid))(pieces, counts)
+    areas = jnp.where(on, jnp.sum(a, axis=1), 0.0)
+    centroids = jnp.sum(a[..., None] * c, axis=1) / jnp.where(areas > 0, areas, 1.0)[:, None]
+    rest = jnp.maximum(1.0 - jnp.sum(areas) - jnp.sum(lost), 0.0)
+    unresolved = jnp.sum(lost) + jnp.where(cand.overlapping > g.n_layers, rest, 0.0)
     return ids, areas, centroids, rest, jnp.maximum(unresolved, 0.0)
 
 
@@ -468,9 +518,9 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
     def pixel_xy(pid):
         return jnp.stack([(pid % width).astype(jnp.float32) + 0.5, (pid // width).astype(jnp.float32) + 0.5])
 
-    def simple_pixel(pid, cand: _Candidates):  # wholly covered by its nearest primitive, or by none
-        radiance = shade(pid, 0, cand.order[0], pixel_xy(pid), 1)
-        return jnp.where(cand.active[0], radiance, scene.background), jnp.float32(0.0)
+    def simple_pixel(pid, cand: _Candidates):  # wholly covered by a primitive in front of all others, or by none
+        radiance = shade(pid, 0, cand.front, pixel_xy(pid), 1)
+        return jnp.where(cand.front >= 0, radiance, scene.background), jnp.float32(0.0)
 
     def edge_pixel(pid, cand: _Candidates):
         xy = pixel_xy(pid)
@@ -488,7 +538,9 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
         value, unresolved = jax.vmap(simple_pixel)(pids, cand)
         # the edge pixels first, then resolved edge_batch at a time
         n_edge = jnp.sum(~cand.simple)
-        order = jnp.argsort(cand.simple, stable=True)
+        # edge pixels first, grouped by their number of candidates (a round loops over the pairs of its most)
+        n_active = jnp.sum(cand.active.astype(jnp.int32), axis=1)
+        order = jnp.argsort(jnp.where(cand.simple, g.n_layers + 1, n_active), stable=True)
         step = beam.edge_batch
 
         def edge_round(state):

@@ -88,6 +88,19 @@ def test_shared_edges_are_covered_once():
     np.testing.assert_array_equal(np.asarray(values)[:n][::-1].reshape(img.shape), img)
 
 
+def test_a_panel_standing_on_a_floor_is_resolved_where_their_depth_order_flips():
+    # The floor runs on behind the panel, so along the panel's base the floor is nearer below the
+    # line and the panel above it, inside one pixel: no depth order of the two is right there.
+    floor = jaxrt.Quad(corner=(-6.0, -1.0, 3.0), edge_u=(12.0, 0.0, 0.0), edge_v=(0.0, 0.0, -12.0), material="a")
+    panel = jaxrt.Quad(corner=(-0.9, -1.0, -0.4), edge_u=(1.6, 0.0, 0.7), edge_v=(0.05, 1.2, 0.0), material="b")
+    c = jaxrt.compile_scene(_emissive_scene((floor, panel), position=(0.3, 0.6, 4.0), fov=40.0))
+    truth = coverage_image(c.camera, [(lambda xs: polygon_columns(c.camera, _quad_corners(panel), xs), (0.2, 1.0, 0.3)),
+                                      (lambda xs: polygon_columns(c.camera, _quad_corners(floor), xs), (1.0, 0.5, 0.25))])
+    r = _render(c.arrays, c.camera, jax.random.key(0), DIRECT, BeamOptions())
+    err = np.abs(np.asarray(r.image) - truth).max(axis=-1)
+    assert err.max() < 1e-4, err.max()
+
+
 def test_a_floor_reaching_behind_the_camera_and_shading_match_supersampling():
     # The floor's triangles have vertices behind the camera (homogeneous edge functions need no
     # clipping); diffuse shading from a point light; a mirror sphere shades through the integrator.
@@ -112,13 +125,13 @@ def test_a_floor_reaching_behind_the_camera_and_shading_match_supersampling():
 
 
 def test_more_primitives_than_layers_is_reported_unresolved():
-    # four overlapping quads (eight triangles): one layer cannot resolve their edges; 8 layers and 16 pieces can
+    # four overlapping quads (eight triangles): one layer cannot resolve their edges; 8 layers and 32 pieces can
     quads = tuple(jaxrt.Quad(corner=(-0.5 + 0.01 * i, -0.5, 0.1 * i), edge_u=(1.0, 0.0, 0.0), edge_v=(0.0, 1.0, 0.0),
                              material="abc"[i % 3]) for i in range(4))
     c = jaxrt.compile_scene(_emissive_scene(quads, width=16, height=12))
     r = _render(c.arrays, c.camera, jax.random.key(0), DIRECT, BeamOptions(layers=1))
     assert float(np.asarray(r.unresolved).max()) > 0.1
-    full = _render(c.arrays, c.camera, jax.random.key(0), DIRECT, BeamOptions(layers=8, pieces=16))
+    full = _render(c.arrays, c.camera, jax.random.key(0), DIRECT, BeamOptions(layers=8, pieces=32))
     assert float(np.asarray(full.unresolved).max()) < 1e-6
 
 
@@ -136,3 +149,44 @@ def test_beam_refusals_name_the_setting():
         BeamOptions(pieces=0)
     with pytest.raises(ValueError, match="multiple of edge_batch"):
         BeamOptions(batch=100, edge_batch=64)
+
+
+def test_cli_beams_writes_outputs_replays_its_manifest_and_keeps_finished_batches(tmp_path, monkeypatch, capsys):
+    import os
+
+    import jaxrt.beam
+    import jaxrt.cli
+
+    scene = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "beams.toml")
+    size = ["--width", "32", "--height", "24", "--no-progress"]
+    out = tmp_path / "b.exr"
+    assert jaxrt.cli.main(["render", scene, "--beams", "--beam-option", "batch=256", "-o", str(out)] + size) == 0
+    image, header = jaxrt.read_exr(str(out))
+    assert header["jaxrt_primary"] == "beams" and header["jaxrt_partial"] == "0"
+    assert "beam_unresolved" in header["channels_data"] and np.isfinite(image).all() and image.max() > 0
+    again = tmp_path / "again.exr"
+    assert jaxrt.cli.main(["render", "--manifest", str(tmp_path / "b.json"), "-o", str(again), "--no-progress"]) == 0
+    np.testing.assert_array_equal(jaxrt.read_exr(str(again))[0], image)
+
+    real = jaxrt.beam.render_beams_host
+
+    def interrupted(*args, **kw):
+        def stop(done, total):
+            if done == 1:
+                raise KeyboardInterrupt
+        return real(*args, **kw, on_batch=stop)
+
+    monkeypatch.setattr(jaxrt.beam, "render_beams_host", interrupted)
+    part = tmp_path / "part.exr"
+    assert jaxrt.cli.main(["render", scene, "--beams", "--beam-option", "batch=256", "-o", str(part)] + size) == 130
+    partial, header = jaxrt.read_exr(str(part))
+    assert header["jaxrt_partial"] == "1" and header["jaxrt_batches_done"] == "1/3"
+    flat, whole = partial.reshape(-1, 3), image.reshape(-1, 3)
+    np.testing.assert_array_equal(flat[:256], whole[:256])  # the first batch: the first 256 pixels, row-major
+    assert (flat[256:] == 0).all()
+    assert "interrupted" in capsys.readouterr().err
+    for bad, says in ((["--beam-option", "pieces=0"], "pieces"), (["--beam-option", "wings=2"], "NAME=VALUE"),
+                      (["--aperture", "0.1"], "aperture")):
+        assert jaxrt.cli.main(["render", scene, "--beams", "-o", str(tmp_path / "x.exr")] + size + bad) == 2
+        assert says in capsys.readouterr().err
+    assert not (tmp_path / "x.exr").exists()
