@@ -89,6 +89,7 @@ BENCH_STUDIES = {
     "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
+    "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
 }
 
 

@@ -111,7 +111,7 @@ def test_phong_lobe_matches_its_pdf(key, exponent):
 
 @partial(jax.jit, static_argnums=(0, 2, 3))
 def _points_jit(sampler, key, size, pixels, n, dim):
-    f = lambda p, i: sample_2d(sampler, key, p, i, n, dim)
+    f = lambda p, i: sample_2d(sampler, key, p, jnp.minimum(i, n - 1), n, dim)  # indices past n are cut off below
     return jax.vmap(lambda p: jax.vmap(lambda i: f(p, i))(jnp.arange(size, dtype=jnp.uint32)))(jnp.arange(pixels))
 
 
@@ -190,3 +190,14 @@ def test_error_falls_as_n_to_the_minus_half_for_independent_and_faster_for_the_o
     assert -0.6 < slopes["independent"] < -0.4, slopes
     assert slopes["stratified"] < -1.0, slopes
     assert slopes["sobol"] < -1.2, slopes
+
+
+@pytest.mark.parametrize("n", [2, 3, 7, 12, 32, 45, 128, 2048])
+def test_stratified_is_unbiased_for_any_point_count(key, n):
+    # A corner of the square: an m x n grid with m * n > N would leave its last row's cells empty
+    # for every key (32 points on 5 x 7 cells never reached x > 0.4, y > 6/7), a bias no seed averages out.
+    pts = _points("stratified", key, n, pixels=max(64, 16384 // n))
+    estimates = np.mean((pts[..., 0] >= 0.5) & (pts[..., 1] >= 0.9), axis=1)
+    assert abs(estimates.mean() - 0.05) < 4 * estimates.std() / np.sqrt(len(estimates)) + 1e-3, estimates.mean()
+    for p in pts[:4]:  # and one point in each 1/N of both axes
+        assert len(set((p[:, 0] * n).astype(int))) == n and len(set((p[:, 1] * n).astype(int))) == n

@@ -2,7 +2,8 @@
 
 * ``independent``: every number hashed from its own (pixel, point, dimension) (`keys.point_bits`). Error ~ N^-1/2.
 * ``stratified``: multi-jittered sampling (Chiu, Shirley & Wang 1994) of the ``n_points`` points of
-  a dimension: an m x n grid of strata (m = floor(sqrt(N)), n = ceil(N / m)) that is also
+  a dimension: an m x n grid of strata (m the largest divisor of N not above sqrt(N), n = N / m,
+  so every cell holds one point; a prime N is 1 x N, still one point per 1/N of each axis) that is also
   stratified in each 1D projection, with per-pixel, per-dimension random permutations of the point
   index (Kensler's hashed permutations). Each column and row is shuffled independently: Kensler's
   correlated variant (one shuffle for all) was measured here to converge as N^-0.75 on a smooth
@@ -17,6 +18,7 @@ points the pixel uses in that dimension (spp for camera decisions; spp x branchi
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxrt.sampling import hashing as h
@@ -48,7 +50,10 @@ def multi_jittered(s, count, seed):
     count = jnp.maximum(jnp.asarray(count, jnp.uint32), jnp.uint32(1))
     m = jnp.maximum(jnp.floor(jnp.sqrt(count.astype(jnp.float32))).astype(jnp.uint32), jnp.uint32(1))
     m = jnp.where(m * m > count, m - 1, m)  # guard sqrt rounding
-    n = (count + m - 1) // m
+    # m x n must be exactly count: with m * n > count the last row's cells would stay empty for
+    # every key and the rest carry their weight (measured: 32 and 2048 points biased)
+    m = jax.lax.while_loop(lambda m: count % m != 0, lambda m: m - 1, m)
+    n = count // m
     s = h.permute(s, count, h.combine(seed, 1))
     sx = h.permute(s % m, m, h.combine(h.combine(seed, 2), s // m))  # a shuffle per row
     sy = h.permute(s // m, n, h.combine(h.combine(seed, 3), s % m))  # and per column
