@@ -49,7 +49,7 @@ COUNTS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 SEEDS = 4
 REPEATS = 2
 REFERENCE_SPP = 2048
-BEAMS = {"beam": BeamOptions(), "beam fine": BeamOptions(sphere_vertices=8, pieces=8)}
+BEAMS = {"beam": BeamOptions(), "beam fine": BeamOptions(sphere_vertices=8, pieces=8, vertices=16)}
 
 
 def lit(scene, lighting: str):
@@ -74,6 +74,8 @@ def run_lighting(lighting: str, record: dict, images: dict):
     refs = [ref_renderer.render(jax.random.key(10_000 + i), REFERENCE_SPP)[0].astype(np.float64) for i in range(2)]
     ref = 0.5 * (refs[0] + refs[1])
     out["reference_seconds"] = time.perf_counter() - t0
+    # the stratified program is compiled here (the runs below reuse it and record 0)
+    out["reference_compile_seconds"] = ref_renderer.compile_seconds
     out["reference_error"] = errors(refs[0], refs[1])[0] / 2  # the RMSE of the mean of two
     print(f"{lighting}: reference {out['reference_seconds']:.0f} s, its error ~{out['reference_error']:.2e}", flush=True)
     for sampler in SAMPLERS:

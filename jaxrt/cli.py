@@ -235,26 +235,13 @@ def _render(args) -> int:
         "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_partial": int(not result.complete),
         "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}", "jaxrt_adaptive_rounds": result.rounds,
     }
-    jaxrt.write_exr(out, result.image, extra_channels=result.exr_channels(), attributes=attributes)
-    if png:
-        jaxrt.write_png(png, result.image, args.exposure)
-    from jaxrt.manifest import make_manifest, write_manifest
-
-    manifest_path = os.path.splitext(out)[0] + ".json"
-    write_manifest(manifest_path, make_manifest(
-        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
-        outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
-        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
-               "render_seconds": result.render_seconds},
-        extra={"accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
-               "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())}))
+    written = _write_outputs(args, scene, compiled, out, png, result, result.exr_channels(), attributes, {
+        "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
+        "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())})
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
-    written = out + (f", {png}" if png else "") + f" and {manifest_path}"
     if result.interrupted:
-        print(f"jaxrt: interrupted after {result.tiles_done}/{result.tiles_total} batches; "
-              f"wrote the finished batches to {written} (marked partial)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(result.tiles_done, result.tiles_total, written)
     finite = bool(np.isfinite(result.image).all())
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
     from jaxrt.accel.auto import label
@@ -267,6 +254,31 @@ def _render(args) -> int:
     return 0
 
 
+def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attributes: dict, extra: dict) -> str:
+    """The EXR (with `channels`), the PNG preview and the manifest of a render; returns what was
+    written, for the summary line."""
+    import jaxrt
+    from jaxrt.manifest import make_manifest, write_manifest
+
+    jaxrt.write_exr(out, result.image, extra_channels=channels, attributes=attributes)
+    if png:
+        jaxrt.write_png(png, result.image, args.exposure)
+    manifest_path = os.path.splitext(out)[0] + ".json"
+    cam = compiled.camera
+    write_manifest(manifest_path, make_manifest(
+        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
+        outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
+        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
+               "render_seconds": result.render_seconds}, extra=extra))
+    return out + (f", {png}" if png else "") + f" and {manifest_path}"
+
+
+def _interrupted(done: int, total: int, written: str) -> int:
+    print(f"jaxrt: interrupted after {done}/{total} batches; wrote the finished batches to {written} (marked partial)",
+          file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
 def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> int:
     import dataclasses
 
@@ -275,7 +287,6 @@ def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> in
     import jaxrt
     from jaxrt.beam import beam_options_from_args, render_beams_host
     from jaxrt.errors import JaxrtError
-    from jaxrt.manifest import make_manifest, write_manifest
 
     if adaptive is not None:
         raise JaxrtError("--beams: adaptive sampling does not apply to one beam per pixel (set adaptive_error to 0)")
@@ -285,23 +296,13 @@ def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> in
     attributes = {"jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
                   "jaxrt_primary": "beams", "jaxrt_partial": int(not result.complete),
                   "jaxrt_batches_done": f"{result.batches_done}/{result.batches_total}"}
-    jaxrt.write_exr(out, result.image, extra_channels={"beam_unresolved": result.unresolved}, attributes=attributes)
-    if png:
-        jaxrt.write_png(png, result.image, args.exposure)
-    manifest_path = os.path.splitext(out)[0] + ".json"
-    write_manifest(manifest_path, make_manifest(
-        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
-        outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
-        times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
-               "render_seconds": result.render_seconds},
-        extra={"primary": "beams", "beam_options": dataclasses.asdict(beam), "complete": result.complete,
-               "batches_done": f"{result.batches_done}/{result.batches_total}",
-               "unresolved_area": float(result.unresolved.sum())}))
-    written = out + (f", {png}" if png else "") + f" and {manifest_path}"
+    written = _write_outputs(args, scene, compiled, out, png, result, {"beam_unresolved": result.unresolved},
+                             attributes, {"primary": "beams", "beam_options": dataclasses.asdict(beam),
+                                          "complete": result.complete,
+                                          "batches_done": f"{result.batches_done}/{result.batches_total}",
+                                          "unresolved_area": float(result.unresolved.sum())})
     if result.interrupted:
-        print(f"jaxrt: interrupted after {result.batches_done}/{result.batches_total} batches; "
-              f"wrote the finished batches to {written} (marked partial)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(result.batches_done, result.batches_total, written)
     finite = bool(np.isfinite(result.image).all())
     unresolved = float(result.unresolved.sum())
     print(f"{cam.width}x{cam.height}, beams: compile {result.compile_seconds:.2f} s, render {result.render_seconds:.2f} s, "
