@@ -622,18 +622,32 @@ class BeamRender:
         return bool(self.done.all())
 
 
+_HOST_PROGRAMS = {}  # (shapes and static fields of the inputs, options) -> compiled program
+
+
+def _host_program(scene, camera, key, ids, options: RenderOptions, beam: BeamOptions):
+    """One compile per input structure and options: scenes of the same shapes (a re-render, a
+    manifest replay, an interrupted render resumed) reuse it."""
+    leaves, tree = jax.tree.flatten((scene, camera, key, ids))
+    cache_key = (str(tree), tuple((x.shape, str(x.dtype)) for x in leaves), options, beam)
+    if cache_key not in _HOST_PROGRAMS:
+        _HOST_PROGRAMS[cache_key] = jax.jit(lambda a, cam, k, i: beam_pixels(a, cam, k, i, options, beam)).lower(
+            scene, camera, key, ids).compile()
+    return _HOST_PROGRAMS[cache_key]
+
+
 def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(),
                       beam: BeamOptions = BeamOptions(), *, progress: bool = False, on_batch=None) -> BeamRender:
-    """`render_beams` batch by batch on the host: one compile (timed apart), a progress bar, and
-    Ctrl-C keeps the batches already done. `on_batch(done, total)` follows each batch."""
+    """`render_beams` batch by batch on the host: one compile (timed apart; 0 when a program for
+    the same shapes and options is reused), a progress bar, and Ctrl-C keeps the batches already
+    done. `on_batch(done, total)` follows each batch."""
     import time
 
     check_beam_inputs(scene, camera, options)
     n_pixels = camera.width * camera.height
     ids = np.asarray(padded_pixel_ids(n_pixels, beam.batch)).reshape(-1, beam.batch)
     t0 = time.perf_counter()
-    program = jax.jit(lambda a, cam, k, i: beam_pixels(a, cam, k, i, options, beam)).lower(
-        scene, camera, key, jnp.asarray(ids[0])).compile()
+    program = _host_program(scene, camera, key, jnp.asarray(ids[0]), options, beam)
     compile_seconds = time.perf_counter() - t0
     image = np.zeros((n_pixels, 3), np.float32)
     unresolved = np.zeros(n_pixels, np.float32)
