@@ -50,7 +50,9 @@ import numpy as np
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
+from jaxrt.devices import resolve_devices
 from jaxrt.options import RenderOptions
+from jaxrt.render import compile_program
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.scene.compile import SceneArrays
 
@@ -193,6 +195,13 @@ class _View(NamedTuple):
     origin_dir: jax.Array
     du: jax.Array
     dv: jax.Array
+
+
+def _direction(view: _View, x, y):
+    """The direction (view-axis component 1) through film point (x, y); (K, 1) columns give (K, 3)."""
+    lead = (1,) * max(jnp.ndim(x) - 1, 0)
+    r = lambda v: v.reshape(lead + (3,))
+    return r(view.origin_dir) + x * r(view.du) + y * r(view.dv)
 
 
 def _view(camera: ThinLensCamera) -> _View:
@@ -360,7 +369,7 @@ def _candidates(g: _Geometry, xy) -> _Candidates:
     the others, from tests at the pixel's corners: no clipping, so every pixel can afford it."""
     corners = jnp.array(_CORNERS, jnp.float32)
     view = g.view
-    centre_dir = view.origin_dir + xy[0] * view.du + xy[1] * view.dv
+    centre_dir = _direction(view, xy[0], xy[1])
     corner_dirs = centre_dir[None, :] + corners[:, 0:1] * view.du[None, :] + corners[:, 1:2] * view.dv[None, :]
     overlaps, covers = [], []
     if g.tri is not None:
@@ -431,7 +440,7 @@ def _subtract(pieces, counts, planes, on, n_keep: int):
 
 
 def _resolve(g: _Geometry, xy, cand: _Candidates, beam: BeamOptions):
-    """Exact visibility of the candidates inside the pixel, for planar primitives: primitive X is
+    """Exact visibility of the candidates (`cand.order`) inside the pixel, for planar primitives: primitive X is
     seen where it covers the pixel minus, for every other Y, the part of Y's region where Y's plane
     is in front of X's (inverse depth is affine on the film, so that part is convex: Y's region
     and one half-plane). Depth order may change inside the pixel (a panel standing on a floor,
@@ -445,9 +454,8 @@ def _resolve(g: _Geometry, xy, cand: _Candidates, beam: BeamOptions):
     covered, n_covered, _ = jax.vmap(lambda pl: _clip_all(_square(cap), jnp.int32(4), pl))(planes)
     area, centroid = jax.vmap(polygon_area_centroid)(covered, n_covered)
     on = cand.active & (area > 0)
-    local_dir = lambda c: view.origin_dir[None, :] + (xy[0] + c[:, 0:1]) * view.du[None, :] + (xy[1] + c[:, 1:2]) * view.dv[None, :]
-    u = _inverse_depth_rows(g, ids, local_dir(centroid))  # (K, 3)
-    centre_dir = view.origin_dir + xy[0] * view.du + xy[1] * view.dv
+    u = _inverse_depth_rows(g, ids, _direction(view, xy[0] + centroid[:, 0:1], xy[1] + centroid[:, 1:2]))  # (K, 3)
+    centre_dir = _direction(view, xy[0], xy[1])
     n_slots = ids.shape[0]
     # the ordered pairs (x, y), x != y, by max(x, y): the first n (n - 1) are those of the first n
     # slots, so the loop runs only over the pairs of the candidates there are (active come first)
@@ -479,7 +487,7 @@ def _resolve(g: _Geometry, xy, cand: _Candidates, beam: BeamOptions):
     centroids = jnp.sum(a[..., None] * c, axis=1) / jnp.where(areas > 0, areas, 1.0)[:, None]
     rest = jnp.maximum(1.0 - jnp.sum(areas) - jnp.sum(lost), 0.0)
     unresolved = jnp.sum(lost) + jnp.where(cand.overlapping > g.n_layers, rest, 0.0)
-    return ids, areas, centroids, rest, jnp.maximum(unresolved, 0.0)
+    return areas, centroids, rest, jnp.maximum(unresolved, 0.0)
 
 
 def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions = RenderOptions(),
@@ -524,9 +532,9 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
 
     def edge_pixel(pid, cand: _Candidates):
         xy = pixel_xy(pid)
-        ids, areas, centroids, rest, unresolved = _resolve(g, xy, cand, beam)
+        areas, centroids, rest, unresolved = _resolve(g, xy, cand, beam)
         radiance = jax.vmap(lambda j, prim, c: shade(pid, j, prim, xy + c, g.n_layers))(
-            jnp.arange(g.n_layers), ids, centroids)
+            jnp.arange(g.n_layers), cand.order, centroids)
         value = jnp.sum(jnp.where((areas > 0)[:, None], areas[:, None] * radiance, 0.0), axis=0) + rest * scene.background
         return value, unresolved
 
@@ -536,7 +544,6 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
             return jnp.broadcast_to(scene.background, (batch, 3)), jnp.zeros(batch), jnp.zeros(batch, jnp.int32)
         cand = jax.vmap(lambda p: _candidates(g, pixel_xy(p)))(pids)
         value, unresolved = jax.vmap(simple_pixel)(pids, cand)
-        # the edge pixels first, then resolved edge_batch at a time
         n_edge = jnp.sum(~cand.simple)
         # edge pixels first, grouped by their number of candidates (a round loops over the pairs of its most)
         n_active = jnp.sum(cand.active.astype(jnp.int32), axis=1)
@@ -622,20 +629,6 @@ class BeamRender:
         return bool(self.done.all())
 
 
-_HOST_PROGRAMS = {}  # (shapes and static fields of the inputs, options) -> compiled program
-
-
-def _host_program(scene, camera, key, ids, options: RenderOptions, beam: BeamOptions):
-    """One compile per input structure and options: scenes of the same shapes (a re-render, a
-    manifest replay, an interrupted render resumed) reuse it."""
-    leaves, tree = jax.tree.flatten((scene, camera, key, ids))
-    cache_key = (str(tree), tuple((x.shape, str(x.dtype)) for x in leaves), options, beam)
-    if cache_key not in _HOST_PROGRAMS:
-        _HOST_PROGRAMS[cache_key] = jax.jit(lambda a, cam, k, i: beam_pixels(a, cam, k, i, options, beam)).lower(
-            scene, camera, key, ids).compile()
-    return _HOST_PROGRAMS[cache_key]
-
-
 def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(),
                       beam: BeamOptions = BeamOptions(), *, progress: bool = False, on_batch=None) -> BeamRender:
     """`render_beams` batch by batch on the host: one compile (timed apart; 0 when a program for
@@ -647,7 +640,10 @@ def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: 
     n_pixels = camera.width * camera.height
     ids = np.asarray(padded_pixel_ids(n_pixels, beam.batch)).reshape(-1, beam.batch)
     t0 = time.perf_counter()
-    program = _host_program(scene, camera, key, jnp.asarray(ids[0]), options, beam)
+    # the renderer's program cache: a re-render or manifest replay of the same shapes compiles nothing
+    fn = lambda a, cam, k, i: beam_pixels(a, cam, k, i, options, beam)
+    program = compile_program("beam_pixels", fn, (scene, camera, key, jnp.asarray(ids[0])), (False,) * 4,
+                              resolve_devices(None), (options, beam))
     compile_seconds = time.perf_counter() - t0
     image = np.zeros((n_pixels, 3), np.float32)
     unresolved = np.zeros(n_pixels, np.float32)
