@@ -1,10 +1,12 @@
 """Traversal formulations on XLA:CPU against Embree, side by side in one run, and scaling to 1M triangles.
 
     python experiments/traversal.py                  # the study (bunny and igea, ~5 minutes)
-    python experiments/traversal.py --devices 2      # the same, rays split over two host devices
+    python experiments/traversal.py --devices 2 --scaling-triangles   # the same, rays split over two host devices
 
 Writes experiments/results/traversal[_2dev].json and .png, and traversal_scaling.json/.png.
-Ray sets (65536 each): primary rays of a camera framing the mesh (8x8 pixel blocks), incoherent
+Then primary rays of the bunny at 256^2 .. 1024^2 pixels (``resolution`` in the results): packets
+gain with rays per triangle, so one image size does not tell their speed.
+Ray sets (65536 each): primary rays of a camera framing the mesh (4x4 pixel blocks), incoherent
 rays (random origin in the box, random direction) and shadow rays (any-hit, from the primary hits
 to a light). Formulations:
 
@@ -12,8 +14,8 @@ to a light). Formulations:
   tiles of 4096 rays (the first formulation).
 * ``stackless/vmap``: per-octant layouts with skip links (leaves of 2), vmap over tiles of 4096.
 * ``stackless/queue``: the same with the persistent work queue (1024 lanes, refill every 4 trips).
-* ``packets``: 8x8 packets sharing one stack, through the work queue (128 packets in flight);
-  primary and shadow rays only (they are coherent).
+* ``packets``: 4x4 packets sharing one stack, through the work queue (512 packets in flight);
+  primary and shadow rays only (they are coherent). ``packets 8x8``: 64-ray packets, 128 in flight.
 * ``grid/queue``: the uniform grid (2 cells per triangle), 3D-DDA through the work queue.
 * ``embree``: Embree 4 (pip embreex), one thread.
 """
@@ -59,10 +61,14 @@ def queue(accel, any_hit):
     return lambda o, d, t: accel.closest_hit_batch(o, d, t).prim
 
 
-def packets(accel, any_hit):
+def packets(accel, any_hit, **sizes):
     if any_hit:
-        return lambda o, d, t: accel.any_hit_packets(o, d, t).astype(jnp.int32)
-    return lambda o, d, t: accel.closest_hit_packets(o, d, t).prim
+        return lambda o, d, t: accel.any_hit_packets(o, d, t, **sizes).astype(jnp.int32)
+    return lambda o, d, t: accel.closest_hit_packets(o, d, t, **sizes).prim
+
+
+def packets_8x8(accel, any_hit):
+    return packets(accel, any_hit, packet=64, lanes=128)
 
 
 def compiled(make, accel, any_hit, n_dev):
@@ -92,7 +98,7 @@ def embree(tri):
 def ray_sets(v, n, embree_scene):
     lo, hi = v.min(axis=0), v.max(axis=0)
     side = int(np.sqrt(n))
-    primary = camera_rays(lo, hi, side, n // side, block=8)
+    primary = camera_rays(lo, hi, side, n // side, block=4)
     incoherent = incoherent_rays(lo, hi, n)
     r = embree_scene.run(primary[0], primary[1], output=1)
     t_hit = np.where(r["primID"] >= 0, r["tfar"], 0.0)
@@ -128,7 +134,7 @@ def study(args, record):
             row[f"build_{label}_s"] = time.perf_counter() - t0
         variants = [("stack/vmap", builds["stack"], per_ray_vmap), ("stackless/vmap", builds["stackless"], per_ray_vmap),
                     ("stackless/queue", builds["stackless"], queue), ("packets", builds["stackless"], packets),
-                    ("grid/queue", builds["grid"], queue)]
+                    ("packets 8x8", builds["stackless"], packets_8x8), ("grid/queue", builds["grid"], queue)]
         for ray_label, (o, d, t, any_hit) in rays.items():
             if any_hit:
                 es_s = best_of(lambda: es.run(o, d, dists=t, query="OCCLUDED"))
@@ -138,7 +144,9 @@ def study(args, record):
                 ref = np.asarray(es.run(o, d, output=1)["primID"])
             row[f"{ray_label}/embree_mrays_s"] = len(o) / es_s / 1e6
             for vlabel, accel, make in variants:
-                if vlabel == "packets" and ray_label == "incoherent":
+                if vlabel == "packets 8x8" and ray_label == "shadow":
+                    continue
+                if vlabel.startswith("packets") and ray_label == "incoherent":
                     continue
                 fn = compiled(make, accel, any_hit, n_dev)
                 t0 = time.perf_counter()
@@ -155,15 +163,46 @@ def study(args, record):
         record["results"].append(row)
 
 
+def resolutions(args, record):
+    """Primary rays of the bunny at several image sizes: packets, single rays and Embree side by side."""
+    name = "stanford-bunny.obj"
+    path = os.path.join(MESHES, name)
+    if not os.path.isfile(path):
+        print(f"skip the resolution sweep: {path} not found")
+        return
+    v, f = load_mesh(path, name)
+    tri = v[f]
+    es = embree(tri)
+    accel = build_accel("bvh", pack_primitives(tri, np.zeros((0, 4))), max_leaf_size=2)
+    n_dev = jax.local_device_count()
+    rows = []
+    for side in args.resolutions:
+        o, d = camera_rays(v.min(axis=0), v.max(axis=0), side, side, block=4)
+        t = np.full(len(o), np.inf, np.float32)
+        ref = np.asarray(es.run(o, d, output=1)["primID"])
+        row = {"pixels": side * side, "side": side,
+               "embree_mrays_s": len(o) / best_of(lambda: es.run(o, d, output=1)) / 1e6, "hit_fraction": float(np.mean(ref >= 0))}
+        for label, make in (("packets", packets), ("packets 8x8", packets_8x8), ("stackless/queue", queue)):
+            fn = compiled(make, accel, False, n_dev)
+            out = np.asarray(fn(o, d, t))
+            row[f"{label}_mrays_s"] = len(o) / best_of(lambda: jax.block_until_ready(fn(o, d, t))) / 1e6
+            row[f"{label}_agreement_with_embree"] = float(np.mean(out == ref))
+        print("resolution", row, flush=True)
+        rows.append(row)
+    record["resolution"] = rows
+
+
 def scaling(args, record):
     """Build time and per-ray cost from 1k to 1M triangles (subdivided spheres with noise)."""
     import trimesh
 
     rows = []
     rng = np.random.default_rng(0)
-    for sub in args.scaling_levels:
+    for count in args.scaling_triangles:
+        sub = int(np.ceil(np.log(count / 20) / np.log(4) - 1e-9))  # icosphere levels have 20 * 4^sub faces
         m = trimesh.creation.icosphere(subdivisions=sub)
-        tri = m.vertices[m.faces] * (1 + 0.02 * rng.standard_normal((len(m.faces), 1, 1)))
+        faces = m.faces if len(m.faces) == count else m.faces[np.sort(rng.choice(len(m.faces), count, replace=False))]
+        tri = m.vertices[faces] * (1 + 0.02 * rng.standard_normal((len(faces), 1, 1)))
         prims = pack_primitives(tri, np.zeros((0, 4)))
         out = {"triangles": len(tri)}
         for method in ("sah", "median"):
@@ -190,20 +229,32 @@ def plot(record, path):
     import matplotlib.pyplot as plt
 
     res = record["results"]
-    fig, axes = plt.subplots(1, max(1, len(res)), figsize=(6.5 * max(1, len(res)), 4), squeeze=False)
     labels = ["primary", "incoherent", "shadow"]
-    variants = ["stack/vmap", "stackless/vmap", "stackless/queue", "packets", "grid/queue", "embree"]
+    variants = ["stack/vmap", "stackless/vmap", "stackless/queue", "packets", "packets 8x8", "grid/queue", "embree"]
+    sweep = record.get("resolution", [])
+    fig, axes = plt.subplots(1, len(res) + bool(sweep), figsize=(6.5 * (len(res) + bool(sweep)), 4), squeeze=False)
     for ax, row in zip(axes[0], res):
         x = np.arange(len(labels))
-        w = 0.14
+        w = 0.8 / len(variants)
         for k, vname in enumerate(variants):
             vals = [row.get(f"{l}/{vname}_mrays_s", np.nan) for l in labels]
-            ax.bar(x + (k - 2.5) * w, vals, w, label=vname + (" (1 thread)" if vname == "embree" else ""))
+            ax.bar(x + (k - (len(variants) - 1) / 2) * w, vals, w, label=vname + (" (1 thread)" if vname == "embree" else ""))
         ax.set_xticks(x, labels)
         ax.set_yscale("log")
         ax.set_ylabel("Mrays/s")
         ax.axhline(2.0, color="k", lw=0.6, ls="--")
         ax.set_title(f"{row['mesh']} ({row['triangles']} triangles), {record['devices']} device(s)")
+        ax.legend(fontsize=7)
+    if sweep:
+        ax = axes[0][-1]
+        px = [r["pixels"] for r in sweep]
+        for vname, style in (("packets", "o-"), ("packets 8x8", "^-"), ("stackless/queue", "s-"), ("embree", "k*-")):
+            key = "embree_mrays_s" if vname == "embree" else f"{vname}_mrays_s"
+            ax.loglog(px, [r[key] for r in sweep], style, label=vname + (" (1 thread)" if vname == "embree" else ""))
+        ax.axhline(2.0, color="k", lw=0.6, ls="--")
+        ax.set_xlabel("camera rays (pixels) of the bunny")
+        ax.set_ylabel("Mrays/s")
+        ax.set_title("primary rays against image size")
         ax.legend(fontsize=7)
     fig.suptitle(f"jax {record['jax']} on {record['cpu']}", fontsize=8)
     fig.tight_layout()
@@ -239,8 +290,11 @@ def main():
     p.add_argument("--meshes", nargs="+", default=["stanford-bunny.obj", "igea.obj"])
     p.add_argument("--rays", type=int, default=65536)
     p.add_argument("--devices", type=int, default=1)
-    p.add_argument("--scaling-levels", type=int, nargs="*", default=[4, 5, 6, 7, 8],
-                   help="icosphere subdivision levels (5k .. 1.3M triangles); none to skip")
+    p.add_argument("--scaling-triangles", type=int, nargs="*", default=[5120, 20480, 81920, 327680, 1000000, 1310720],
+                   help="triangle counts of the scaling study (noisy icospheres, a random subset of faces where the "
+                        "count is not 20 * 4^k); none to skip")
+    p.add_argument("--resolutions", type=int, nargs="*", default=[256, 512, 1024],
+                   help="image sides of the bunny's primary-ray sweep; none to skip")
     p.add_argument("--replot", action="store_true", help="redraw the charts from the results files, measure nothing")
     args = p.parse_args()
     suffix = "" if args.devices == 1 else f"_{args.devices}dev"
@@ -253,10 +307,11 @@ def main():
     record = machine_record()
     record.update(rays=args.rays, devices=jax.local_device_count(), results=[])
     study(args, record)
+    resolutions(args, record)
     path = write_results(f"traversal{suffix}", record)
     plot(record, path.replace(".json", ".png"))
     print("wrote", path)
-    if args.devices == 1 and args.scaling_levels:
+    if args.devices == 1 and args.scaling_triangles:
         scale = machine_record()
         scale["rays"] = args.rays
         scaling(args, scale)

@@ -52,11 +52,11 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
     o1 = np.broadcast_to(eye, (1024, 3)).astype(np.float32)
     d1 = np.concatenate(dirs).astype(np.float32)
     o2, d2 = _random_rays(rng, 1024, -1.5, 1.5)
-    packets = jax.jit(lambda a, o, d: a.closest_hit_packets(o, d, np.inf, lanes=4))
+    packets = jax.jit(lambda a, o, d, size: a.closest_hit_packets(o, d, np.inf, packet=size, lanes=4), static_argnums=3)
     packets_any = jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))
-    for o, d in ((o1, d1), (o2, d2)):
+    for o, d, size in ((o1, d1, 64), (o2, d2, 16)):  # 8x8 packets, and the default size
         ref = _closest(brute, o, d, cross_check=False)
-        got = jax.tree.map(np.asarray, packets(bvh, o, d))
+        got = jax.tree.map(np.asarray, packets(bvh, o, d, size))
         _assert_same(ref, got, prims, o, d)
         t_max = rng.uniform(0.05, 3.0, len(o)).astype(np.float32)
         occluded = np.asarray(packets_any(bvh, o, d, t_max))
@@ -296,7 +296,7 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
     start, end = pack_primitives(tri, sph), pack_primitives(tri_end, sph_end)
     assert np.all(prims.lo <= np.minimum(start.lo, end.lo)) and np.all(prims.hi >= np.maximum(start.hi, end.hi))
     accel = build_accel(name, prims, **params)
-    o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the 64-ray packets
+    o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the packet size
     packets = jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))
     for tau in (0.0, 0.37, 1.0):
         static = static_at(prims, tau)

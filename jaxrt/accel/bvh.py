@@ -99,12 +99,15 @@ class BVH(AbstractQueuedAccel, strict=True):
     def _counters(s: _Lane) -> Counters:
         return Counters(s.steps, s.steps, s.tests)  # one box test per trip
 
-    # Coherent rays: consecutive groups of `packet` rays (e.g. 8x8 pixel blocks) share a traversal.
+    # Coherent rays: consecutive groups of `packet` rays (e.g. 4x4 pixel blocks) share a traversal.
+    # Defaults measured in experiments/traversal.py (bunny and igea, 256^2-1024^2 camera rays): 4x4
+    # packets, 512 in flight, beat 8x8 packets (128 in flight) by 1.2-2x, most where a packet's
+    # footprint spans many triangles (8x8 packets left 17 of their 64 rays active per node).
 
-    def closest_hit_packets(self, o, d, t_max, time=0.0, packet: int = 64, lanes: int = 128, refill_every: int = 4) -> Hit:
+    def closest_hit_packets(self, o, d, t_max, time=0.0, packet: int = 16, lanes: int = 512, refill_every: int = 4) -> Hit:
         return trace_packets(self, o, d, t_max, time, packet=packet, any_hit=False, lanes=lanes, refill_every=refill_every)
 
-    def any_hit_packets(self, o, d, t_max, time=0.0, packet: int = 64, lanes: int = 128, refill_every: int = 4):
+    def any_hit_packets(self, o, d, t_max, time=0.0, packet: int = 16, lanes: int = 512, refill_every: int = 4):
         return trace_packets(self, o, d, t_max, time, packet=packet, any_hit=True, lanes=lanes, refill_every=refill_every)
 
 

@@ -70,7 +70,7 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 2, method:
     lo = np.asarray(lo, np.float32)
     hi = np.asarray(hi, np.float32)
     n = len(lo)
-    cent = 0.5 * (lo.astype(np.float64) + hi.astype(np.float64))
+    cent = (0.5 * (lo.astype(np.float64) + hi.astype(np.float64))).astype(np.float32)  # float32 halves the traffic
     order = np.arange(n, dtype=np.int64)
 
     # per node (grown level by level)
@@ -183,10 +183,16 @@ def _split_level(order, cent, lo, hi, starts, ends, method):
         half = sizes // 2
         median_right = local_rank >= half[node_of]
         right_side = np.where(no_split[node_of], median_right, right_side)
-    # stable partition inside each node: left part first
-    new = np.argsort(node_of * 2 + right_side, kind="stable")
-    order[pos] = prims[new]
-    n_left = sizes - np.bincount(node_of, weights=right_side, minlength=k).astype(np.int64)
+    # stable partition inside each node, left part first, in O(n) (an argsort per level cost more)
+    r = right_side.astype(np.int64)
+    n_left = sizes - np.bincount(node_of, weights=r, minlength=k).astype(np.int64)
+    rights_before = np.cumsum(r) - r
+    rights_in_node = rights_before - rights_before[offsets][node_of]
+    local = np.arange(len(c)) - offsets[node_of]
+    dest = offsets[node_of] + np.where(right_side, n_left[node_of] + rights_in_node, local - rights_in_node)
+    moved = np.empty_like(prims)
+    moved[dest] = prims
+    order[pos] = moved
     return starts + n_left, axes
 
 
@@ -196,16 +202,18 @@ def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
     b = np.clip(((ca - lo_a[node_of]) / safe[node_of] * bins).astype(np.int64), 0, bins - 1)
     key = node_of * bins + b
     counts = np.bincount(key, minlength=k * bins).reshape(k, bins)
-    box = np.full((k * bins, 6), np.inf, np.float32)
-    np.minimum.at(box, key, np.concatenate([lo[prims], -hi[prims]], axis=1))
-    box = box.reshape(k, bins, 6)
-    pre = np.minimum.accumulate(box, axis=1)[:, :-1]
-    suf = np.minimum.accumulate(box[:, ::-1], axis=1)[:, ::-1][:, 1:]
+    # bin bounds as (lo, -hi) rows; one 1-D ufunc.at per coordinate (4x faster than one 2-D call)
+    box = np.full((6, k * bins), np.inf, np.float32)
+    for j in range(3):
+        np.minimum.at(box[j], key, lo[prims, j])
+        np.minimum.at(box[3 + j], key, -hi[prims, j])
+    box = box.reshape(6, k, bins)
+    pre = np.minimum.accumulate(box, axis=2)[..., :-1]
+    suf = np.minimum.accumulate(box[..., ::-1], axis=2)[..., ::-1][..., 1:]
 
-    def half_area(bx):
-        d = np.maximum(-bx[..., 3:] - bx[..., :3], 0).astype(np.float64)
-        d = np.where(np.isfinite(d), d, 0.0)
-        return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+    def half_area(bx):  # float32 is enough to rank splits; an empty side is (inf, inf) -> 0
+        d = np.maximum(-bx[3:] - bx[:3], 0)
+        return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
 
     n_left = np.cumsum(counts, axis=1)[:, :-1]
     n_right = counts.sum(axis=1, keepdims=True) - n_left
@@ -303,23 +311,24 @@ def octant_layout(tree: BVHTree) -> np.ndarray:
     size = _subtree_sizes(tree)
     rows = np.zeros((8, n, 8), np.float32)
     inner = tree.left >= 0
+    node_rows = np.zeros((n, 8), np.float32)
+    node_rows[:, 0:3] = tree.lo
+    node_rows[:, 3:6] = tree.hi
     # inner nodes: -1; leaves: first << 3 | count (count 0 only for the root of an empty scene)
-    leaf_info = np.where(inner, -1, (tree.first << LEAF_COUNT_BITS) | tree.count).astype(np.int32)
+    node_rows[:, 7] = np.where(inner, -1, (tree.first << LEAF_COUNT_BITS) | tree.count).astype(np.int32).view(np.float32)
+    by_level = np.argsort(np.where(inner, tree.level, tree.depth), kind="stable")
+    level_ends = np.searchsorted(tree.level[by_level], np.arange(tree.depth - 1), side="right")
+    inner_levels = [by_level[a:b] for a, b in zip(np.r_[0, level_ends[:-1]], level_ends)]  # inner nodes per level
     for o in range(8):
         pos = np.zeros(n, np.int64)
-        for lvl in range(tree.depth - 1):
-            nodes = np.nonzero((tree.level == lvl) & inner)[0]
+        for nodes in inner_levels:
             neg = (o >> tree.axis[nodes]) & 1
             near = np.where(neg == 1, tree.right[nodes], tree.left[nodes])
             far = np.where(neg == 1, tree.left[nodes], tree.right[nodes])
             pos[near] = pos[nodes] + 1
             pos[far] = pos[nodes] + 1 + size[near]
-        skip = (pos + size).astype(np.int32)  # == n after the last subtree: the end sentinel
-        r = rows[o]
-        r[pos, 0:3] = tree.lo
-        r[pos, 3:6] = tree.hi
-        r[pos, 6] = skip.view(np.float32)
-        r[pos, 7] = leaf_info.view(np.float32)
+        node_rows[:, 6] = (pos + size).astype(np.int32).view(np.float32)  # skip; == n at the end: the sentinel
+        rows[o][pos] = node_rows
     return rows.reshape(8 * n, 8)
 
 

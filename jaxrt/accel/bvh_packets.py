@@ -1,4 +1,4 @@
-"""Packet traversal of a BVH for coherent rays (Wald et al. 2001): a packet of rays (an 8x8 pixel
+"""Packet traversal of a BVH for coherent rays (Wald et al. 2001): a packet of rays (a 4x4 pixel
 block of camera rays) shares one traversal and one stack.
 
 Each loop trip gathers one inner node (both child boxes, two-child layout) or one leaf *once for
