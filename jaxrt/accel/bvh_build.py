@@ -316,8 +316,9 @@ def octant_layout(tree: BVHTree) -> np.ndarray:
     node_rows[:, 3:6] = tree.hi
     # inner nodes: -1; leaves: first << 3 | count (count 0 only for the root of an empty scene)
     node_rows[:, 7] = np.where(inner, -1, (tree.first << LEAF_COUNT_BITS) | tree.count).astype(np.int32).view(np.float32)
-    by_level = np.argsort(np.where(inner, tree.level, tree.depth), kind="stable")
-    level_ends = np.searchsorted(tree.level[by_level], np.arange(tree.depth - 1), side="right")
+    inner_level = np.where(inner, tree.level, tree.depth)  # leaves sort last
+    by_level = np.argsort(inner_level, kind="stable")
+    level_ends = np.searchsorted(inner_level[by_level], np.arange(tree.depth - 1), side="right")
     inner_levels = [by_level[a:b] for a, b in zip(np.r_[0, level_ends[:-1]], level_ends)]  # inner nodes per level
     for o in range(8):
         pos = np.zeros(n, np.int64)
