@@ -76,13 +76,17 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 2, method:
     # per node (grown level by level)
     n_lo, n_hi, left, right, axis, first, count, level = [], [], [], [], [], [], [], []
 
-    def add_nodes(starts, ends, lvl):
-        """Create nodes for the ranges [starts, ends) of `order`; returns their ids."""
+    def add_nodes(starts, ends, lvl, known=None):
+        """Create nodes for the ranges [starts, ends) of `order`; returns their ids. `known` =
+        (mask, lo, hi): boxes the split already has (SAH bins), exact, so not reduced again."""
         base = sum(len(x) for x in left)
         k = len(starts)
         box_lo = np.full((k, 3), np.inf, np.float32)
         box_hi = np.full((k, 3), -np.inf, np.float32)
         nonempty = ends > starts
+        if known is not None:
+            box_lo[known[0]], box_hi[known[0]] = known[1][known[0]], known[2][known[0]]
+            nonempty &= ~known[0]
         if nonempty.any():
             pos, offsets = _range_positions(starts[nonempty], ends[nonempty])
             prims = order[pos]
@@ -106,10 +110,10 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 2, method:
         if not split.any():
             break
         ids, starts, ends = ids[split], starts[split], ends[split]
-        mids, axes = _split_level(order, cent, lo, hi, starts, ends, method)
+        mids, axes, boxes = _split_level(order, cent, lo, hi, starts, ends, method)
         lvl += 1
-        left_ids = add_nodes(starts, mids, lvl)
-        right_ids = add_nodes(mids, ends, lvl)
+        left_ids = add_nodes(starts, mids, lvl, boxes and (boxes[0], boxes[1], boxes[2]))
+        right_ids = add_nodes(mids, ends, lvl, boxes and (boxes[0], boxes[3], boxes[4]))
         # patch parents (they were created at an earlier level)
         for arr, vals in ((left, left_ids), (right, right_ids), (axis, axes)):
             _assign(arr, ids, vals)
@@ -143,7 +147,8 @@ def _range_positions(starts, ends):
 def _split_level(order, cent, lo, hi, starts, ends, method):
     """Split every range [starts, ends) of `order` in two; reorders `order` in place.
 
-    Returns (mid positions, split axes)."""
+    Returns (mid positions, split axes, child boxes or None): for SAH, (mask, left lo, left hi,
+    right lo, right hi) of the nodes its bins split, whose boxes the bins already give."""
     k = len(starts)
     sizes = ends - starts
     # each active position, and the node (0..k-1) it belongs to
@@ -164,7 +169,7 @@ def _split_level(order, cent, lo, hi, starts, ends, method):
     elif method == "midpoint":
         right_side = ca >= (lo_a + 0.5 * ext_a)[node_of]
     else:
-        right_side = _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k)
+        right_side, sah_boxes = _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k)
     if right_side is not None:
         n_right = np.bincount(node_of, weights=right_side, minlength=k).astype(np.int64)
         no_split = degenerate | (n_right == 0) | (n_right == sizes)
@@ -193,7 +198,8 @@ def _split_level(order, cent, lo, hi, starts, ends, method):
     moved = np.empty_like(prims)
     moved[dest] = prims
     order[pos] = moved
-    return starts + n_left, axes
+    boxes = (~no_split, *sah_boxes) if method == "sah" else None
+    return starts + n_left, axes, boxes
 
 
 def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
@@ -220,7 +226,9 @@ def _sah_sides(prims, node_of, ca, lo_a, ext_a, lo, hi, k):
     cost = n_left * half_area(pre) + n_right * half_area(suf)
     cost = np.where((n_left > 0) & (n_right > 0), cost, np.inf)
     best = np.argmin(cost, axis=1)
-    return b > best[node_of]
+    nodes = np.arange(k)
+    left_box, right_box = pre[:, nodes, best].T, suf[:, nodes, best].T
+    return b > best[node_of], (left_box[:, :3], -left_box[:, 3:], right_box[:, :3], -right_box[:, 3:])
 
 
 def _merge(trees: list) -> BVHTree:
