@@ -111,20 +111,28 @@ def ray_sets(v, n, embree_scene):
             "shadow": (p.astype(np.float32), (sd / dist[:, None]).astype(np.float32), (dist * 0.999).astype(np.float32), True)}
 
 
+def shared_mesh(name):
+    """(vertices, triangles) of ../shared/meshes/NAME, or None (said) where it is absent."""
+    path = os.path.join(MESHES, name)
+    if not os.path.isfile(path):
+        print(f"skip {name}: {path} not found")
+        return None
+    v, f = load_mesh(path, name)
+    return v, v[f]
+
+
 def study(args, record):
     n_dev = jax.local_device_count()
     for name in args.meshes:
-        path = os.path.join(MESHES, name)
-        if not os.path.isfile(path):
-            print(f"skip {name}: {path} not found")
+        mesh = shared_mesh(name)
+        if mesh is None:
             continue
-        v, f = load_mesh(path, name)
-        tri = v[f]
+        v, tri = mesh
         prims = pack_primitives(tri, np.zeros((0, 4)))
         t0 = time.perf_counter()
         es = embree(tri)
         es.run(np.zeros((1, 3), np.float32), np.full((1, 3), 3 ** -0.5, np.float32), output=1)  # Embree builds lazily
-        row = {"mesh": name, "triangles": len(f), "embree_build_s": time.perf_counter() - t0}
+        row = {"mesh": name, "triangles": len(tri), "embree_build_s": time.perf_counter() - t0}
         rays = ray_sets(v, args.rays, es)
         builds = {}
         for label, accel_name, params in (("stack", "bvh_stack", dict(max_leaf_size=4)), ("stackless", "bvh", dict(max_leaf_size=2)),
@@ -165,13 +173,10 @@ def study(args, record):
 
 def resolutions(args, record):
     """Primary rays of the bunny at several image sizes: packets, single rays and Embree side by side."""
-    name = "stanford-bunny.obj"
-    path = os.path.join(MESHES, name)
-    if not os.path.isfile(path):
-        print(f"skip the resolution sweep: {path} not found")
+    mesh = shared_mesh("stanford-bunny.obj")
+    if mesh is None:
         return
-    v, f = load_mesh(path, name)
-    tri = v[f]
+    v, tri = mesh
     es = embree(tri)
     accel = build_accel("bvh", pack_primitives(tri, np.zeros((0, 4))), max_leaf_size=2)
     n_dev = jax.local_device_count()
