@@ -2,6 +2,7 @@
 
     python experiments/traversal.py                  # the study (bunny and igea, ~5 minutes)
     python experiments/traversal.py --devices 2 --scaling-triangles   # the same, rays split over two host devices
+    python experiments/traversal.py --scaling-only   # just build time and per-ray cost against size
 
 Writes experiments/results/traversal[_2dev].json and .png, and traversal_scaling.json/.png.
 Then primary rays of the bunny at 256^2 .. 1024^2 pixels (``resolution`` in the results): packets
@@ -300,6 +301,7 @@ def main():
                         "count is not 20 * 4^k); none to skip")
     p.add_argument("--resolutions", type=int, nargs="*", default=[256, 512, 1024],
                    help="image sides of the bunny's primary-ray sweep; none to skip")
+    p.add_argument("--scaling-only", action="store_true", help="run only the scaling study (traversal_scaling.json)")
     p.add_argument("--replot", action="store_true", help="redraw the charts from the results files, measure nothing")
     args = p.parse_args()
     suffix = "" if args.devices == 1 else f"_{args.devices}dev"
@@ -309,13 +311,14 @@ def main():
             plot_scaling(record_or_replot("traversal_scaling", True, None), os.path.join(RESULTS, "traversal_scaling.png"))
         return
     args.rays = args.rays // TILE * TILE
-    record = machine_record()
-    record.update(rays=args.rays, devices=jax.local_device_count(), results=[])
-    study(args, record)
-    resolutions(args, record)
-    path = write_results(f"traversal{suffix}", record)
-    plot(record, path.replace(".json", ".png"))
-    print("wrote", path)
+    if not args.scaling_only:
+        record = machine_record()
+        record.update(rays=args.rays, devices=jax.local_device_count(), results=[])
+        study(args, record)
+        resolutions(args, record)
+        path = write_results(f"traversal{suffix}", record)
+        plot(record, path.replace(".json", ".png"))
+        print("wrote", path)
     if args.devices == 1 and args.scaling_triangles:
         scale = machine_record()
         scale["rays"] = args.rays
