@@ -1,6 +1,6 @@
 """Traversal formulations on XLA:CPU against Embree, side by side in one run, and scaling to 1M triangles.
 
-    python experiments/traversal.py                  # the study (bunny and igea, ~5 minutes)
+    python experiments/traversal.py                  # the study (bunny and igea, ~12 minutes)
     python experiments/traversal.py --devices 2 --scaling-triangles   # the same, rays split over two host devices
     python experiments/traversal.py --scaling-only   # just build time and per-ray cost against size
 

@@ -112,8 +112,9 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, *, max_leaf_size: int = 2, method:
         ids, starts, ends = ids[split], starts[split], ends[split]
         mids, axes, boxes = _split_level(order, cent, lo, hi, starts, ends, method)
         lvl += 1
-        left_ids = add_nodes(starts, mids, lvl, boxes and (boxes[0], boxes[1], boxes[2]))
-        right_ids = add_nodes(mids, ends, lvl, boxes and (boxes[0], boxes[3], boxes[4]))
+        known_left, known_right = boxes if boxes is not None else (None, None)
+        left_ids = add_nodes(starts, mids, lvl, known_left)
+        right_ids = add_nodes(mids, ends, lvl, known_right)
         # patch parents (they were created at an earlier level)
         for arr, vals in ((left, left_ids), (right, right_ids), (axis, axes)):
             _assign(arr, ids, vals)
@@ -147,8 +148,9 @@ def _range_positions(starts, ends):
 def _split_level(order, cent, lo, hi, starts, ends, method):
     """Split every range [starts, ends) of `order` in two; reorders `order` in place.
 
-    Returns (mid positions, split axes, child boxes or None): for SAH, (mask, left lo, left hi,
-    right lo, right hi) of the nodes its bins split, whose boxes the bins already give."""
+    Returns (mid positions, split axes, child boxes or None): for SAH, ((mask, lo, hi) of the left
+    children, the same of the right) where the mask marks the nodes its bins split, whose children's
+    boxes the bins already give."""
     k = len(starts)
     sizes = ends - starts
     # each active position, and the node (0..k-1) it belongs to
@@ -198,7 +200,10 @@ def _split_level(order, cent, lo, hi, starts, ends, method):
     moved = np.empty_like(prims)
     moved[dest] = prims
     order[pos] = moved
-    boxes = (~no_split, *sah_boxes) if method == "sah" else None
+    boxes = None
+    if method == "sah":
+        left_lo, left_hi, right_lo, right_hi = sah_boxes
+        boxes = ((~no_split, left_lo, left_hi), (~no_split, right_lo, right_hi))
     return starts + n_left, axes, boxes
 
 
