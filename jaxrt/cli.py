@@ -110,8 +110,10 @@ def _add_scene_options(p) -> None:
                    help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
     p.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
     p.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
-    p.add_argument("--tile-size", type=int, help="tile edge in pixels (default 32)")
+    p.add_argument("--tile-size", type=int, help="tile edge in pixels (default 16)")
     p.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
+    p.add_argument("--replicates", type=int, help="stratified / sobol: independently randomized point sets a pixel's "
+                   "samples are split into, for an honest variance of its mean (default 4; 1 = one set, no variance)")
     p.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
     p.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
     p.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")
@@ -167,7 +169,7 @@ def _with_overrides(scene, args):
 
     overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
                                                 "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
-                                                "glossy_samples", "adaptive_error", "max_spp") if getattr(args, k) is not None}
+                                                "glossy_samples", "adaptive_error", "max_spp", "replicates") if getattr(args, k) is not None}
     if args.accel_param:
         same = args.accel is None or args.accel == scene.render.accel
         overrides["accel_params"] = {**(scene.render.accel_params if same else {}), **_accel_param_args(args.accel_param)}

@@ -17,6 +17,13 @@ class RenderOptions:
 
     * spp: samples per pixel (camera rays); a pixel is the mean of its samples.
     * sampler: "independent", "stratified" or "sobol" (see `jaxrt.sampling.samplers`).
+    * replicates: the stratified and sobol samplers split a pixel's spp samples into this many
+      independently randomized point sets (the largest divisor of spp not above it), so the
+      variance of the pixel's mean can be estimated honestly from the spread of their means
+      (replicates - 1 degrees of freedom; `replicate_size`). More replicates: a surer variance
+      and adaptive sampling, at the price of smaller (less stratified) point sets. 1 gives the
+      best single image and no variance estimate (reported as inf). The independent sampler's
+      samples are all independent, so its variance always has spp - 1 degrees of freedom.
     * filter: pixel reconstruction by filter importance sampling: film positions are drawn from
       the filter ("box": the pixel's square; "tent": radius 1 px; "gaussian": sigma 0.5 px
       truncated at 1.5 px), so every sample has weight 1.
@@ -45,9 +52,10 @@ class RenderOptions:
     light_samples: int = 1
     glossy_samples: int = 1
     reverse_mode: bool = False
+    replicates: int = 4
 
     def __post_init__(self):
-        for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples"):
+        for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples", "replicates"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if not isinstance(self.reverse_mode, bool):
@@ -62,3 +70,11 @@ class RenderOptions:
         if self.spp * self.glossy_samples ** (self.max_depth - 1) * self.light_samples >= 2**32 and self.sampler != "independent":
             raise ValueError("spp * glossy_samples^(max_depth - 1) * light_samples must stay below 2^32 for the "
                              f"{self.sampler} sampler; use sampler='independent' or fewer samples")
+
+    @property
+    def replicate_size(self) -> int:
+        """Samples per independently randomized replicate: spp divided by the largest divisor of
+        spp not above `replicates` (1 for the independent sampler, whose samples are i.i.d.)."""
+        if self.sampler == "independent":
+            return 1
+        return self.spp // max(r for r in range(1, min(self.replicates, self.spp) + 1) if self.spp % r == 0)

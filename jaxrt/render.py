@@ -38,9 +38,11 @@ def film_offset(filter_name: str, u):
     return jnp.stack([truncated_gaussian(u[k], GAUSSIAN_SIGMA, GAUSSIAN_RADIUS) for k in range(2)])
 
 
-def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample, n_points, options: RenderOptions):
-    """Radiance of camera sample `sample` (of `n_points`) of pixel `pid` with the pixel's seed
-    (`keys.pixel_seed`): film, lens and time, then trace."""
+def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample, options: RenderOptions):
+    """Radiance of camera sample `sample` of pixel `pid` with the pixel's seed (`keys.pixel_seed`):
+    film, lens and time, then trace. The sample belongs to replicate ``sample // replicate_size``
+    (see `jaxrt.sampling.samplers`)."""
+    n_points = jnp.uint32(options.replicate_size)
     col = (pid % camera.width).astype(jnp.float32)
     row = (pid // camera.width).astype(jnp.float32)
     draw = lambda dim: sample_2d_seeded(options.sampler, seed, sample, n_points, jnp.uint32(dim))
@@ -48,33 +50,40 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample,
     lens = draw(DIM_LENS) if camera.thin_lens else None
     time = camera.sample_time(draw(DIM_TIME)[0]) if scene.features.has_motion else jnp.float32(0.0)
     o, d = camera.generate_ray(col + 0.5 + offset[0], row + 0.5 + offset[1], lens)
-    node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), jnp.asarray(n_points, jnp.uint32), jnp.uint32(ROOT_DIMENSION))
+    node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), n_points, jnp.uint32(ROOT_DIMENSION))
     return trace(scene, o, d, Context(seed, time), node, options)
 
 
-def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int, n_points,
+def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int,
                   options: RenderOptions):
-    """Sum and sum of squares `(P, 3)` of samples ``first_sample .. first_sample + n_samples - 1``
-    of each pixel (row-major ids; negative = padding). `first_sample` is (P,) or a scalar."""
+    """Per pixel `(P, 3)`: the sum of samples ``first_sample .. first_sample + n_samples - 1`` and
+    the sum of the squares of their replicate sums (replicates of `options.replicate_size`
+    samples; `n_samples` and `first_sample` are multiples of it). Row-major ids, negative =
+    padding; `first_sample` is (P,) or a scalar. `replicate_variance` turns them into a variance."""
     first_sample = jnp.broadcast_to(jnp.asarray(first_sample, jnp.uint32), pixel_ids.shape)
+    size = options.replicate_size
 
     def pixel(pid, first):
         pid = jnp.maximum(pid, 0)
         seed = pixel_seed(key, pid)  # once per pixel, not per sample
 
         def one(acc, k):
-            value = camera_sample(scene, camera, seed, pid, first + k, n_points, options)
-            return (acc[0] + value, acc[1] + value * value), None
+            total, total_sq, replicate = acc
+            value = camera_sample(scene, camera, seed, pid, first + k, options)
+            replicate = replicate + value
+            closes = (k + 1) % size == 0
+            total_sq = total_sq + jnp.where(closes, replicate * replicate, 0.0)
+            return (total + value, total_sq, jnp.where(closes, 0.0, replicate)), None
 
         zero = jnp.zeros(3, jnp.float32)
-        return jax.lax.scan(one, (zero, zero), jnp.arange(n_samples, dtype=jnp.uint32))[0]
+        return jax.lax.scan(one, (zero, zero, zero), jnp.arange(n_samples, dtype=jnp.uint32))[0][:2]
 
     return jax.vmap(pixel)(pixel_ids, first_sample)
 
 
 def render_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions):
     """Mean radiance `(P, 3)` of the pixels `pixel_ids` (row-major indices; negative = padding)."""
-    total, _ = pixel_moments(scene, camera, key, pixel_ids, 0, options.spp, options.spp, options)
+    total, _ = pixel_moments(scene, camera, key, pixel_ids, 0, options.spp, options)
     return total / options.spp
 
 
@@ -140,7 +149,7 @@ class RenderResult:
     tiles_total: int
     interrupted: bool = False
     sample_count: np.ndarray | None = None  # (H, W) samples per pixel
-    variance: np.ndarray | None = None  # (H, W, 3) variance of each pixel's mean (sample variance / n)
+    variance: np.ndarray | None = None  # (H, W, 3) variance of each pixel's mean, from its replicates (inf: < 2)
     rounds: int = 0  # adaptive refinement rounds run
 
     @property
@@ -148,24 +157,32 @@ class RenderResult:
         return self.tiles_done == self.tiles_total
 
     def exr_channels(self) -> dict:
-        """Extra EXR channels: samples per pixel and the variance of the mean per channel."""
+        """Extra EXR channels: samples per pixel and the variance of the mean per channel (estimated
+        from the spread of the pixel's independently randomized replicates; inf where it has fewer
+        than two)."""
         out = {"spp": self.sample_count.astype(np.float32)}
         for i, c in enumerate("RGB"):
             out[f"variance.{c}"] = self.variance[..., i].astype(np.float32)
         return out
 
 
-def _mean_and_variance(total, total_sq, count):
-    """Per-pixel mean and variance of the mean from running sums (host, float64)."""
-    n = np.maximum(count, 1)[:, None]
-    mean = total / n
-    sample_var = np.maximum(total_sq / n - mean * mean, 0.0) * n / np.maximum(n - 1, 1)
-    return mean, sample_var / n
+def replicate_variance(total, total_sq, count, replicate_size: int):
+    """Per-pixel mean and variance of the mean (host, float64) from `pixel_moments`' running sums
+    over ``count / replicate_size`` i.i.d. replicates: the unbiased sample variance of the
+    replicate means over their number (inf where fewer than 2 replicates, which say nothing)."""
+    total, total_sq = np.asarray(total, np.float64), np.asarray(total_sq, np.float64)
+    count = np.asarray(count)[:, None]
+    k = count / replicate_size
+    mean = total / np.maximum(count, 1)
+    mean_sq = total_sq / (replicate_size * replicate_size) / np.maximum(k, 1)  # mean of the squared replicate means
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var_of_mean = np.where(k >= 2, np.maximum(mean_sq - mean * mean, 0.0) / (k - 1), np.inf)
+    return mean, var_of_mean
 
 
-def _relative_error(total, total_sq, count, floor):
+def _relative_error(total, total_sq, count, replicate_size, floor):
     """Worst-channel stderr / (mean + floor) per pixel."""
-    mean, var_of_mean = _mean_and_variance(total, total_sq, count)
+    mean, var_of_mean = replicate_variance(total, total_sq, count, replicate_size)
     return np.max(np.sqrt(var_of_mean) / (np.abs(mean) + floor), axis=1)
 
 
@@ -204,9 +221,9 @@ def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices:
     options = program_options(options)
     n = options.batch * len(devices)
     ids, first = jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.uint32)
-    fn = lambda s, c, k, i, f, n_points: pixel_moments(s, c, k, i, f, options.spp, n_points, options)
-    return compile_program("pixel_moments", fn, (scene, camera, key, ids, first, jnp.uint32(0)),
-                           (False, False, False, True, True, False), devices, options)
+    fn = lambda s, c, k, i, f: pixel_moments(s, c, k, i, f, options.spp, options)
+    return compile_program("pixel_moments", fn, (scene, camera, key, ids, first),
+                           (False, False, False, True, True), devices, options)
 
 
 def _dilate(mask):
@@ -237,7 +254,6 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     per_call = len(devices)
     tiles = np.concatenate([tiles, np.full((-len(tiles) % per_call, options.batch), -1, np.int32)])
     tiles = tiles.reshape(-1, per_call * options.batch)
-    n_points = jnp.uint32(adaptive.max_spp if adaptive else options.spp)
     t0 = time.perf_counter()
     compiled = _compiled_batch_program(scene, camera, key, options, devices)
     compile_seconds = time.perf_counter() - t0
@@ -260,7 +276,7 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
 
     def run(ids, first):
         """Dispatch a batch, then fold in the previous one; returns whether one was folded in."""
-        out = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32), n_points)
+        out = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32))
         had = bool(pending)
         if had:
             collect()
@@ -290,7 +306,7 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
         first_pass_done()
         limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
         while adaptive is not None:
-            noisy = (_relative_error(total, total_sq, count, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
+            noisy = (_relative_error(total, total_sq, count, options.replicate_size, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
             need = np.nonzero(_dilate(noisy).ravel() & (count + options.spp <= limit))[0].astype(np.int32)
             if len(need) == 0:
                 break
@@ -321,7 +337,7 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit
-    m64, variance = _mean_and_variance(total, total_sq, count)
+    m64, variance = replicate_variance(total, total_sq, count, options.replicate_size)
     mean = np.where(one_pass[:, None], last / np.float32(options.spp), m64.astype(np.float32)).astype(np.float32)
     mean[~done] = 0.0
     variance = variance.astype(np.float32)
@@ -333,6 +349,7 @@ def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | No
     """A scene's [render] settings as (RenderOptions, AdaptiveOptions or None)."""
     options = RenderOptions(spp=settings.spp, max_depth=settings.max_depth, min_throughput=settings.min_throughput,
                             tile_size=settings.tile_size, sampler=settings.sampler, filter=settings.filter,
-                            light_samples=settings.light_samples, glossy_samples=settings.glossy_samples)
+                            light_samples=settings.light_samples, glossy_samples=settings.glossy_samples,
+                            replicates=settings.replicates)
     adaptive = AdaptiveOptions(settings.adaptive_error, settings.max_spp) if settings.adaptive_error > 0 else None
     return options, adaptive

@@ -86,7 +86,7 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
 
     def program(a, c, k, ids, vals):
         def one(v):
-            s, _ = pixel_moments(*apply(resolved, a, c, v), k, ids, 0, options.spp, options.spp, options)
+            s, _ = pixel_moments(*apply(resolved, a, c, v), k, ids, 0, options.spp, options)
             return s / options.spp  # as `render_pixels`
         return jax.vmap(one)(vals)
 

@@ -221,12 +221,12 @@ def test_slanted_edge_converges_to_exact_area_coverage(key):
     exact = np.array([[covered_area(i, j) for i in range(16)] for j in range(16)])
     edge = (exact > 0) & (exact < 1)
     assert edge.sum() >= 16
-    fn = jax.jit(pixel_moments, static_argnums=(5, 7))
+    fn = jax.jit(pixel_moments, static_argnums=(5, 6))
     ids = jnp.arange(256, dtype=jnp.int32)
-    opts = jaxrt.RenderOptions(max_depth=1)
+    opts = jaxrt.RenderOptions(max_depth=1, spp=256, replicates=1)  # one progressive point set of 256
     total, errors = np.zeros((256, 3)), {}
     for k in range(16):  # 16 samples per call, accumulated: spp 16, 32, ..., 256 from one compile
-        s, _ = fn(c.arrays, c.camera, key, ids, jnp.uint32(16 * k), 16, jnp.uint32(256), opts)
+        s, _ = fn(c.arrays, c.camera, key, ids, jnp.uint32(16 * k), 16, opts)
         total += np.asarray(s)
         n = 16 * (k + 1)
         errors[n] = np.abs(total[:, 0].reshape(16, 16) / n - exact)[edge].mean()

@@ -12,8 +12,15 @@
   dimension ("padded" as in pbrt-v4; hash-based scrambling after Burley 2020). Best for powers of
   two; it is progressive, so it needs no point count.
 
-Sampling functions elsewhere take these uniforms, never keys. ``n_points`` is the number of
-points the pixel uses in that dimension (spp for camera decisions; spp x branching for children).
+Sampling functions elsewhere take these uniforms, never keys. ``n_points`` is the size of one
+*replicate*'s point set in that dimension (`RenderOptions.replicate_size` for camera decisions;
+that times the branching for children). Point ``p`` is point ``p % n_points`` of replicate
+``p // n_points``, and every replicate is an independent randomization (its own scrambling
+seed), so the means of a pixel's replicates are i.i.d. and their spread is an unbiased
+estimate of the variance of the pixel's mean: the randomized-QMC estimate (Owen 1997, L'Ecuyer
+2018). The samples of one replicate are correlated (that is the point of stratification), so
+their own spread says nothing about the mean's variance (measured 67-313x too large). The
+independent sampler ignores ``n_points``: its points are i.i.d. already.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ SAMPLERS = ("independent", "stratified", "sobol")
 
 
 def sample_2d(sampler: str, key, pixel, point, n_points, dimension):
-    """Two uniforms in [0, 1) for point `point` of `n_points` in `dimension` of pixel `pixel`."""
+    """Two uniforms in [0, 1) for point `point` (of replicates of `n_points`) in `dimension` of pixel `pixel`."""
     return sample_2d_seeded(sampler, pixel_seed(key, pixel), point, n_points, dimension)
 
 
@@ -37,11 +44,14 @@ def sample_2d_seeded(sampler: str, seed, point, n_points, dimension):
     if sampler == "independent":
         bits = point_bits(seed, point, dimension)
         return jnp.stack([h.to_unit(h.mix(bits)), h.to_unit(h.mix(bits ^ jnp.uint32(0x9E3779B9)))])
-    dim_seed = dimension_seed(seed, dimension)
+    point = jnp.asarray(point, jnp.uint32)
+    size = jnp.maximum(jnp.asarray(n_points, jnp.uint32), jnp.uint32(1))
+    replicate = point // size
+    dim_seed = h.combine(dimension_seed(seed, dimension), replicate)  # each replicate its own randomization
     if sampler == "stratified":
-        return multi_jittered(point, n_points, dim_seed)
+        return multi_jittered(point - replicate * size, size, dim_seed)
     if sampler == "sobol":
-        return shuffled_sobol(point, dim_seed)
+        return shuffled_sobol(point - replicate * size, dim_seed)
     raise ValueError(f"unknown sampler {sampler!r}; expected one of {', '.join(SAMPLERS)}")
 
 

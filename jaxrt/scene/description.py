@@ -516,7 +516,9 @@ class RenderSettings(_Validated):
     glossy_samples: int = 1
     adaptive_error: float = 0.0
     max_spp: int = 64
+    replicates: int = 4
     _SPEC: ClassVar = dict(
+        replicates=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
         sampler=v.choice(SAMPLER_NAMES),
         filter=v.choice(FILTER_NAMES),
         light_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
