@@ -25,6 +25,9 @@ def rng():
     return np.random.default_rng(20261214)
 
 
+BUILTIN_SPOT = os.path.join(REPO, "jaxrt", "data", "spot.obj")  # byte-identical to ../shared/meshes/spot.obj
+
+
 def shared_mesh(name: str) -> str:
     """Path of a mesh in ../shared/meshes; the test is skipped when it is absent."""
     path = os.path.join(SHARED_MESHES, name)

@@ -9,7 +9,7 @@ from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.accel.bvh_build import SPLIT_METHODS, build_bvh
 from jaxrt.io.mesh import load_mesh
 
-from conftest import shared_mesh
+from conftest import BUILTIN_SPOT
 
 
 from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup, vertex_aimed_rays
@@ -65,7 +65,7 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
 
 @pytest.mark.parametrize("name", ["bvh", "grid", "kdtree", "octree", "nested_grid", "bsp"])
 def test_structure_matches_brute_on_real_mesh(rng, name):
-    v, f = load_mesh(shared_mesh("spot.obj"), "spot")
+    v, f = load_mesh(BUILTIN_SPOT, "spot")
     prims = pack_primitives(v[f], np.zeros((0, 4)))
     brute = build_accel("brute", prims)
     bvh = build_accel(name, prims)

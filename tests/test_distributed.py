@@ -256,6 +256,47 @@ def test_glossy_reflection_approaches_the_mirror_as_the_exponent_grows(key):
     assert blurry[reflection].sum() <= mirror[reflection].sum() * 1.02
 
 
+def phong_lobe_fraction_above(exponent, cos_theta):
+    """Closed form (1-D quadrature, float64): the fraction of the normalized Phong lobe
+    (n + 1) / (2 pi) cos^n(alpha) about a mirror direction at angle theta from the normal that
+    lies above the surface. On the circle at angle alpha from the axis, a direction is above iff
+    cos(phi) < cot(alpha) cot(theta), a fraction 1 - arccos(.) / pi of the circle."""
+    alpha = (np.arange(20000) + 0.5) * (np.pi / 2) / 20000
+    sin_t = np.sqrt(1 - cos_theta**2)[..., None]
+    c = np.cos(alpha) * cos_theta[..., None] / np.maximum(np.sin(alpha) * sin_t, 1e-300)
+    frac = 1 - np.arccos(np.clip(c, -1, 1)) / np.pi
+    density = (exponent + 1) * np.cos(alpha) ** exponent * np.sin(alpha)
+    return np.sum(density * frac, axis=-1) * (np.pi / 2) / 20000
+
+
+@pytest.mark.parametrize("exponent", [1.0, 8.0, 60.0])
+def test_glossy_furnace_reflects_the_lobe_fraction_above_the_surface(key, exponent):
+    """A glossy floor under uniform light from every direction (the background): each pixel
+    reflects glossy x the part of its lobe above the surface, with no other light."""
+    rho = 0.7
+    cam = jaxrt.Camera(position=(0, 1.0, 0), look_at=(0, 0, -1.0), fov=60.0, width=12, height=12)
+    scene = jaxrt.Scene(camera=cam, background=(1.0, 1.0, 1.0),
+                        materials={"floor": jaxrt.Material(diffuse=0.0, glossy=rho, exponent=exponent)},
+                        shapes=(jaxrt.Quad(corner=(-100, 0, 100), edge_u=(200, 0, 0), edge_v=(0, 0, -200), material="floor"),))
+    spp, glossy_samples = 64, 4
+    img = render(scene, key, spp=spp, max_depth=2, glossy_samples=glossy_samples)[..., 0]
+
+    def expected_at(x, y):
+        _, d = np_camera_rays(cam, x, y)
+        return rho * phong_lobe_fraction_above(exponent, -d[..., 1])  # cos(theta) of the mirror direction
+
+    exact = pixel_integral(cam, expected_at)
+    assert exact.min() < 0.99 * rho  # part of the lobe is below the surface somewhere (grazing pixels)
+    # each glossy ray is a Bernoulli(fraction) x rho: binomial sigma per pixel
+    n = spp * glossy_samples
+    sigma = rho * np.sqrt(np.clip(exact / rho * (1 - exact / rho), 1e-4, None) / n)
+    # per pixel within 4.5 sigma (144 pixels: a chance failure about once in 2000 runs), and the
+    # whole image within 4 sigma of its own noise (~0.3% here): a lobe sampled from cos^(n+1)
+    # instead of cos^n (or a weight missing its below-surface zero) is off by 3-20%
+    assert np.all(np.abs(img - exact) <= 4.5 * sigma), np.max(np.abs(img - exact) / sigma)
+    assert abs(img.sum() - exact.sum()) < 4 * np.sqrt(np.sum(sigma**2)), (img.sum(), exact.sum())
+
+
 # ---------------------------------------------------------------- adaptive sampling and determinism
 
 

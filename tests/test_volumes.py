@@ -137,9 +137,9 @@ def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_si
     from jaxrt.io.mesh import load_mesh
 
     from accel_oracle import vertex_aimed_rays
-    from conftest import shared_mesh
+    from conftest import BUILTIN_SPOT
 
-    v, f = load_mesh(shared_mesh("spot.obj"), "spot")
+    v, f = load_mesh(BUILTIN_SPOT, "spot")
     mesh = pack_primitives(v[f], np.zeros((0, 4)))
     o_mesh, d_mesh = random_rays(rng, 1500, v.min(axis=0) - 0.2, v.max(axis=0) + 0.2)
     o_v, d_v, _ = vertex_aimed_rays(rng, v, 500)
