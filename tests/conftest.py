@@ -34,3 +34,26 @@ def shared_mesh(name: str) -> str:
     if not os.path.isfile(path):
         pytest.skip(f"{path} not present")
     return path
+
+
+class CliResult:
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def run_cli(args, cwd, capsys):
+    """`jaxrt ARGS` in this process (compiled programs are shared with the module's other tests;
+    a fresh process would pay a start and a compile): exit code, stdout and stderr like subprocess.run."""
+    from jaxrt.cli import main
+
+    capsys.readouterr()
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:  # argparse's usage errors
+        code = e.code
+    finally:
+        os.chdir(old)
+    out = capsys.readouterr()
+    return CliResult(code, out.out, out.err)

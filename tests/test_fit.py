@@ -97,7 +97,8 @@ def test_textured_quad_matches_the_closed_form_and_a_mesh_with_uvs_renders_the_s
     img = jaxrt.render_tiles(c.arrays, c.camera, key, opts).image
     cam = dataclasses.replace(scene.camera, width=16, height=16)
     pid = np.arange(256)
-    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_2d("sobol", key, p, s, spp, jnp.uint32(DIM_FILM)))(
+    n_points = opts.replicate_size  # the camera's point set is one replicate's
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_2d("sobol", key, p, s, n_points, jnp.uint32(DIM_FILM)))(
         jnp.arange(spp, dtype=jnp.uint32)))(pid))
     o, d = np_camera_ray(cam, (pid % 16)[:, None] + u[..., 0], (pid // 16)[:, None] + u[..., 1])
     p = o + (-o[1] / d[..., 1])[..., None] * d

@@ -14,7 +14,7 @@ from jaxrt.integrator import trace_ray
 from jaxrt.render import DIM_FILM
 from jaxrt.sampling.samplers import sample_2d
 
-from conftest import REPO
+from conftest import REPO, run_cli
 
 
 def small_options(**kw):
@@ -82,7 +82,8 @@ def test_diffuse_quad_under_point_light_matches_closed_form(key):
     # (1) the same film samples the renderer used (documented key derivation): float32 vs float64 only
     h, w = cam.height, cam.width
     pid = np.arange(h * w)
-    film = lambda p, s: sample_2d("sobol", key, p, s, spp, jnp.uint32(DIM_FILM))
+    n_points = small_options(spp=spp).replicate_size  # the camera's point set is one replicate's
+    film = lambda p, s: sample_2d("sobol", key, p, s, n_points, jnp.uint32(DIM_FILM))
     u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: film(p, s))(jnp.arange(spp, dtype=jnp.uint32)))(pid))
     xs = (pid % w)[:, None] + 0.5 + (u[..., 0] - 0.5)
     ys = (pid // w)[:, None] + 0.5 + (u[..., 1] - 0.5)
@@ -316,6 +317,8 @@ def test_vmapped_sweep_equals_loop_of_renders(key):
 
 
 def test_cli_default_scene_writes_finite_exr_and_png(tmp_path):
+    """The README's first command, as a fresh process: the installed entry point, with nothing
+    shared with other tests."""
     import subprocess
     import sys
 
@@ -347,35 +350,30 @@ def test_every_structure_renders_the_brute_force_image(key):
     assert images["brute"].max() > 0.1
 
 
-def test_cli_adaptive_render_writes_sample_count_and_variance_channels(tmp_path):
-    import subprocess
-    import sys
-
+def test_cli_adaptive_render_writes_sample_count_and_variance_channels(tmp_path, capsys):
     out = tmp_path / "cb.exr"
-    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", os.path.join(REPO, "scenes", "cornell_area_light.toml"),
-                        "-o", str(out), "--width", "16", "--height", "16", "--spp", "2", "--adaptive-error", "0.05",
-                        "--max-spp", "8", "--sampler", "stratified", "--filter", "tent", "--light-samples", "2",
-                        "--no-progress", "--no-png"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    r = run_cli(["render", os.path.join(REPO, "scenes", "cornell_area_light.toml"),
+                 "-o", out, "--width", "16", "--height", "16", "--spp", "4", "--adaptive-error", "0.05",
+                 "--max-spp", "16", "--sampler", "stratified", "--replicates", "2", "--filter", "tent", "--light-samples", "2",
+                 "--no-progress", "--no-png"], tmp_path, capsys)
     assert r.returncode == 0, r.stderr
     image, header = jaxrt.read_exr(str(out))
     spp = header["channels_data"]["spp"]
-    assert spp.min() == 2 and spp.max() == 8 and int(header["jaxrt_adaptive_rounds"]) >= 1
+    assert spp.min() == 4 and spp.max() == 16 and int(header["jaxrt_adaptive_rounds"]) >= 1
     var = header["channels_data"]["variance.G"]
-    assert np.isfinite(var).all() and (var >= 0).all() and var.max() > 0
+    assert np.isfinite(var).all() and (var >= 0).all() and var.max() > 0  # 2 replicates of 2 at least: finite
+    assert header["jaxrt_replicate_size"] == "2"
     assert header["jaxrt_sampler"] == "stratified" and "adaptive" in r.stdout
     assert not (tmp_path / "cb.png").exists()
 
 
-def test_manifest_re_renders_the_same_image_and_refuses_a_changed_scene(tmp_path):
+def test_manifest_re_renders_the_same_image_and_refuses_a_changed_scene(tmp_path, capsys):
     import json
     import shutil
-    import subprocess
-    import sys
 
     scene = tmp_path / "scene.toml"
     shutil.copy(os.path.join(REPO, "scenes", "soft_shadows.toml"), scene)
-    cli = lambda *a: subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", *a, "--no-progress", "--no-png"],
-                                    cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    cli = lambda *a: run_cli(["render", *a, "--no-progress", "--no-png"], tmp_path, capsys)
     first = tmp_path / "first.exr"
     r = cli(str(scene), "-o", str(first), "--width", "12", "--height", "10", "--spp", "2", "--seed", "7",
             "--aperture", "0.05", "--sampler", "stratified")

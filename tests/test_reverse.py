@@ -1,5 +1,5 @@
-"""Reverse mode (`jax.grad`) through the whole renderer, against the forward-mode Jacobian (itself
-tested against central differences in test_fit.py and test_render.py)."""
+"""Reverse mode (`jax.grad`) through the whole renderer, against the forward-mode Jacobian and
+both against central differences at the same key."""
 
 import dataclasses
 
@@ -21,7 +21,7 @@ look_at = [0.0, 0.5, 0.0]
 fov = 35.0
 aperture = 0.06
 focus_distance = 4.5
-shutter = [0.0, 1.0]
+shutter = [0.1, 0.9]  # room for central differences of the close time
 
 [textures.checks]
 type = "checker"
@@ -101,41 +101,79 @@ center = [1.1, 0.35, 1.0]
 radius = 0.35
 material = "chrome"
 """
-PARAMS = ("camera.focus_distance", "camera.aperture", "camera.fov", "lights[0].position", "lights[1].radiance",
-          "materials.glass.ior", "materials.floor.glossy", "materials.ball.diffuse", "materials.chrome.mirror")
+PARAMS = ("camera.focus_distance", "camera.aperture", "camera.fov", "camera.shutter", "lights[0].position",
+          "lights[1].radiance", "materials.glass.ior", "materials.floor.glossy", "materials.ball.diffuse",
+          "materials.chrome.mirror")
+# (path, component, step) checked against central differences: refraction, glossy, mirror, an area
+# light's radiance, and motion (the shutter's close time: how far the glass sphere moves)
+CENTRAL_DIFFERENCES = (("materials.glass.ior", 0, 0.01), ("materials.floor.glossy", 0, 0.01),
+                       ("materials.chrome.mirror", 0, 0.01), ("lights[1].radiance", 0, 0.2), ("camera.shutter", 1, 0.02))
+SIDE = 12
 
 
-def test_reverse_mode_gradients_equal_forward_mode(tmp_path):
-    """jax.grad of a weighted image sum equals the forward-mode Jacobian component by component and
-    is finite, and the image is the same with and without `reverse_mode`."""
+def test_reverse_and_forward_mode_match_each_other_and_central_differences(tmp_path):
+    """jax.grad of a weighted image sum equals the forward-mode Jacobian component by component
+    and is finite; the image is the same with and without `reverse_mode`; and both modes agree
+    with central differences at the same key where the image is smooth in the parameter."""
     path = tmp_path / "reverse.toml"
     path.write_text(SCENE)
-    c = jaxrt.compile_scene(jaxrt.load_scene(str(path)), width=8, height=8)
+    c = jaxrt.compile_scene(jaxrt.load_scene(str(path)), width=SIDE, height=SIDE)
     params = [jaxrt.parameter(c, p) for p in PARAMS]
-    x0 = [jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params]
-    weights = jax.random.uniform(jax.random.key(5), (8, 8, 3))
+    x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
+    weights = jax.random.uniform(jax.random.key(5), (SIDE, SIDE, 3))
     key = jax.random.key(2)
     options = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, max_depth=3, reverse_mode=True)
     plain = dataclasses.replace(options, reverse_mode=False)
 
-    def objective(xs, options):
+    def render_at(xs, options):
         arrays, cam = c.arrays, c.camera
         for p, x in zip(params, xs):
             arrays, cam = p.set(arrays, cam, x)
-        image = jaxrt.render(arrays, cam, key, options)
-        return jnp.sum(weights * image), image
+        return jaxrt.render(arrays, cam, key, options)
 
-    # each program also returns its image, so the two loop forms' images are compared without
-    # compiling the render twice more
-    reverse, image_reverse = jax.jit(jax.grad(lambda xs: objective(xs, options), has_aux=True))(x0)
-    forward, image_forward = jax.jit(jax.jacfwd(lambda xs: objective(xs, plain), has_aux=True))(x0)
-    for path, g, f in zip(PARAMS, reverse, forward):
-        g, f = np.asarray(g), np.asarray(f)
-        assert np.all(np.isfinite(g)), path
-        assert np.abs(f).max() > 0, f"{path}: the image does not depend on it here; pick another parameter"
-        np.testing.assert_allclose(g, f, rtol=1e-3, atol=1e-5 * np.abs(f).max(), err_msg=path)
-    assert np.abs(np.asarray(image_forward)).max() > 0
+    # three programs serve every check: the gradient (weights are an argument), one jvp, one image
+    grad = jax.jit(jax.grad(lambda xs, w: (jnp.sum(w * (im := render_at(xs, options))), im), has_aux=True))
+    jvp = jax.jit(lambda xs, ts: jax.jvp(lambda x: render_at(x, plain), (xs,), (ts,)))
+    image = jax.jit(lambda xs: render_at(xs, plain))
+
+    def unit(i, k):  # the tangent of component k of parameter i
+        return tuple((jnp.zeros_like(x).at[k].set(1.0) if x.ndim else jnp.float32(1.0)) if j == i else jnp.zeros_like(x)
+                     for j, x in enumerate(x0))
+
+    reverse, image_reverse = grad(x0, weights)
+    image_forward, _ = jvp(x0, unit(0, 0))
     np.testing.assert_allclose(image_reverse, image_forward, rtol=1e-6, atol=1e-7)
+    assert np.abs(np.asarray(image_forward)).max() > 0
+    tangents = {}
+    for i, (name, g) in enumerate(zip(PARAMS, reverse)):
+        g = np.atleast_1d(np.asarray(g))
+        assert np.all(np.isfinite(g)), name
+        for k in range(g.size):
+            tangents[name, k] = np.asarray(jvp(x0, unit(i, k))[1])
+        f = np.array([np.sum(np.asarray(weights) * tangents[name, k]) for k in range(g.size)])
+        assert np.abs(f).max() > 0, f"{name}: the image does not depend on it here; pick another parameter"
+        np.testing.assert_allclose(g, f, rtol=1e-3, atol=1e-5 * np.abs(f).max(), err_msg=name)
+
+    for name, k, h in CENTRAL_DIFFERENCES:
+        i = PARAMS.index(name)
+        step = lambda s: tuple(x + s * t for x, t in zip(x0, unit(i, k)))
+        fd = lambda s: (np.asarray(image(step(s)), np.float64) - np.asarray(image(step(-s)), np.float64)) / (2 * s)
+        fd1, fd2 = fd(h), fd(h / 2)
+        # smooth: the differences at h and h/2 agree (a visibility change inside the step, a ray
+        # crossing a silhouette or a throughput threshold, is a jump no derivative sees)
+        signal = np.abs(fd1) > 1e-3 * np.abs(fd1).max()
+        smooth = signal & (np.abs(fd1 - fd2) <= 0.1 * np.abs(fd1))
+        assert smooth.sum() >= 8 and smooth.sum() >= 0.5 * signal.sum(), (name, smooth.sum(), signal.sum())
+        tangent = tangents[name, k]
+        rel = np.abs(tangent[smooth] - fd1[smooth]) / np.abs(fd1[smooth])
+        # Forward mode pixel by pixel, reverse mode on the weighted sum over the smooth pixels.
+        # Measured (9-67 smooth pixels per parameter): median relative error 2e-6 (linear
+        # parameters) to 5e-4 (shutter), mean up to 0.003 (shutter: curved in the step); the
+        # reverse sums within 0.3%. A derivative 2% off fails both.
+        assert np.median(rel) < 0.005 and rel.mean() < 0.02, (name, np.median(rel), rel.mean())
+        g_masked = np.atleast_1d(np.asarray(grad(x0, weights * smooth)[0][i]))[k]
+        fd_masked = np.sum(np.asarray(weights) * smooth * fd1)
+        assert abs(g_masked - fd_masked) <= 0.01 * abs(fd_masked), (name, g_masked, fd_masked)
 
 
 def test_without_the_option_the_ray_trees_while_loop_refuses_reverse_mode():

@@ -201,3 +201,21 @@ def test_stratified_is_unbiased_for_any_point_count(key, n):
     assert abs(estimates.mean() - 0.05) < 4 * estimates.std() / np.sqrt(len(estimates)) + 1e-3, estimates.mean()
     for p in pts[:4]:  # and one point in each 1/N of both axes
         assert len(set((p[:, 0] * n).astype(int))) == n and len(set((p[:, 1] * n).astype(int))) == n
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "sobol"])
+def test_each_replicate_is_its_own_stratified_point_set(key, sampler):
+    """Points n..2n-1 (replicate 1 of n-point replicates) are a complete stratified set of their
+    own, randomized independently of replicate 0 (the variance estimate needs i.i.d. replicates)."""
+    n = 16
+    f = jax.jit(jax.vmap(lambda p: jax.vmap(lambda i: sample_2d(sampler, key, p, i, jnp.uint32(n), jnp.uint32(7)))(
+        jnp.arange(4 * n, dtype=jnp.uint32))))
+    pts = np.asarray(f(jnp.arange(64)))
+    for p in pts:
+        for r in range(4):
+            rep = p[r * n:(r + 1) * n]
+            assert len(set(map(tuple, (rep * 4).astype(int)))) == n  # 4 x 4 cells, one point each
+    # independent randomizations: replicate 0's and 1's first coordinates are uncorrelated over pixels
+    a, b = pts[:, :n, 0].ravel(), pts[:, n:2 * n, 0].ravel()
+    assert abs(np.corrcoef(a, b)[0, 1]) < 4 / np.sqrt(len(a))  # |r| < 4 sigma of a null correlation
+    assert not np.array_equal(pts[:, :n], pts[:, n:2 * n])

@@ -2,8 +2,6 @@
 
 import glob
 import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -12,7 +10,7 @@ import pytest
 import jaxrt
 from jaxrt.scene.flatten import flatten
 
-from conftest import REPO, SHARED_MESHES
+from conftest import REPO, SHARED_MESHES, run_cli
 
 SCENES = sorted(glob.glob(os.path.join(REPO, "scenes", "*.toml")))
 
@@ -178,15 +176,11 @@ def test_quad_mesh_file_is_split_into_triangles():
     assert f.shape == (968, 3)
 
 
-def _cli(args, cwd):
-    return subprocess.run([sys.executable, "-m", "jaxrt.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
-
-
 @pytest.mark.parametrize("name,text,where,message", [BAD[3], BAD[10], BAD[12], BAD[14]], ids=lambda x: str(x)[:20])
-def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, name, text, where, message):
+def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, capsys, name, text, where, message):
     path = write(tmp_path, text)
     out = tmp_path / "out.exr"
-    r = _cli(["render", path, "-o", str(out), "--no-progress"], tmp_path)
+    r = run_cli(["render", path, "-o", str(out), "--no-progress"], tmp_path, capsys)
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and where in r.stderr and message in r.stderr
     assert not out.exists() and not (tmp_path / "out.png").exists()
@@ -198,7 +192,7 @@ def test_cli_accel_names_are_the_registry():
     assert sorted(ACCEL_NAMES) == sorted(jaxrt.accel.ACCEL_BUILDERS)
 
 
-def test_cli_rejects_bad_arguments(tmp_path):
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
     path = write(tmp_path, MINIMAL)
     for args, fragment in ((["--spp", "0"], "command line.spp"), (["-o", str(tmp_path / "x.png")], ".exr"),
                            (["--light-samples", "0"], "command line.light_samples"),
@@ -211,6 +205,6 @@ def test_cli_rejects_bad_arguments(tmp_path):
                            (["--accel", "kdtree", "--accel-param", "density=2"], "not a parameter of accel 'kdtree'"),
                            (["--accel-param", "max_leaf_size"], "NAME=VALUE"),
                            (["-o", str(tmp_path / "missing" / "x.exr")], "does not exist")):
-        r = _cli(["render", path, "--no-progress", *args], tmp_path)
+        r = run_cli(["render", path, "--no-progress", *args], tmp_path, capsys)
         assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert list(tmp_path.iterdir()) == [tmp_path / "scene.toml"]

@@ -189,15 +189,15 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
         np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-5)
 
 
-def test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them(tmp_path):
+def test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them(tmp_path, capsys):
     import json
-    import subprocess
-    import sys
+
+    from conftest import run_cli
 
     out = tmp_path / "o.exr"
-    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", "--width", "16", "--height", "12", "--spp", "1",
-                        "--accel", "octree", "--accel-param", "keep_at_intermediate=true", "--accel-param", "max_leaf_size=3",
-                        "-o", str(out), "--no-progress", "--no-png"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    r = run_cli(["render", "--width", "16", "--height", "12", "--spp", "1",
+                 "--accel", "octree", "--accel-param", "keep_at_intermediate=true", "--accel-param", "max_leaf_size=3",
+                 "-o", str(out), "--no-progress", "--no-png"], tmp_path, capsys)
     assert r.returncode == 0, r.stderr
     assert "accel octree" in r.stdout
     manifest = json.loads((tmp_path / "o.json").read_text())

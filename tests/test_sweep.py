@@ -81,7 +81,8 @@ def test_light_and_albedo_sweep_match_the_closed_form(key):
     cam, intensity = dataclasses.replace(scene.camera, width=16, height=16), scene.lights[0].intensity[0]
     h, w = 16, 16
     pid = np.arange(h * w)
-    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_2d("sobol", key, p, s, spp, jnp.uint32(DIM_FILM)))(
+    n_points = opts.replicate_size  # the camera's point set is one replicate's
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: sample_2d("sobol", key, p, s, n_points, jnp.uint32(DIM_FILM)))(
         jnp.arange(spp, dtype=jnp.uint32)))(pid))
     xs, ys = (pid % w)[:, None] + u[..., 0], (pid // w)[:, None] + u[..., 1]
     o, d = np_camera_ray(cam, xs, ys)
