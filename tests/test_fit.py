@@ -3,8 +3,6 @@
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +14,7 @@ from jaxrt.render import DIM_FILM
 from jaxrt.sampling.samplers import sample_2d
 from jaxrt.textures import TEXTURE_KINDS, pack_textures, texture_color
 
-from conftest import REPO
+from conftest import REPO, run_cli
 from test_render import np_camera_ray
 
 TEXTURED = os.path.join(REPO, "scenes", "textured_focus.toml")
@@ -138,11 +136,21 @@ def _target(c, key, focus, aperture, options=FIT_OPTS):
     return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, options))
 
 
-def test_fit_recovers_focus_distance_and_aperture_from_a_far_start():
-    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=48, height=36)
+FIT16 = jaxrt.RenderOptions(spp=16, tile_size=8, batch=64)  # 4 replicates of 4
+
+
+@pytest.fixture(scope="module")
+def textured_48x36():
+    return jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=48, height=36)
+
+
+def test_fit_recovers_focus_distance_and_aperture_from_a_far_start(textured_48x36):
+    """With the target's own key the noise is common to both images: the truth is an exact zero
+    of the residual, found from the scene's start (3.5, 0.08; truth 2.6, 0.15)."""
+    c = textured_48x36
     key = jax.random.key(3)
-    target = _target(c, key, 2.6, 0.15)
-    result = jaxrt.fit_focus(c, target, key=key, options=FIT_OPTS, verbose=False)  # starts at the scene's 3.5, 0.08
+    target = _target(c, key, 2.6, 0.15, FIT16)
+    result = jaxrt.fit_focus(c, target, key=key, options=FIT16, multistart=1, verbose=False)
     assert result.method == "levenberg-marquardt"
     np.testing.assert_allclose(result.values["camera.focus_distance"], 2.6, rtol=1e-3)
     np.testing.assert_allclose(result.values["camera.aperture"], 0.15, rtol=1e-3)
@@ -151,8 +159,23 @@ def test_fit_recovers_focus_distance_and_aperture_from_a_far_start():
     assert result.image.shape == (36, 48, 3)
 
 
+@pytest.mark.parametrize("target_key", [7, 11])
+def test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start(textured_48x36, target_key):
+    """The README's claim: against a target rendered with another key (64 spp), a 16-spp fit from
+    the scene's start (focus 35% long, aperture half the truth) lands within 1% in focus and 5% in
+    aperture. Measured at keys 7 / 11: focus +0.6% / +0.6%, aperture -2.6% / -2.9% (the fit's own
+    noise biases the aperture low; issue 21). The same fit at 16 x 12 pixels and 16 spp was +16% /
+    -82%, which these limits reject."""
+    c = textured_48x36
+    target = _target(c, jax.random.key(target_key), 2.6, 0.15, dataclasses.replace(FIT16, spp=64))
+    result = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT16, multistart=1, max_steps=30, verbose=False)
+    assert abs(result.values["camera.focus_distance"] / 2.6 - 1) < 0.01, result
+    assert abs(result.values["camera.aperture"] / 0.15 - 1) < 0.05, result
+
+
 def test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative():
-    """A pinhole image does not depend on the focus distance: no Jacobian, Nelder-Mead, no error bar."""
+    """A pinhole image does not depend on the focus distance: no Jacobian, Nelder-Mead, no error
+    bar, and the fit says the value is not determined instead of reporting one as found."""
     scene = jaxrt.load_scene(TEXTURED)
     scene = scene.replace(camera=dataclasses.replace(scene.camera, aperture=0.0))
     c = jaxrt.compile_scene(scene, width=16, height=12)
@@ -162,7 +185,7 @@ def test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative():
                              max_steps=5, verbose=False)
     assert result.method == "nelder-mead"
     assert not np.isfinite(result.stderr["camera.focus_distance"])
-    assert result.rmse < 1e-6
+    assert any("focus_distance" in w for w in result.warnings), result.warnings
 
 
 def test_fit_refuses_bad_input():
@@ -178,7 +201,7 @@ def test_fit_refuses_bad_input():
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, params=("camera.position",))
 
 
-def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path):
+def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys):
     # the target in-process (a subprocess costs a start and a compile): what `jaxrt render
     # --width 24 --height 18 --spp 2 --seed 5 --focus-distance 2.8 --aperture 0.12` writes
     target = tmp_path / "target.exr"
@@ -186,15 +209,19 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path):
     options, _ = jaxrt.options_from_settings(dataclasses.replace(jaxrt.load_scene(TEXTURED).render, spp=2))
     jaxrt.write_exr(str(target), _target(c, jax.random.key(5), 2.8, 0.12, options))
     out = tmp_path / "fit.exr"
-    fit = [sys.executable, "-m", "jaxrt.cli", "fit", TEXTURED, str(target), "--spp", "2", "--seed", "5",
+    fit = ["fit", TEXTURED, str(target), "--spp", "2", "--seed", "5",
            "--init", "camera.focus_distance=3.3", "--multistart", "1", "-o", str(out)]
-    r = subprocess.run(fit, capture_output=True, text=True, timeout=600)
+    r = run_cli(fit, tmp_path, capsys)
     assert r.returncode == 0, r.stderr
-    assert "step" in r.stdout and "camera.focus_distance = 2.8" in r.stdout and "+-" in r.stdout
     record = json.loads((tmp_path / "fit.json").read_text())
-    assert abs(record["values"]["camera.aperture"] - 0.12) < 1e-3 and record["history"]
+    # the same key as the target: the truth is recovered, and what is printed is what is recorded
+    values, stderr = record["values"], record["stderr"]
+    assert abs(values["camera.focus_distance"] / 2.8 - 1) < 1e-3 and abs(values["camera.aperture"] / 0.12 - 1) < 1e-3
+    for path in ("camera.focus_distance", "camera.aperture"):
+        assert f"  {path} = {values[path]:.6g} +- {stderr[path]:.2g}" in r.stdout.splitlines(), r.stdout
+    assert record["history"] and "step" in r.stdout
     assert jaxrt.read_exr(str(out))[0].shape == (18, 24, 3)
-    bad = subprocess.run(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], capture_output=True, text=True, timeout=300)
+    bad = run_cli(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], tmp_path, capsys)
     assert bad.returncode == 2 and "--init" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -1,4 +1,4 @@
-"""Where fitting fails, it says so: textureless scenes, targets with other keys or noise, and fits
+"""Where fitting fails, it says so: textureless scenes, noisy targets, and fits
 that diverge (split from test_fit.py so the two run on different workers)."""
 
 import dataclasses
@@ -18,7 +18,6 @@ FAILURES = {
     #        target key, target spp, noise, expect a warning, multi-start (textureless: from a single
     #        start at the scene's values it lands on the truth, as the key is the fit's own)
     "textureless": (None, (24, 18), (2.6, 0.15), 3, 4, 0.0, True, 3),
-    "other key, 4x spp": ("textured_focus.toml", (16, 12), (2.6, 0.15), 7, 16, 0.0, None, 1),
     "noisy target": ("textured_focus.toml", (16, 12), (2.6, 0.15), 3, 4, 0.05, False, 1),
 }
 
@@ -26,8 +25,8 @@ FAILURES = {
 @pytest.mark.parametrize("case", FAILURES)
 def test_where_the_fit_fails_it_says_so(case):
     """Never a silent wrong answer: a textureless scene (blur only at silhouettes, which forward
-    derivatives do not see) is reported as poorly determined; a target with other samples is either
-    recovered or reported; a noisy target is recovered within its standard errors."""
+    derivatives do not see) is reported as poorly determined; a noisy target is recovered within
+    its standard errors. (A target with other samples: test_fit.py asserts the accuracy.)"""
     name, (w, h), (focus, aperture), key, spp, noise, warn, multistart = FAILURES[case]
     scene = jaxrt.load_scene(TEXTURED if name is None else os.path.join(REPO, "scenes", name))
     if name is None:
@@ -44,8 +43,6 @@ def test_where_the_fit_fails_it_says_so(case):
     correct = err_f < 0.01 and err_a < 0.05
     if warn:
         assert not correct and any("poorly determined" in m or "confounded" in m for m in r.warnings), r
-    elif warn is None:
-        assert correct or r.warnings, r
     else:
         assert correct and not r.warnings, r
         for path, truth in (("camera.focus_distance", focus), ("camera.aperture", aperture)):
