@@ -142,8 +142,14 @@ def test_defocused_edge_matches_the_thin_lens_circle_of_confusion(key, depth):
     assert float(c.blur_radius_pixels(depth)) == pytest.approx(radius_px, rel=1e-5)
     assert radius_px > 1.5
     x = np.arange(cam.width)[:, None] + SUB[None, :]
-    expected = disk_fraction((x - cam.width / 2) / radius_px).mean(axis=1)
-    np.testing.assert_allclose(profile, expected, atol=0.02)
+    edge_profile = lambda radius: disk_fraction((x - cam.width / 2) / radius).mean(axis=1)
+    np.testing.assert_allclose(profile, edge_profile(radius_px), atol=0.02)
+    # the blur radius the image shows (least squares over the profile) is the thin lens's: over 6
+    # keys at each depth it was within -0.9%..+1.3% (sd 0.6%), so 3% fails by chance less than
+    # once in 10^5 runs; a radius 6.5% off (which the per-pixel atol above lets through) fails
+    radii = radius_px * np.linspace(0.8, 1.2, 2001)
+    fitted = radii[np.argmin([np.sum((profile - edge_profile(r)) ** 2) for r in radii])]
+    assert abs(fitted / radius_px - 1) < 0.03, fitted / radius_px
     # and the pinhole renders the sharp edge: only the pixel the edge crosses is partial
     sharp = render(scene.replace(camera=dataclasses.replace(cam, aperture=0.0)), key, spp=16, max_depth=1, tile_size=16)
     assert np.sum((sharp[..., 0] > 0.01) & (sharp[..., 0] < 0.99)) == 0
@@ -161,16 +167,25 @@ def test_moving_sphere_time_coverage_matches_closed_form(key):
     spp = 512
     img = render(scene, key, spp=spp, max_depth=1, tile_size=12)
 
-    def coverage(x, y):
-        # the ray meets the sphere at time tau iff |(c0 + tau v) x d|^2 < r^2: a quadratic in tau
-        _, d = np_camera_rays(cam, x, y)
-        a, b = np.cross(c0, d), np.cross(c1 - c0, d)
-        qa, qb, qc = np.sum(b * b, -1), 2 * np.sum(a * b, -1), np.sum(a * a, -1) - r * r
-        disc = np.maximum(qb * qb - 4 * qa * qc, 0)
-        lo, hi = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
-        return np.clip(np.minimum(hi, 1) - np.maximum(lo, 0), 0, 1)
+    def coverage_until(close):
+        """Pixel coverage for a shutter open over [0, close] (of the motion's [0, 1])."""
+        def coverage(x, y):
+            # the ray meets the sphere at time tau iff |(c0 + tau v) x d|^2 < r^2: a quadratic in tau
+            _, d = np_camera_rays(cam, x, y)
+            a, b = np.cross(c0, d), np.cross(c1 - c0, d)
+            qa, qb, qc = np.sum(b * b, -1), 2 * np.sum(a * b, -1), np.sum(a * a, -1) - r * r
+            disc = np.maximum(qb * qb - 4 * qa * qc, 0)
+            lo, hi = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
+            return np.clip(np.minimum(hi, close) - np.maximum(lo, 0), 0, close) / close
+        return pixel_integral(cam, coverage)
 
-    exact = pixel_integral(cam, coverage)
+    exact = coverage_until(1.0)
+    # the shutter interval the image shows (least squares over closing times): within 0.3-0.6%
+    # of 1 over 4 keys, and 0.898-0.906 for a shutter that loses the last 10% of the exposure, so
+    # 2% rejects that and fails by chance less than once in 10^5 runs
+    closes = np.linspace(0.85, 1.05, 41)
+    fitted = closes[np.argmin([np.sum((img[..., 0] - coverage_until(t)) ** 2) for t in closes])]
+    assert abs(fitted - 1.0) < 0.02, fitted
     assert 0.05 < exact.max() < 0.9  # truly blurred: no pixel is covered all the time
     # per pixel within 4 sigma of a binomial estimate (time and film are separate sampler dimensions)
     sigma = np.sqrt(exact * (1 - exact) / spp)
@@ -309,30 +324,39 @@ def penumbra_scene():
                 jaxrt.Sphere(center=(0, 0.8, 0), radius=0.35, material="block")))
 
 
-def test_adaptive_sampling_spends_samples_where_the_variance_is(key):
+def test_adaptive_sampling_spends_samples_where_the_variance_is():
+    """With the default sampler (sobol, 4 replicates: the variance estimate of test_variance.py),
+    pixels that stop early meet the error asked for against a converged reference, and at an
+    equal sample budget adaptive is closer to the reference than uniform sampling."""
     c = jaxrt.compile_scene(penumbra_scene())
-    opts = jaxrt.RenderOptions(spp=4, max_depth=1, sampler="independent")
+    opts = jaxrt.RenderOptions(spp=8, max_depth=1, sampler="sobol", replicates=4)
     adaptive = jaxrt.AdaptiveOptions(error=0.03, max_spp=64)
-    result = jaxrt.render_tiles(c.arrays, c.camera, key, opts, adaptive=adaptive)
-    n = result.sample_count
-    assert result.rounds > 1 and n.min() == 4 and n.max() == 64
-    assert result.variance.shape == (24, 24, 3) and np.isfinite(result.variance).all()
     # an unreachable target refines every pixel to max_spp: a uniform render from the same program
     everywhere = lambda k, spp: jaxrt.render_tiles(c.arrays, c.camera, k, opts, adaptive=jaxrt.AdaptiveOptions(1e-9, spp))
-    reference = everywhere(jax.random.key(7), 512)
+    reference = everywhere(jax.random.key(7), 1024)
     varying = reference.variance.max(axis=-1) > 0  # (zero-variance pixels have met any target)
-    assert (reference.sample_count[varying] == 512).all() and varying.mean() > 0.9
+    assert (reference.sample_count[varying] == 1024).all() and varying.mean() > 0.9
     reference = reference.image
-    # pixels that stopped early have met the target against the reference too (within 3 sigma)
-    stopped = n < 64
-    rel = np.abs(result.image - reference).max(axis=-1) / (reference.max(axis=-1) + 1e-2)
-    assert np.mean(rel[stopped] < 3 * adaptive.error) > 0.97
-    # at an equal sample budget, adaptive is closer to the reference than uniform sampling
-    budget = 4 * int(np.ceil(n.mean() / 4))
-    uniform = everywhere(key, budget)
-    assert (uniform.sample_count[varying] == budget).all()
     rmse = lambda img: np.sqrt(np.mean((img - reference) ** 2))
-    assert rmse(result.image) < rmse(uniform.image), (rmse(result.image), rmse(uniform.image), budget)
+    ratios = []
+    for k in (101, 102, 103):
+        result = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(k), opts, adaptive=adaptive)
+        n = result.sample_count
+        assert result.rounds > 1 and n.min() == 8 and n.max() == 64
+        assert result.variance.shape == (24, 24, 3) and np.isfinite(result.variance).all()
+        # Pixels that stopped early have a relative standard error of at most `error`: their RMS
+        # relative error against the reference was 0.015-0.016 over 6 keys (0.020-0.023 with the
+        # independent sampler), so an adaptive pass that met only twice the target (0.06) fails.
+        stopped = n < 64
+        assert stopped.mean() > 0.3
+        rel = (result.image - reference) / (reference + adaptive.floor)
+        assert np.sqrt(np.mean(rel[stopped] ** 2)) < adaptive.error
+        budget = opts.spp * int(np.ceil(n.mean() / opts.spp))
+        uniform = everywhere(jax.random.key(k), budget)
+        ratios.append(rmse(result.image) / rmse(uniform.image))
+    # RMSE ratio adaptive / uniform over 6 keys: 0.86-0.96 (sd 0.035); the mean of 3 keys is below
+    # 1 except about once in 10^4 runs (single keys with the independent sampler lost 1 in 12)
+    assert np.mean(ratios) < 1.0, ratios
 
 
 def all_features_scene():
