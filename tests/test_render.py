@@ -195,6 +195,9 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
     assert a.complete and np.array_equal(a.image, b.image)
     other_tiles = jaxrt.render_tiles(c.arrays, c.camera, key, small_options(spp=2, tile_size=8))
     assert np.array_equal(a.image, other_tiles.image)
+    # batches of 64 (another compiled program) and the default 256: the same bits
+    other_batch = jaxrt.render_tiles(c.arrays, c.camera, key, small_options(spp=2, tile_size=8, batch=64))
+    assert opts.batch == 256 and np.array_equal(a.image, other_batch.image)
     pure = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, opts))
     assert np.array_equal(a.image, pure)
     other_key = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(99), opts)
@@ -204,7 +207,7 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
 
 def test_interrupt_keeps_finished_tiles(materials_scene, key):
     c = materials_scene
-    opts = small_options(spp=1, tile_size=8, batch=64)  # a batch is one 8 x 8 tile
+    opts = small_options(spp=2, tile_size=8, batch=64)  # a batch is one 8 x 8 tile
     full = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
 
     def stop_after_two(done, total):

@@ -56,12 +56,15 @@ def test_images_do_not_depend_on_the_scene_scale_or_position(reference_image, sc
     assert wrong_pixels(image, reference_image) <= allowed
 
 
-@pytest.mark.parametrize("structure,n", [("bvh", 1_000_000), ("grid", 100_000), ("kdtree", 100_000),
-                                         ("octree", 100_000)])
+@pytest.mark.parametrize("structure,n", [("bvh", 1_000_000),
+                                         ("bvh_stack", 100_000), ("grid", 100_000), ("kdtree", 100_000),
+                                         ("octree", 100_000), ("nested_grid", 100_000), ("bsp", 100_000),
+                                         ("brute", 100_000)])
 def test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it(rng, structure, n):
     """Rays aimed exactly at the vertices and edge midpoints of a closed icosphere, from inside and
-    crossing it from outside (`closed_mesh_rays`): none slips through between triangles. The grid let
-    24 in 10^5 through before its cell lists were padded (vertices on cell corners)."""
+    crossing it from outside (`closed_mesh_rays`): none slips through between triangles, for every
+    structure and brute force (10^5 rays each; the BVH 10^6). The grid let 24 in 10^5 through
+    before its cell lists were padded (vertices on cell corners)."""
     mesh, o, d, _, _ = closed_mesh_rays(rng, n)
     accel = build_accel(structure, pack_primitives(mesh.vertices[mesh.faces], np.zeros((0, 4))))
     hit = closest(accel, o.astype(np.float32), d.astype(np.float32), cross_check=False)

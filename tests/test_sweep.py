@@ -43,10 +43,13 @@ def test_sweep_equals_single_renders_and_does_not_depend_on_its_size(lens_scene,
     key = jax.random.key(3)
     for k, v in enumerate(FOCUS):
         single = jaxrt.render_tiles(*p.set(lens_scene.arrays, lens_scene.camera, jnp.float32(v)), key, OPTS).image
-        # FMA contraction differs between the vmapped and the single program: a few ULPs at most
-        # (bit for bit without FMA: the subprocess test below)
-        assert _ulps(focus_sweep.images[k], single).max() <= 64
-        assert np.mean(focus_sweep.images[k] == single) > 0.8
+        # FMA contraction differs between the vmapped and the single program (bit for bit without
+        # FMA: the subprocess test below). Measured: 0-7% of pixels differ, most by 1-7 ULP, at
+        # most 84 ULP (7.7e-6 relative, where the rounding passes through a glossy reflection); a
+        # variant rendered at a neighbour's focus distance would differ by ~1e-2.
+        rel = np.abs(focus_sweep.images[k] - single) / np.maximum(np.abs(single), 1e-6)
+        assert rel.max() <= 1e-4, (k, rel.max(), _ulps(focus_sweep.images[k], single).max())
+        assert np.mean(focus_sweep.images[k] == single) > 0.9
     assert not np.array_equal(focus_sweep.images[0], focus_sweep.images[-1])
     # a variant's bits do not depend on the other variants (chunks are always full)
     alone = jaxrt.sweep(lens_scene, {"camera.focus_distance": FOCUS[3:4]}, key, OPTS)
