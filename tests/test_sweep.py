@@ -46,7 +46,7 @@ def test_sweep_equals_single_renders_and_does_not_depend_on_its_size(lens_scene,
         # FMA contraction differs between the vmapped and the single program (bit for bit without
         # FMA: the subprocess test below). Measured: 0-7% of pixels differ, most by 1-7 ULP, at
         # most 84 ULP (7.7e-6 relative, where the rounding passes through a glossy reflection); a
-        # variant rendered at a neighbour's focus distance would differ by ~1e-2.
+        # variant rendered at another focus distance differs by far more (asserted below).
         rel = np.abs(focus_sweep.images[k] - single) / np.maximum(np.abs(single), 1e-6)
         assert rel.max() <= 1e-4, (k, rel.max(), _ulps(focus_sweep.images[k], single).max())
         assert np.mean(focus_sweep.images[k] == single) > 0.9
