@@ -113,7 +113,8 @@ def _add_scene_options(p) -> None:
     p.add_argument("--tile-size", type=int, help="tile edge in pixels (default 16)")
     p.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
     p.add_argument("--replicates", type=int, help="stratified / sobol: independently randomized point sets a pixel's "
-                   "samples are split into, for an honest variance of its mean (default 4; 1 = one set, no variance)")
+                   "samples are split into, for an honest variance of its mean (default 1: one set, the smallest "
+                   "error, no variance channels; 4 with --adaptive-error)")
     p.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
     p.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
     p.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")

@@ -17,13 +17,15 @@ class RenderOptions:
 
     * spp: samples per pixel (camera rays); a pixel is the mean of its samples.
     * sampler: "independent", "stratified" or "sobol" (see `jaxrt.sampling.samplers`).
-    * replicates: the stratified and sobol samplers split a pixel's spp samples into this many
-      independently randomized point sets (the largest divisor of spp not above it), so the
-      variance of the pixel's mean can be estimated honestly from the spread of their means
-      (replicates - 1 degrees of freedom; `replicate_size`). More replicates: a surer variance
-      and adaptive sampling, at the price of smaller (less stratified) point sets. 1 gives the
-      best single image and no variance estimate (reported as inf). The independent sampler's
-      samples are all independent, so its variance always has spp - 1 degrees of freedom.
+    * replicates: the stratified and sobol samplers can split a pixel's spp samples into this many
+      independently randomized point sets (the largest divisor of spp not above it), so that the
+      variance of the pixel's mean is estimated honestly from the spread of their means
+      (replicates - 1 degrees of freedom; `replicate_size`). 1 (the default) keeps one point set:
+      the smallest error (measured: 4 replicates have 1.46-1.56x its RMSE on the Cornell box,
+      experiments/variance.py) and no variance estimate (inf, and no EXR variance channels).
+      Adaptive sampling needs the estimate: use 4 (the scene file's and CLI's default with
+      adaptive sampling). The independent sampler's samples are i.i.d., so its variance always
+      has spp - 1 degrees of freedom whatever this says.
     * filter: pixel reconstruction by filter importance sampling: film positions are drawn from
       the filter ("box": the pixel's square; "tent": radius 1 px; "gaussian": sigma 0.5 px
       truncated at 1.5 px), so every sample has weight 1.
@@ -52,7 +54,7 @@ class RenderOptions:
     light_samples: int = 1
     glossy_samples: int = 1
     reverse_mode: bool = False
-    replicates: int = 4
+    replicates: int = 1
 
     def __post_init__(self):
         for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples", "replicates"):

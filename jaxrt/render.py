@@ -117,6 +117,9 @@ def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptio
     return image.reshape(camera.height, camera.width, 3)
 
 
+ADAPTIVE_REPLICATES = 4  # the scene file's and CLI's replicates with adaptive sampling (3 dof per pass)
+
+
 @dataclass(frozen=True)
 class AdaptiveOptions:
     """Adaptive sampling: after `RenderOptions.spp` samples everywhere, pixels whose estimated
@@ -159,8 +162,10 @@ class RenderResult:
     def exr_channels(self) -> dict:
         """Extra EXR channels: samples per pixel and the variance of the mean per channel (estimated
         from the spread of the pixel's independently randomized replicates; inf where it has fewer
-        than two)."""
+        than two). Without any estimate (one replicate everywhere) there are no variance channels."""
         out = {"spp": self.sample_count.astype(np.float32)}
+        if np.isinf(self.variance).all():
+            return out
         for i, c in enumerate("RGB"):
             out[f"variance.{c}"] = self.variance[..., i].astype(np.float32)
         return out
@@ -248,6 +253,9 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     `devices` (None: the default device; "all"; a count; or a list) splits each call into one batch
     per device (`shard_map`); the image is the same bits on any number of devices.
     """
+    if adaptive is not None and options.sampler != "independent" and options.replicates < 2:
+        raise ValueError(f"adaptive sampling needs a variance estimate: with the {options.sampler} sampler set "
+                         f"RenderOptions.replicates >= 2 ({ADAPTIVE_REPLICATES} recommended), got {options.replicates}")
     devices = resolve_devices(devices)
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
     # one call = one batch per device; the last call is padded with empty batches
@@ -350,6 +358,6 @@ def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | No
     options = RenderOptions(spp=settings.spp, max_depth=settings.max_depth, min_throughput=settings.min_throughput,
                             tile_size=settings.tile_size, sampler=settings.sampler, filter=settings.filter,
                             light_samples=settings.light_samples, glossy_samples=settings.glossy_samples,
-                            replicates=settings.replicates)
+                            replicates=settings.replicates or (ADAPTIVE_REPLICATES if settings.adaptive_error > 0 else 1))
     adaptive = AdaptiveOptions(settings.adaptive_error, settings.max_spp) if settings.adaptive_error > 0 else None
     return options, adaptive

@@ -136,7 +136,7 @@ def _target(c, key, focus, aperture, options=FIT_OPTS):
     return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, options))
 
 
-FIT16 = jaxrt.RenderOptions(spp=16, tile_size=8, batch=64)  # 4 replicates of 4
+FIT16 = jaxrt.RenderOptions(spp=16, tile_size=8, batch=64)
 
 
 @pytest.fixture(scope="module")
@@ -163,9 +163,10 @@ def test_fit_recovers_focus_distance_and_aperture_from_a_far_start(textured_48x3
 def test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start(textured_48x36, target_key):
     """The README's claim: against a target rendered with another key (64 spp), a 16-spp fit from
     the scene's start (focus 35% long, aperture half the truth) lands within 1% in focus and 5% in
-    aperture. Measured at keys 7 / 11: focus +0.6% / +0.6%, aperture -2.6% / -2.9% (the fit's own
-    noise biases the aperture low; issue 21). The same fit at 16 x 12 pixels and 16 spp was +16% /
-    -82%, which these limits reject."""
+    aperture. Measured over target keys 7, 11, 13, 17, 19, 23: focus +0.5..+0.8%, aperture
+    -3.7..+0.2%. The focus bias is systematic (the fit's own noise; issue 21), so an unlucky key
+    could cross 1% (about 2 sd away); the keys here are fixed, the result deterministic. The same
+    fit at 16 x 12 pixels and 16 spp was +16% / -82%, which these limits reject."""
     c = textured_48x36
     target = _target(c, jax.random.key(target_key), 2.6, 0.15, dataclasses.replace(FIT16, spp=64))
     result = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT16, multistart=1, max_steps=30, verbose=False)

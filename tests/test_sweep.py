@@ -20,7 +20,7 @@ from jaxrt.sampling.samplers import sample_2d
 from conftest import REPO
 from test_render import np_camera_ray
 
-OPTS = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64)
+OPTS = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, replicates=2)  # replicates: for the adaptive render
 FOCUS = np.array([2.5, 3.0, 3.7, 4.4, 5.0], np.float32)
 
 

@@ -34,7 +34,7 @@ def moments_over_keys(c, options, seed=7):
 
 @pytest.mark.parametrize("sampler", ["independent", "stratified", "sobol"])
 def test_variance_estimate_matches_the_spread_across_keys(cornell, sampler):
-    options = jaxrt.RenderOptions(spp=SPP, max_depth=1, sampler=sampler)  # 4 replicates of 4 for stratified / sobol
+    options = jaxrt.RenderOptions(spp=SPP, max_depth=1, sampler=sampler, replicates=4)  # 4 of 4 for stratified / sobol
     means, est = moments_over_keys(cornell, options)
     across = means.var(axis=0, ddof=1)  # the truth, 127 degrees of freedom per pixel
     varying = across > 1e-10
@@ -52,10 +52,19 @@ def test_variance_estimate_matches_the_spread_across_keys(cornell, sampler):
 
 
 def test_one_replicate_reports_no_variance(cornell):
-    """With a single randomization there is no honest estimate: inf, not a number that looks like one."""
-    options = jaxrt.RenderOptions(spp=4, max_depth=1, sampler="sobol", replicates=1)
+    """With a single randomization (the default) there is no honest estimate: inf, not a number
+    that looks like one, and no variance channels in the EXR; adaptive sampling refuses it."""
+    options = jaxrt.RenderOptions(spp=4, max_depth=1, sampler="sobol")
+    assert options.replicates == 1 and options.replicate_size == 4
     result = jaxrt.render_tiles(cornell.arrays, cornell.camera, jax.random.key(0), options)
     assert np.all(np.isinf(result.variance)) and np.all(np.isfinite(result.image))
+    assert set(result.exr_channels()) == {"spp"}
+    with pytest.raises(ValueError, match="replicates >= 2"):
+        jaxrt.render_tiles(cornell.arrays, cornell.camera, jax.random.key(0), options, adaptive=jaxrt.AdaptiveOptions())
+    with pytest.raises(jaxrt.SceneError, match="render.replicates"):
+        jaxrt.RenderSettings.from_dict({"adaptive_error": 0.1, "replicates": 1}, "render")
+    auto, _ = jaxrt.options_from_settings(jaxrt.RenderSettings.from_dict({"adaptive_error": 0.1, "spp": 8}, "render"))
+    assert auto.replicates == 4 and auto.replicate_size == 2
 
 
 def test_replicate_size_is_spp_over_the_largest_divisor_not_above_replicates():

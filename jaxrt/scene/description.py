@@ -516,9 +516,9 @@ class RenderSettings(_Validated):
     glossy_samples: int = 1
     adaptive_error: float = 0.0
     max_spp: int = 64
-    replicates: int = 4
+    replicates: int = 0  # 0: automatic, 1 (one point set) or 4 with adaptive sampling
     _SPEC: ClassVar = dict(
-        replicates=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
+        replicates=lambda x, w: v.integer(x, w, minimum=0, maximum=1024),
         sampler=v.choice(SAMPLER_NAMES),
         filter=v.choice(FILTER_NAMES),
         light_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
@@ -540,6 +540,9 @@ class RenderSettings(_Validated):
         object.__setattr__(self, "accel_params", _accel_params(self.accel, self.accel_params, f"{where}.accel_params"))
         if self.adaptive_error > 0 and self.max_spp < self.spp:
             raise SceneError(f"{where}.max_spp", f"must be >= spp ({self.spp}) for adaptive sampling, got {self.max_spp}")
+        if self.adaptive_error > 0 and self.replicates == 1 and self.sampler != "independent":
+            raise SceneError(f"{where}.replicates", f"adaptive sampling with the {self.sampler} sampler needs a variance "
+                             "estimate: replicates >= 2 (or 0, automatic: 4)")
 
 
 @dataclass(frozen=True)
