@@ -305,10 +305,12 @@ def test_glossy_furnace_reflects_the_lobe_fraction_above_the_surface(key, expone
     # each glossy ray is a Bernoulli(fraction) x rho: binomial sigma per pixel
     n = spp * glossy_samples
     sigma = rho * np.sqrt(np.clip(exact / rho * (1 - exact / rho), 1e-4, None) / n)
-    # per pixel within 4.5 sigma (144 pixels: a chance failure about once in 2000 runs), and the
-    # whole image within 4 sigma of its own noise (~0.3% here): a lobe sampled from cos^(n+1)
-    # instead of cos^n (or a weight missing its below-surface zero) is off by 3-20%
-    assert np.all(np.abs(img - exact) <= 4.5 * sigma), np.max(np.abs(img - exact) / sigma)
+    # per pixel within 4.5 sigma plus two samples' worth (where the fraction is near 1 the
+    # binomial's tail is Poisson, not Gaussian: a pixel expecting 0.1 misses sees 2 in 0.5% of
+    # runs, 5.6 sigma; measured max 6.2 sigma without the term), and the whole image within 4
+    # sigma of its own noise (~0.3% here): a lobe sampled from cos^(n+1) instead of cos^n is off
+    # by up to 7% at exponent 1 and 1.5% at 8, a weight missing its below-surface zero by more
+    assert np.all(np.abs(img - exact) <= 4.5 * sigma + 2 * rho / n), np.max(np.abs(img - exact) / sigma)
     assert abs(img.sum() - exact.sum()) < 4 * np.sqrt(np.sum(sigma**2)), (img.sum(), exact.sum())
 
 
