@@ -57,3 +57,126 @@ def run_cli(args, cwd, capsys):
         os.chdir(old)
     out = capsys.readouterr()
     return CliResult(code, out.out, out.err)
+
+
+# The tests left out by `-m "not slow"`: each took more than 10 s in a full run on this 2-core
+# machine (mostly compiling its own programs). Listed here, in one place, rather than decorated
+# one by one; an entry that names no collected test is an error, so the list cannot go stale.
+SLOW = {
+    "test_accel.py": [
+        "test_axis_parallel_rays_through_grid_aligned_vertices_and_edges",
+        "test_bvh_from_the_modeling_hierarchy",
+        "test_cost_counters_are_consistent[bvh]",
+        "test_cost_counters_are_consistent[grid]",
+        "test_empty_and_single_primitive_scenes[bvh]",
+        "test_empty_and_single_primitive_scenes[bvh_stack]",
+        "test_empty_and_single_primitive_scenes[grid]",
+        "test_grid_with_many_primitives_in_one_cell_and_origins_inside",
+        "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[bvh-params0]",
+        "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[bvh_stack-params1]",
+        "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[grid-params2]",
+        "test_packets_match_single_rays_on_coherent_and_incoherent_rays",
+        "test_structure_matches_brute_on_random_soup[bvh-median-4]",
+        "test_structure_matches_brute_on_random_soup[bvh-sah-2-64]",
+        "test_structure_matches_brute_on_random_soup[bvh_stack-sah-4]",
+        "test_structure_matches_brute_on_random_soup[grid-0.2]",
+        "test_structure_matches_brute_on_random_soup[grid-2.0-64]",
+        "test_structure_matches_brute_on_random_soup[grid-8.0]",
+        "test_structure_matches_brute_on_real_mesh[bsp]",
+        "test_structure_matches_brute_on_real_mesh[bvh]",
+        "test_structure_matches_brute_on_real_mesh[grid]",
+        "test_structure_matches_brute_on_real_mesh[kdtree]",
+        "test_structure_matches_brute_on_real_mesh[nested_grid]",
+        "test_structure_matches_brute_on_real_mesh[octree]",
+    ],
+    "test_auto.py": [
+        "test_the_geometric_terms_are_the_expected_tests_of_random_lines",
+    ],
+    "test_beam.py": [
+        "test_a_floor_reaching_behind_the_camera_and_shading_match_supersampling",
+        "test_cli_beams_writes_outputs_replays_its_manifest_and_keeps_finished_batches",
+        "test_coverage_of_a_sphere_in_front_of_a_quad_is_exact",
+        "test_more_primitives_than_layers_is_reported_unresolved",
+        "test_shared_edges_are_covered_once",
+        "test_small_off_axis_spheres_cover_their_exact_area",
+    ],
+    "test_distributed.py": [
+        "test_absent_features_are_not_compiled",
+        "test_every_feature_is_bitwise_deterministic_across_tiles[sobol]",
+        "test_every_feature_is_bitwise_deterministic_across_tiles[stratified]",
+        "test_forward_mode_derivatives_of_focus_and_aperture_match_finite_differences",
+        "test_glossy_furnace_reflects_the_lobe_fraction_above_the_surface[1.0]",
+        "test_glossy_furnace_reflects_the_lobe_fraction_above_the_surface[60.0]",
+        "test_glossy_furnace_reflects_the_lobe_fraction_above_the_surface[8.0]",
+        "test_glossy_reflection_approaches_the_mirror_as_the_exponent_grows",
+        "test_shrinking_area_light_approaches_the_point_light",
+    ],
+    "test_fit.py": [
+        "test_cli_fit_prints_the_result_and_writes_the_fitted_render",
+        "test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative",
+        "test_fit_recovers_focus_distance_and_aperture_from_a_far_start",
+        "test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start[7]",
+        "test_forward_mode_derivatives_match_central_differences",
+        "test_textured_quad_matches_the_closed_form_and_a_mesh_with_uvs_renders_the_same",
+    ],
+    "test_fit_failures.py": [
+        "test_where_the_fit_fails_it_says_so[noisy target]",
+        "test_where_the_fit_fails_it_says_so[textureless]",
+    ],
+    "test_render.py": [
+        "test_cli_default_scene_writes_finite_exr_and_png",
+        "test_diffuse_quad_under_point_light_matches_closed_form",
+        "test_every_structure_renders_the_brute_force_image",
+        "test_forward_mode_derivatives_match_finite_differences",
+        "test_mirror_shows_reflection_at_predicted_position",
+        "test_same_key_same_bits_and_tiling_does_not_matter",
+        "test_vmapped_sweep_equals_loop_of_renders",
+    ],
+    "test_reverse.py": [
+        "test_reverse_and_forward_mode_match_each_other_and_central_differences",
+    ],
+    "test_spatial.py": [
+        "test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them",
+        "test_deep_trees_never_overflow_their_stack",
+        "test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes",
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[bsp-]",
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[kdtree-20.0-0.0-4]",
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[kdtree-]",
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[nested_grid-]",
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[octree-]",
+        "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[kdtree]",
+    ],
+    "test_stability.py": [
+        "test_degenerate_triangles_are_never_hit_and_needles_are_hit_where_float64_says",
+        "test_grazing_rays_over_a_tessellated_floor_find_the_brute_force_hits",
+        "test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_exact",
+        "test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it[brute-100000]",
+        "test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it[bvh-1000000]",
+    ],
+    "test_sweep.py": [
+        "test_cli_sweep_writes_every_variant_a_contact_sheet_and_a_manifest",
+        "test_light_and_albedo_sweep_match_the_closed_form",
+        "test_sweep_equals_single_renders_and_does_not_depend_on_its_size",
+        "test_two_devices_give_the_same_bits_as_one",
+        "test_without_fma_a_sweep_equals_single_renders_bit_for_bit",
+    ],
+    "test_volumes.py": [
+        "test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere_and_their_false_positives",
+        "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[kdop]",
+        "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[obb]",
+        "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[sphere]",
+    ],
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    wanted = {f"tests/{module}::{name}" for module, names in SLOW.items() for name in names}
+    collected = {item.nodeid for item in items}
+    modules = {item.nodeid.split("::")[0] for item in items}
+    whole_files = not any("::" in arg for arg in config.args)  # (single tests asked for by node id: no check)
+    stale = sorted(w for w in wanted if whole_files and w.split("::")[0] in modules and w not in collected)
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py SLOW names tests that do not exist: {stale}")
+    for item in items:
+        if item.nodeid in wanted:
+            item.add_marker(pytest.mark.slow)
