@@ -60,7 +60,7 @@ def run_cli(args, cwd, capsys):
 
 
 # The tests left out by `-m "not slow"`: each took more than 10 s in a full run on this 2-core
-# machine (mostly compiling its own programs). Listed here, in one place, rather than decorated
+# machine (mostly compiling its own programs), or would take over a left-out test's compile. Listed here, in one place, rather than decorated
 # one by one; an entry that names no collected test is an error, so the list cannot go stale.
 SLOW = {
     "test_accel.py": [
@@ -116,6 +116,7 @@ SLOW = {
         "test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative",
         "test_fit_recovers_focus_distance_and_aperture_from_a_far_start",
         "test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start[7]",
+        "test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start[11]",
         "test_forward_mode_derivatives_match_central_differences",
         "test_textured_quad_matches_the_closed_form_and_a_mesh_with_uvs_renders_the_same",
     ],
@@ -162,6 +163,7 @@ SLOW = {
     ],
     "test_volumes.py": [
         "test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere_and_their_false_positives",
+        "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[aabb]",
         "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[kdop]",
         "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[obb]",
         "test_bvh_with_each_node_volume_matches_brute_force_and_counts_false_positives[sphere]",
