@@ -86,6 +86,7 @@ BENCH_STUDIES = {
     "accuracy": "RMSE against time for every sampler and structure, 8 seeds, 3 scenes; equal-time images (~36 min)",
     "fewer_rays": "adaptive depth control, any-hit shadow rays and adaptive sampling at equal time (~6 min)",
     "distributed": "convergence of the samplers, adaptive sampling, what each feature costs to compile (~5 min)",
+    "variance": "each sampler's per-pixel variance estimate against the spread across 256 keys; replicates' cost (~3 min)",
     "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
