@@ -4,19 +4,6 @@ import os
 # else runs on the default device as before.
 os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
 
-# One XLA compilation cache per test run, empty at its start (a fresh clone pays every compile
-# once): the pytest-xdist workers and the CLI's subprocesses inherit these variables, so a program
-# compiled by one of them is loaded, not compiled again, by the others. Removed at the end.
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    import atexit
-    import shutil
-    import tempfile
-
-    _cache = tempfile.mkdtemp(prefix="jaxrt-tests-xla-cache-")
-    atexit.register(shutil.rmtree, _cache, True)
-    os.environ.update(JAX_COMPILATION_CACHE_DIR=_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
-
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
