@@ -136,7 +136,9 @@ def _target(c, key, focus, aperture, options=FIT_OPTS):
     return np.asarray(jax.jit(jaxrt.render, static_argnums=3)(a, cam, key, options))
 
 
-FIT16 = jaxrt.RenderOptions(spp=16, tile_size=8, batch=64)
+# what `jaxrt fit scenes/textured_focus.toml --spp 16` renders with: the fits below and the CLI
+# test share their compiled programs
+FIT16, _ = jaxrt.options_from_settings(dataclasses.replace(jaxrt.load_scene(TEXTURED).render, spp=16))
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +171,7 @@ def test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start(texture
     fit at 16 x 12 pixels and 16 spp was +16% / -82%, which these limits reject."""
     c = textured_48x36
     target = _target(c, jax.random.key(target_key), 2.6, 0.15, dataclasses.replace(FIT16, spp=64))
-    result = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT16, multistart=1, max_steps=30, verbose=False)
+    result = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT16, multistart=1, verbose=False)
     assert abs(result.values["camera.focus_distance"] / 2.6 - 1) < 0.01, result
     assert abs(result.values["camera.aperture"] / 0.15 - 1) < 0.05, result
 
@@ -202,15 +204,13 @@ def test_fit_refuses_bad_input():
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, params=("camera.position",))
 
 
-def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys):
-    # the target in-process (a subprocess costs a start and a compile): what `jaxrt render
-    # --width 24 --height 18 --spp 2 --seed 5 --focus-distance 2.8 --aperture 0.12` writes
+def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys, textured_48x36):
+    # the target in-process: what `jaxrt render --width 48 --height 36 --spp 16 --seed 5
+    # --focus-distance 2.8 --aperture 0.12` writes
     target = tmp_path / "target.exr"
-    c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=24, height=18)
-    options, _ = jaxrt.options_from_settings(dataclasses.replace(jaxrt.load_scene(TEXTURED).render, spp=2))
-    jaxrt.write_exr(str(target), _target(c, jax.random.key(5), 2.8, 0.12, options))
+    jaxrt.write_exr(str(target), _target(textured_48x36, jax.random.key(5), 2.8, 0.12, FIT16))
     out = tmp_path / "fit.exr"
-    fit = ["fit", TEXTURED, str(target), "--spp", "2", "--seed", "5",
+    fit = ["fit", TEXTURED, str(target), "--spp", "16", "--seed", "5",
            "--init", "camera.focus_distance=3.3", "--multistart", "1", "-o", str(out)]
     r = run_cli(fit, tmp_path, capsys)
     assert r.returncode == 0, r.stderr
@@ -221,7 +221,7 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys
     for path in ("camera.focus_distance", "camera.aperture"):
         assert f"  {path} = {values[path]:.6g} +- {stderr[path]:.2g}" in r.stdout.splitlines(), r.stdout
     assert record["history"] and "step" in r.stdout
-    assert jaxrt.read_exr(str(out))[0].shape == (18, 24, 3)
+    assert jaxrt.read_exr(str(out))[0].shape == (36, 48, 3)
     bad = run_cli(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], tmp_path, capsys)
     assert bad.returncode == 2 and "--init" in bad.stderr and "Traceback" not in bad.stderr
 
