@@ -10,7 +10,8 @@ pixel channels of estimate / truth):
 * ``iid``: the textbook sample variance of one point set's spp samples over spp (what jaxrt
   reported before replicates), correct for the independent sampler only;
 * ``replicates``: the spread of the means of 4 independently randomized replicates
-  (`RenderOptions.replicates`, the default), what the EXR's ``variance.*`` and adaptive sampling use.
+  (`RenderOptions.replicates=4`, what scene files and the CLI use with adaptive sampling), the
+  estimate behind the EXR's ``variance.*`` channels and adaptive sampling.
 
 It also records what the replicates cost in error: the across-key RMSE of the pixel means with
 one point set of spp against 4 replicates of spp / 4. Results: results/variance.json and .png.

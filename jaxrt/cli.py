@@ -237,7 +237,8 @@ def _render(args) -> int:
     attributes = {
         "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
         "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_replicate_size": options.replicate_size,
-        "jaxrt_partial": int(not result.complete), "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}", "jaxrt_adaptive_rounds": result.rounds,
+        "jaxrt_partial": int(not result.complete), "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}",
+        "jaxrt_adaptive_rounds": result.rounds,
     }
     written = _write_outputs(args, scene, compiled, out, png, result, result.exr_channels(), attributes, {
         "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,

@@ -1,4 +1,5 @@
 import os
+import subprocess
 
 # Two host devices for the sharding tests (must be set before JAX starts its backend); everything
 # else runs on the default device as before.
@@ -28,19 +29,6 @@ def rng():
 BUILTIN_SPOT = os.path.join(REPO, "jaxrt", "data", "spot.obj")  # byte-identical to ../shared/meshes/spot.obj
 
 
-def shared_mesh(name: str) -> str:
-    """Path of a mesh in ../shared/meshes; the test is skipped when it is absent."""
-    path = os.path.join(SHARED_MESHES, name)
-    if not os.path.isfile(path):
-        pytest.skip(f"{path} not present")
-    return path
-
-
-class CliResult:
-    def __init__(self, returncode, stdout, stderr):
-        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
-
-
 def run_cli(args, cwd, capsys):
     """`jaxrt ARGS` in this process (compiled programs are shared with the module's other tests;
     a fresh process would pay a start and a compile): exit code, stdout and stderr like subprocess.run."""
@@ -56,12 +44,13 @@ def run_cli(args, cwd, capsys):
     finally:
         os.chdir(old)
     out = capsys.readouterr()
-    return CliResult(code, out.out, out.err)
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
 
 
 # The tests left out by `-m "not slow"`: each took more than 10 s in a full run on this 2-core
-# machine (mostly compiling its own programs), or would take over a left-out test's compile. Listed here, in one place, rather than decorated
-# one by one; an entry that names no collected test is an error, so the list cannot go stale.
+# machine (mostly compiling its own programs), or would take over a left-out test's compile.
+# Listed here, in one place, rather than decorated one by one; an entry that names no collected
+# test is an error, so the list cannot go stale.
 SLOW = {
     "test_accel.py": [
         "test_axis_parallel_rays_through_grid_aligned_vertices_and_edges",

@@ -327,7 +327,7 @@ def penumbra_scene():
 
 
 def test_adaptive_sampling_spends_samples_where_the_variance_is():
-    """With the default sampler (sobol, 4 replicates: the variance estimate of test_variance.py),
+    """With the default sampler, sobol, on 4 replicates (the variance estimate of test_variance.py),
     pixels that stop early meet the error asked for against a converged reference, and at an
     equal sample budget adaptive is closer to the reference than uniform sampling."""
     c = jaxrt.compile_scene(penumbra_scene())

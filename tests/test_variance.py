@@ -42,9 +42,9 @@ def test_variance_estimate_matches_the_spread_across_keys(cornell, sampler):
     geo_mean = float(np.exp(np.mean(np.log(ratio))))
     # Over 4 disjoint sets of 128 keys the geometric mean of the per-pixel ratios (372 pixel
     # channels) was 0.985..1.033 for every sampler (sd ~0.017), so [0.9, 1.1] fails by chance
-    # less than once in 10^8. It rejects the former i.i.d. formula on correlated samples
-    # (67-313x), a variance divided by k instead of k - 1 (0.75x) and one of the sum instead of
-    # the mean (16x).
+    # less than once in 10^8. It rejects the former i.i.d. formula on correlated samples (9-15x
+    # on this scene, experiments/variance.py), a variance divided by k instead of k - 1 (0.75x)
+    # and one of the sum instead of the mean (16x).
     assert 0.9 < geo_mean < 1.1, (sampler, geo_mean)
     # and pixel by pixel, not just on the whole: the per-pixel ratio has sd ~0.13 (127 dof for
     # the truth, heavy-tailed light samples); 10th-90th percentiles measured 0.81..1.25

@@ -19,7 +19,8 @@ that times the branching for children). Point ``p`` is point ``p % n_points`` of
 seed), so the means of a pixel's replicates are i.i.d. and their spread is an unbiased
 estimate of the variance of the pixel's mean: the randomized-QMC estimate (Owen 1997, L'Ecuyer
 2018). The samples of one replicate are correlated (that is the point of stratification), so
-their own spread says nothing about the mean's variance (measured 67-313x too large). The
+their own spread says nothing about the mean's variance (measured 9-15x too large on the Cornell
+box at 16-64 spp, experiments/variance.py). The
 independent sampler ignores ``n_points``: its points are i.i.d. already.
 """
 
