@@ -504,7 +504,7 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
     check_beam_inputs(scene, camera, options)
     view = _view(camera)
     feats = scene.features
-    n_tri = scene.accel.n_triangles if feats.has_triangles else 0
+    n_tri = scene.triangles.shape[0] if feats.has_triangles else 0
     n_sph = scene.spheres.shape[0] if feats.has_spheres else 0
     tri = _triangles(view, scene.triangles[:n_tri]) if n_tri else None
     sph = _spheres(view, scene.spheres) if n_sph else None

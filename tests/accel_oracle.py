@@ -6,6 +6,7 @@ import numpy as np
 import trimesh
 
 from jaxrt.accel import pack_primitives
+from jaxrt.accel.primitives import padded_length
 
 
 # Jitted once per module with the structure as an argument (not a closure constant), so a
@@ -14,33 +15,56 @@ _closest_batch = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch(o, d, 
 _closest_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.closest_hit)(o, d, t_max, time))
 _any_batch = jax.jit(lambda a, o, d, t_max, time: a.any_hit_batch(o, d, t_max, time))
 _any_single = jax.jit(lambda a, o, d, t_max, time: jax.vmap(a.any_hit)(o, d, t_max, time))
+_closest_counted = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch_counted(o, d, t_max, time))
+_any_counted = jax.jit(lambda a, o, d, t_max, time: a.any_hit_batch_counted(o, d, t_max, time))
 
 
-def rays_args(o, t_max, time):
+def rays_args(o, d, t_max, time):
+    """Rays padded to `padded_length` rays (copies of the first; the results are cut back), so that
+    tests with other ray counts reuse the compiled searches, as the structures' padded tables do."""
     n = len(o)
-    return np.broadcast_to(np.float32(t_max), (n,)), np.broadcast_to(np.float32(time), (n,))
+    t_max, time = np.broadcast_to(np.float32(t_max), (n,)), np.broadcast_to(np.float32(time), (n,))
+    extra = padded_length(n) - n if n else 0
+    pad = lambda a: np.concatenate([a, np.repeat(a[:1], extra, axis=0)]) if extra else a
+    return n, pad(o), pad(d), pad(t_max), pad(time)
+
+
+def _cut(result, n):
+    return jax.tree.map(lambda x: np.asarray(x)[:n], result)
 
 
 def closest(accel, o, d, t_max=np.inf, time=0.0, cross_check=True):
     """Batched closest hit (the work queue for the BVH), cross-checked against the per-ray search
     (not for brute-force references: a compile saved; brute force's per-ray path is checked by the renders)."""
-    t_max, time = rays_args(o, t_max, time)
-    batch = jax.tree.map(np.asarray, _closest_batch(accel, o, d, t_max, time))
+    n, *args = rays_args(o, d, t_max, time)
+    batch = _cut(_closest_batch(accel, *args), n)
     if not cross_check:
         return batch
-    single = jax.tree.map(np.asarray, _closest_single(accel, o, d, t_max, time))
+    single = _cut(_closest_single(accel, *args), n)
     np.testing.assert_array_equal(batch.prim, single.prim)
     # two separately compiled programs may contract FMAs differently: t agrees to an ULP or so
     np.testing.assert_allclose(batch.t, single.t, rtol=1e-6)
     return batch
 
 
+def counted(accel, o, d, t_max=np.inf, time=0.0):
+    """Batched closest hit and the cost counters (Hit, Counters) of each ray."""
+    n, *args = rays_args(o, d, t_max, time)
+    return _cut(_closest_counted(accel, *args), n)
+
+
+def any_counted(accel, o, d, t_max, time=0.0):
+    """Batched any-hit and the cost counters (the work-queue structures)."""
+    n, *args = rays_args(o, d, t_max, time)
+    return _cut(_any_counted(accel, *args), n)
+
+
 def any_hits(accel, o, d, t_max, time=0.0, cross_check=True):
-    t_max, time = rays_args(o, t_max, time)
-    batch = np.asarray(_any_batch(accel, o, d, t_max, time))
+    n, *args = rays_args(o, d, t_max, time)
+    batch = _cut(_any_batch(accel, *args), n)
     if not cross_check:
         return batch
-    single = np.asarray(_any_single(accel, o, d, t_max, time))
+    single = _cut(_any_single(accel, *args), n)
     np.testing.assert_array_equal(batch, single)
     return batch
 

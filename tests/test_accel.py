@@ -13,8 +13,13 @@ from conftest import BUILTIN_SPOT
 
 
 from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup, vertex_aimed_rays
-from accel_oracle import moving_soup, static_at
+from accel_oracle import any_counted, counted, moving_soup, static_at
 
+
+# Jitted once for the module (structure and sizes are arguments): tests of the same structure and
+# padded sizes reuse the compiled program.
+_packets = jax.jit(lambda a, o, d, t, time, size: a.closest_hit_packets(o, d, t, time, packet=size, lanes=4), static_argnums=5)
+_packets_any = jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))
 
 STRUCTURES = [("bvh", dict(method="sah", max_leaf_size=2, lanes=64)), ("bvh", dict(method="midpoint", max_leaf_size=1)),
               ("bvh", dict(method="median", max_leaf_size=4)), ("bvh_stack", dict(method="sah", max_leaf_size=4)),
@@ -52,14 +57,12 @@ def test_packets_match_single_rays_on_coherent_and_incoherent_rays(rng):
     o1 = np.broadcast_to(eye, (1024, 3)).astype(np.float32)
     d1 = np.concatenate(dirs).astype(np.float32)
     o2, d2 = _random_rays(rng, 1024, -1.5, 1.5)
-    packets = jax.jit(lambda a, o, d, size: a.closest_hit_packets(o, d, np.inf, packet=size, lanes=4), static_argnums=3)
-    packets_any = jax.jit(lambda a, o, d, t: a.any_hit_packets(o, d, t, lanes=4))
     for o, d, size in ((o1, d1, 64), (o2, d2, 16)):  # 8x8 packets, and the default size
         ref = _closest(brute, o, d, cross_check=False)
-        got = jax.tree.map(np.asarray, packets(bvh, o, d, size))
+        got = jax.tree.map(np.asarray, _packets(bvh, o, d, np.full(len(o), np.inf, np.float32), np.zeros(len(o), np.float32), size))
         _assert_same(ref, got, prims, o, d)
         t_max = rng.uniform(0.05, 3.0, len(o)).astype(np.float32)
-        occluded = np.asarray(packets_any(bvh, o, d, t_max))
+        occluded = np.asarray(_packets_any(bvh, o, d, t_max))
         np.testing.assert_array_equal(occluded, _any(brute, o, d, t_max, cross_check=False))
 
 
@@ -235,19 +238,18 @@ def test_cost_counters_are_consistent(rng, name):
     prims = _soup(rng, 2000, 0)
     accel = build_accel(name, prims)
     o, d = _random_rays(rng, 800, -1.5, 1.5)
-    hit, c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(accel, o, d))
+    hit, c = counted(accel, o, d)
     assert (c.prim_tests[hit.prim >= 0] >= 1).all()
     assert c.prim_tests.mean() < 0.05 * prims.count
     assert (c.steps[hit.prim >= 0] >= 1).all() and (c.box_tests <= 2 * c.steps).all()
-    _, brute_c = jax.tree.map(np.asarray, jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))(
-        build_accel("brute", prims), o, d))
+    _, brute_c = counted(build_accel("brute", prims), o, d)
     assert (brute_c.prim_tests == prims.count).all()
     if hasattr(accel, "any_hit_batch_counted"):  # the work-queue structures
         # an any-hit search stops at the first blocker: never more work than the closest hit's
         # search up to the same t_max, and the same answer as any_hit_batch
         t_max = np.where(hit.prim >= 0, hit.t * 1.5, 10.0).astype(np.float32)
-        _, c_closest = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.closest_hit_batch_counted(o, d, t))(accel, o, d, t_max))
-        blocked, c_any = jax.tree.map(np.asarray, jax.jit(lambda a, o, d, t: a.any_hit_batch_counted(o, d, t))(accel, o, d, t_max))
+        _, c_closest = counted(accel, o, d, t_max)
+        blocked, c_any = any_counted(accel, o, d, t_max)
         np.testing.assert_array_equal(blocked, hit.prim >= 0)
         assert (c_any.prim_tests <= c_closest.prim_tests).all() and (c_any.box_tests <= c_closest.box_tests).all()
         assert c_any.prim_tests.sum() < c_closest.prim_tests.sum()
@@ -297,7 +299,6 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
     assert np.all(prims.lo <= np.minimum(start.lo, end.lo)) and np.all(prims.hi >= np.maximum(start.hi, end.hi))
     accel = build_accel(name, prims, **params)
     o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the packet size
-    packets = jax.jit(lambda a, o, d, t: a.closest_hit_packets(o, d, np.inf, t))
     for tau in (0.0, 0.37, 1.0):
         static = static_at(prims, tau)
         ref = _closest(build_accel("brute", static, chunk=128), o, d, cross_check=False)
@@ -307,5 +308,5 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
         np.testing.assert_array_equal(_any(accel, o, d, t_max, tau), _any(build_accel("brute", static, chunk=128), o, d, t_max, cross_check=False))
         time = np.full(len(o), tau, np.float32)
         if name == "bvh":  # packets of coherent rays carry per-ray times too
-            pk = jax.tree.map(np.asarray, packets(accel, o, d, time))
+            pk = jax.tree.map(np.asarray, _packets(accel, o, d, np.full(len(o), np.inf, np.float32), time, 16))
             _assert_same(ref, pk)

@@ -9,7 +9,7 @@ import pytest
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
 
-from accel_oracle import any_hits, assert_same, closest, moving_soup, random_rays, soup, static_at
+from accel_oracle import any_hits, assert_same, closest, counted, moving_soup, random_rays, soup, static_at
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
            ("octree", {}), ("octree", dict(keep_at_intermediate=True, keep_min_cells=2, max_leaf_size=2)),
@@ -18,7 +18,6 @@ SPATIAL_IDS = [f"{n}-{'-'.join(str(v) for v in p.values())}" for n, p in SPATIAL
 DEFAULTS = ["kdtree", "octree", "nested_grid", "bsp"]
 
 
-_counted = jax.jit(lambda a, o, d, t_max, time: a.closest_hit_batch_counted(o, d, t_max, time))
 _per_ray = jax.jit(lambda a, o, d: jax.vmap(lambda oo, dd: a.closest_hit(oo, dd, np.inf))(o, d))
 
 
@@ -30,8 +29,7 @@ def test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counte
     o, d = random_rays(rng, 3000, -1.5, 1.5)
     ref = closest(brute, o, d, cross_check=False)
     assert 0.2 < (ref.prim >= 0).mean() < 0.99
-    n = len(o)
-    hit, c = jax.tree.map(np.asarray, _counted(accel, o, d, np.full(n, np.inf, np.float32), np.zeros(n, np.float32)))
+    hit, c = counted(accel, o, d)
     assert_same(ref, hit)
     if not params:  # the per-ray loop (what renders vmap) against the work queue, for each structure's defaults
         single = jax.tree.map(np.asarray, _per_ray(accel, o, d))

@@ -8,7 +8,7 @@ import pytest
 from jaxrt.accel import build_accel, pack_primitives
 from jaxrt.geometry.volumes import KDOP_DIRECTIONS, VOLUME_KINDS, fit_volume, ray_hits_volume
 
-from accel_oracle import any_hits, assert_same, closest, random_rays, soup, static_at
+from accel_oracle import any_hits, assert_same, closest, counted, random_rays, soup, static_at
 
 _hits = jax.jit(ray_hits_volume, static_argnums=0)
 
@@ -153,13 +153,12 @@ def test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_si
     o_s, d_s = random_rays(rng, 300, -1, 1)
     cases = [(mesh, np.concatenate([o_mesh, o_v]), np.concatenate([d_mesh, d_v]), 0.01, VOLUME_KINDS),
              (planar, o_p, d_p, 1.0, VOLUME_KINDS), (sphere, o_s, d_s, 0.0, ("sphere", "kdop"))]
-    counted = jax.jit(lambda a, o, d: a.closest_hit_batch_counted(o, d, np.inf))
     false_positives = {}
     for prims, o, d, ties, kinds in cases:
         ref = closest(build_accel("brute", prims), o, d, cross_check=False)
         assert (ref.prim >= 0).any()
         for kind in kinds:
-            got, c = jax.tree.map(np.asarray, counted(build_accel("bvh_stack", prims, volume=kind), o, d))
+            got, c = counted(build_accel("bvh_stack", prims, volume=kind), o, d)
             np.testing.assert_array_equal(got.prim >= 0, ref.prim >= 0, err_msg=kind)
             hit = ref.prim >= 0
             np.testing.assert_allclose(got.t[hit], ref.t[hit], rtol=1e-5, err_msg=kind)

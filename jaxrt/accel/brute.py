@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, ray_constants
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, primitive_counts, ray_constants
 
 
 class BruteForce(AbstractAccel, strict=True):
@@ -15,8 +15,10 @@ class BruteForce(AbstractAccel, strict=True):
 
     rows: jax.Array  # (n_chunks, chunk, 9 or 18)
     ids: jax.Array  # (n_chunks, chunk) global ids, -1 for padding
-    n_triangles: int = eqx.field(static=True)
-    n_primitives: int = eqx.field(static=True)
+    n_triangles: jax.Array
+    n_primitives: jax.Array
+    has_triangles: bool = eqx.field(static=True)
+    has_spheres: bool = eqx.field(static=True)
 
     def _chunk(self, rc, rows, ids, t_max):
         is_sphere = ids >= self.n_triangles
@@ -44,8 +46,7 @@ class BruteForce(AbstractAccel, strict=True):
 
         init = (jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(-1, jnp.int32), jnp.float32(0), jnp.float32(0))
         (t, prim, b1, b2), _ = jax.lax.scan(step, init, (self.rows, self.ids))
-        n = jnp.int32(self.n_primitives)
-        return Hit(t, prim, b1, b2), Counters(jnp.int32(self.rows.shape[0]), jnp.int32(0), n)
+        return Hit(t, prim, b1, b2), Counters(jnp.int32(self.rows.shape[0]), jnp.int32(0), self.n_primitives)
 
     def any_hit(self, o, d, t_max, time=0.0):
         rc = ray_constants(o, d, time)
@@ -63,11 +64,21 @@ class BruteForce(AbstractAccel, strict=True):
         return jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.asarray(False)))[1]
 
 
+def brute_length(n: int) -> int:
+    """Rows brute force pads `n` to: the next of 4, 5, 6 or 7 times a power of two (at most 25%
+    more tests; scenes of similar size share the compiled program, as `padded_length` does for the
+    structures, whose padding costs memory only)."""
+    if n <= 4:
+        return max(n, 1)
+    power = 1 << (n.bit_length() - 3)  # n / power is in [4, 8)
+    return -(-n // power) * power
+
+
 def build_brute(prims: PrimitiveRows, chunk: int = 2048) -> BruteForce:
-    """Host build: pad the rows to whole chunks (at least one chunk, so empty scenes work)."""
+    """Host build: pad the rows (`brute_length`) to whole chunks (at least one, so empty scenes work)."""
     n = prims.count
-    chunk = max(1, min(chunk, max(n, 1)))
-    n_chunks = max(1, -(-n // chunk))
+    chunk = max(1, min(chunk, brute_length(n)))
+    n_chunks = max(1, -(-brute_length(n) // chunk))
     rows = np.zeros((n_chunks * chunk, prims.rows.shape[1]), np.float32)
     ids = np.full(n_chunks * chunk, -1, np.int32)
     rows[:n] = prims.rows
@@ -75,6 +86,5 @@ def build_brute(prims: PrimitiveRows, chunk: int = 2048) -> BruteForce:
     return BruteForce(
         rows=jnp.asarray(rows.reshape(n_chunks, chunk, -1)),
         ids=jnp.asarray(ids.reshape(n_chunks, chunk)),
-        n_triangles=prims.n_triangles,
-        n_primitives=n,
+        **primitive_counts(prims),
     )

@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, make_tree, octant_layout
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
-from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, keep_closer
+from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, keep_closer, padded, padded_length, primitive_counts
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
@@ -50,12 +50,14 @@ class _Lane(NamedTuple):
 
 
 class BVH(AbstractQueuedAccel, strict=True):
-    nodes: jax.Array  # (8 * n_nodes, 8) float32 rows; columns 6, 7 hold int32 bits
-    rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows in leaf order; last column = global id bits
+    nodes: jax.Array  # (8 * stride, 8) float32 rows, octant o's at o * stride; columns 6, 7 hold int32 bits
+    rows: jax.Array  # (padded n_prims, W + 1) primitive rows in leaf order; last column = global id bits
     packets: PacketTraversal  # the same tree in the two-child layout, for packets of coherent rays
-    n_nodes: int = eqx.field(static=True)
-    n_triangles: int = eqx.field(static=True)
-    n_primitives: int = eqx.field(static=True)
+    n_nodes: jax.Array  # int32 scalar: nodes per octant layout (the rest of the stride is padding)
+    n_triangles: jax.Array
+    n_primitives: jax.Array
+    has_triangles: bool = eqx.field(static=True)
+    has_spheres: bool = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
@@ -68,7 +70,7 @@ class BVH(AbstractQueuedAccel, strict=True):
         z = jnp.int32(0)
         inv = safe_inverse(d)
         return _Lane((o[0], o[1], o[2]), (d[0], d[1], d[2]), (inv[0], inv[1], inv[2]), watertight_ray(o, d), time,
-                     octant * self.n_nodes, z, jnp.asarray(t_max, jnp.float32), jnp.int32(-1), jnp.float32(0),
+                     octant * (self.nodes.shape[0] // 8), z, jnp.asarray(t_max, jnp.float32), jnp.int32(-1), jnp.float32(0),
                      jnp.float32(0), z, z)
 
     def _step(self, s: _Lane, any_hit: bool) -> _Lane:
@@ -113,14 +115,16 @@ class BVH(AbstractQueuedAccel, strict=True):
 
 def build_bvh_accel(prims: PrimitiveRows, *, max_leaf_size: int = 2, method: str = "sah", lanes: int = 1024,
                     refill_every: int = 4) -> BVH:
-    """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order."""
+    """Host build: tree, the 8 octant layouts, and the primitive rows in leaf order (all padded,
+    `padded_length`)."""
     tree = make_tree(prims.lo, prims.hi, method=method, max_leaf_size=max_leaf_size, hierarchy=prims.hierarchy)
-    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
+    rows = np.zeros((padded_length(prims.count), prims.rows.shape[1] + 1), np.float32)
     if prims.count:
-        rows[:, :-1] = prims.rows[tree.order]
-        rows[:, -1] = tree.order.astype(np.int32).view(np.float32)
-    else:
-        rows[:, -1] = np.array([-1], np.int32).view(np.float32)
-    return BVH(nodes=jnp.asarray(octant_layout(tree)), rows=jnp.asarray(rows), packets=packet_layout(tree), n_nodes=tree.n_nodes,
-               n_triangles=prims.n_triangles, n_primitives=prims.count, max_leaf_size=tree.max_leaf_size,
+        rows[: prims.count, :-1] = prims.rows[tree.order]
+        rows[: prims.count, -1] = tree.order.astype(np.int32).view(np.float32)
+    rows[prims.count:, -1] = np.array([-1], np.int32).view(np.float32)
+    octants = octant_layout(tree).reshape(8, tree.n_nodes, 8)
+    nodes = np.stack([padded(o, 0) for o in octants]).reshape(-1, 8)
+    return BVH(nodes=jnp.asarray(nodes), rows=jnp.asarray(rows), packets=packet_layout(tree),
+               n_nodes=jnp.asarray(tree.n_nodes, jnp.int32), **primitive_counts(prims), max_leaf_size=tree.max_leaf_size,
                lanes=lanes, refill_every=refill_every)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import BVHTree, two_child_layout
-from jaxrt.accel.primitives import Hit, RayConstants, _batch_args, keep_closer
+from jaxrt.accel.primitives import Hit, RayConstants, _batch_args, keep_closer, padded, stack_capacity
 from jaxrt.accel.queue import run_queue
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import watertight_ray
@@ -59,7 +59,7 @@ class PacketTraversal(eqx.Module, strict=True):
         return _Packet(cols(o), cols(d), cols(inv), wt, time, jnp.int32(0), jnp.int32(0), jnp.zeros(self.stack_size, jnp.int32),
                        jnp.asarray(t_max, jnp.float32), jnp.full(p, -1, jnp.int32), jnp.zeros(p), jnp.zeros(p))
 
-    def step(self, s: _Packet, rows, n_triangles: int, has_triangles: bool, has_spheres: bool, max_leaf: int,
+    def step(self, s: _Packet, rows, n_triangles, has_triangles: bool, has_spheres: bool, max_leaf: int,
              any_hit: bool) -> _Packet:
         done = s.cur == _DONE
         is_leaf = s.cur < 0
@@ -98,8 +98,11 @@ class PacketTraversal(eqx.Module, strict=True):
 
 
 def packet_layout(tree: BVHTree) -> PacketTraversal:
+    """The two-child layout (padded, `padded_length`; the stack a multiple of 8 deep, so trees of
+    similar size share the compiled program)."""
     boxes, children, leaves = two_child_layout(tree)
-    return PacketTraversal(jnp.asarray(boxes), jnp.asarray(children), jnp.asarray(leaves), tree.depth + 1)
+    return PacketTraversal(jnp.asarray(padded(boxes, 0)), jnp.asarray(padded(children, 0)), jnp.asarray(padded(leaves, 0)),
+                           stack_capacity(tree.depth))
 
 
 def trace_packets(accel, o, d, t_max, time, *, packet: int, any_hit: bool, lanes: int, refill_every: int):

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import make_tree, two_child_layout
-from jaxrt.accel.primitives import ROW_WIDTH, AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, ray_constants
+from jaxrt.accel.primitives import (ROW_WIDTH, AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, padded,
+                                    primitive_counts, ray_constants, stack_capacity)
 from jaxrt.geometry.slab import safe_inverse
 from jaxrt.geometry.volumes import VOLUME_KINDS, VOLUME_WIDTH, empty_volume, fit_volume, volume_entry
 
@@ -30,10 +31,12 @@ class StackBVH(AbstractAccel, strict=True):
     node_boxes: jax.Array  # (n_inner, 2 W): both children's volumes (W = 6 floats for boxes)
     node_children: jax.Array  # (n_inner, 2)
     leaves: jax.Array  # (n_leaves, 2)
-    rows: jax.Array  # (n_prims (>= 1), 9 or 18) primitive rows in leaf order
-    ids: jax.Array  # (n_prims (>= 1),) global primitive id of each row
-    n_triangles: int = eqx.field(static=True)
-    n_primitives: int = eqx.field(static=True)
+    rows: jax.Array  # (padded n_prims, 9 or 18) primitive rows in leaf order
+    ids: jax.Array  # (padded n_prims,) global primitive id of each row (-1: padding)
+    n_triangles: jax.Array
+    n_primitives: jax.Array
+    has_triangles: bool = eqx.field(static=True)
+    has_spheres: bool = eqx.field(static=True)
     stack_size: int = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
     volume: str = eqx.field(static=True, default="aabb")
@@ -115,7 +118,8 @@ class StackBVH(AbstractAccel, strict=True):
 
 
 def build_stack_bvh(prims: PrimitiveRows, *, max_leaf_size: int = 4, method: str = "sah", volume: str = "aabb") -> StackBVH:
-    """Host build of the two-child layout over the packed primitives, with `volume` node volumes."""
+    """Host build of the two-child layout over the packed primitives, with `volume` node volumes
+    (tables padded, `padded_length`, so trees of similar size share the compiled program)."""
     if volume not in VOLUME_KINDS:
         raise ValueError(f"bvh_stack volume: expected one of {', '.join(VOLUME_KINDS)}, got {volume!r}")
     tree = make_tree(prims.lo, prims.hi, method=method, max_leaf_size=max_leaf_size, hierarchy=prims.hierarchy)
@@ -125,14 +129,13 @@ def build_stack_bvh(prims: PrimitiveRows, *, max_leaf_size: int = 4, method: str
     rows = prims.rows[tree.order] if prims.count else np.zeros((1, prims.rows.shape[1]), np.float32)
     ids = tree.order if prims.count else np.full(1, -1, np.int32)
     return StackBVH(
-        node_boxes=jnp.asarray(boxes),
-        node_children=jnp.asarray(children),
-        leaves=jnp.asarray(leaves),
-        rows=jnp.asarray(rows),
-        ids=jnp.asarray(ids),
-        n_triangles=prims.n_triangles,
-        n_primitives=prims.count,
-        stack_size=tree.depth + 1,
+        node_boxes=jnp.asarray(padded(boxes, 0)),
+        node_children=jnp.asarray(padded(children, 0)),
+        leaves=jnp.asarray(padded(leaves, 0)),
+        rows=jnp.asarray(padded(rows, 0)),
+        ids=jnp.asarray(padded(ids.astype(np.int32), -1)),
+        **primitive_counts(prims),
+        stack_size=stack_capacity(tree.depth),
         max_leaf_size=tree.max_leaf_size,
         volume=volume,
     )

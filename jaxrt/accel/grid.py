@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid_build import build_grid
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, rows_by_id, mailboxed_test
+from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, mailboxed_test, padded, primitive_counts, rows_by_id
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.geometry.triangle import WatertightRay, watertight_ray
@@ -55,12 +55,14 @@ class _Lane(NamedTuple):
 class UniformGrid(AbstractQueuedAccel, strict=True):
     lo: jax.Array  # (3,)
     cell_size: jax.Array  # (3,)
-    cell_start: jax.Array  # (n_cells + 1,)
-    cell_prims: jax.Array  # (max(n_refs, 1),)
-    rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows by global id; last column = id bits
-    resolution: tuple = eqx.field(static=True)
-    n_triangles: int = eqx.field(static=True)
-    n_primitives: int = eqx.field(static=True)
+    cell_start: jax.Array  # (padded n_cells + 1,)
+    cell_prims: jax.Array  # (padded n_refs,)
+    rows: jax.Array  # (padded n_prims, W + 1) primitive rows by global id; last column = id bits
+    resolution: jax.Array  # (3,) int32 cells per axis (traced: grids of other resolutions share the program)
+    n_triangles: jax.Array
+    n_primitives: jax.Array
+    has_triangles: bool = eqx.field(static=True)
+    has_spheres: bool = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
 
@@ -71,10 +73,10 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
 
     def _init(self, o, d, t_max, time) -> _Lane:
         inv = safe_inverse(d)
-        hi = self.lo + self.cell_size * jnp.asarray(self.resolution, jnp.float32)
+        hi = self.lo + self.cell_size * self.resolution.astype(jnp.float32)
         t_enter, enters = slab_entry(o[0], o[1], o[2], inv[0], inv[1], inv[2], self.lo[0], self.lo[1], self.lo[2],
                                      hi[0], hi[1], hi[2], t_max)
-        res = jnp.asarray(self.resolution, jnp.int32)
+        res = self.resolution
         p = o + t_enter * d
         cell = jnp.clip(jnp.floor((p - self.lo) / self.cell_size).astype(jnp.int32), 0, res - 1)
         step = jnp.where(d < 0, -1, 1).astype(jnp.int32)
@@ -103,9 +105,9 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
                          jnp.where(s.t_next[1] <= s.t_next[2], 1, 2))
         onehot = jnp.arange(3) == axis
         cell = s.cell + jnp.where(onehot, s.step, 0)
-        outside = jnp.any((cell < 0) | (cell >= jnp.asarray(self.resolution, jnp.int32)))
+        outside = jnp.any((cell < 0) | (cell >= self.resolution))
         advance = leave & ~finished & ~outside
-        k_new, k_end_new = self._list(jnp.clip(cell, 0, jnp.asarray(self.resolution, jnp.int32) - 1))
+        k_new, k_end_new = self._list(jnp.clip(cell, 0, self.resolution - 1))
         done = s.done | finished | (leave & outside)
         if any_hit:
             done = done | (prim >= 0)
@@ -134,6 +136,7 @@ def build_grid_accel(prims: PrimitiveRows, *, density: float = 2.0, max_resoluti
     refs = g.cell_prims if len(g.cell_prims) else np.full(1, -1, np.int32)
     size = ((g.hi.astype(np.float64) - g.lo) / g.resolution).astype(np.float32)
     size = np.where(size > 0, size, np.float32(1.0))
-    return UniformGrid(lo=jnp.asarray(g.lo), cell_size=jnp.asarray(size), cell_start=jnp.asarray(g.cell_start),
-                       cell_prims=jnp.asarray(refs), rows=jnp.asarray(rows), resolution=tuple(int(r) for r in g.resolution),
-                       n_triangles=prims.n_triangles, n_primitives=prims.count, lanes=lanes, refill_every=refill_every)
+    return UniformGrid(lo=jnp.asarray(g.lo), cell_size=jnp.asarray(size), cell_start=jnp.asarray(padded(g.cell_start, 0)),
+                       cell_prims=jnp.asarray(padded(refs, -1)), rows=jnp.asarray(rows),
+                       resolution=jnp.asarray(g.resolution, jnp.int32), **primitive_counts(prims), lanes=lanes,
+                       refill_every=refill_every)

@@ -130,7 +130,7 @@ def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, 
     return hit, t, b1, b2
 
 
-def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles: int, has_triangles: bool,
+def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles, has_triangles: bool,
                 has_spheres: bool):
     """Test primitive `gid` (packed `row`) against the ray and keep it if it is closer than `best`
     = (t, prim, b1, b2). Exact ties (rays through shared vertices) go to the lowest id, as in brute
@@ -141,15 +141,41 @@ def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles: i
     return jnp.where(better, tk, t), jnp.where(better, gid, prim), jnp.where(better, u, b1), jnp.where(better, v, b2)
 
 
+def padded_length(n: int) -> int:
+    """The length a device table of `n` rows is padded to: the next power of two (at least 1). Tables
+    of scenes and builds of similar size then have the same shapes, and with their counts traced
+    (not static) they reuse one compiled program. The padding is never visited."""
+    return 1 << max(n - 1, 0).bit_length()
+
+
+def padded(a: np.ndarray, fill) -> np.ndarray:
+    """`a` with rows of `fill` appended up to `padded_length(len(a))`."""
+    n = padded_length(len(a))
+    return np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) if n > len(a) else a
+
+
+def stack_capacity(depth: int) -> int:
+    """Stack entries for a tree of `depth` levels, rounded up to a multiple of 8 (shared programs)."""
+    return -(-(depth + 1) // 8) * 8
+
+
+def primitive_counts(prims: PrimitiveRows) -> dict:
+    """The fields every structure holds about its primitive table: the counts as traced int32
+    scalars (a scene of another size reuses the program) and which kinds exist as static flags
+    (an absent kind is not compiled)."""
+    return dict(n_triangles=jnp.asarray(prims.n_triangles, jnp.int32), n_primitives=jnp.asarray(prims.count, jnp.int32),
+                has_triangles=prims.n_triangles > 0, has_spheres=prims.count > prims.n_triangles)
+
+
 def rows_by_id(prims: PrimitiveRows) -> np.ndarray:
-    """Primitive rows indexed by global id (at least one row), with the id's bits as a last column."""
-    rows = np.zeros((max(prims.count, 1), prims.rows.shape[1] + 1), np.float32)
+    """Primitive rows indexed by global id (padded, `padded_length`), with the id's bits as a last column."""
+    rows = np.zeros((padded_length(prims.count), prims.rows.shape[1] + 1), np.float32)
     rows[: prims.count, :-1] = prims.rows
     rows[:, -1] = np.arange(len(rows), dtype=np.int32).view(np.float32)
     return rows
 
 
-def mailboxed_test(rc: RayConstants, refs, rows, k, in_list, mailbox, best, n_triangles: int, has_triangles: bool,
+def mailboxed_test(rc: RayConstants, refs, rows, k, in_list, mailbox, best, n_triangles, has_triangles: bool,
                 has_spheres: bool):
     """Test list entry `refs[k]` (a global id into `rows`) if `in_list`, unless the mailbox (the ids
     tested last) holds it: a primitive listed in several cells is tested once per ray. Returns the
@@ -169,8 +195,10 @@ class AbstractAccel(eqx.Module):
     found primitive loop-free ("search, then evaluate").
     """
 
-    n_triangles: eqx.AbstractVar[int]
-    n_primitives: eqx.AbstractVar[int]
+    n_triangles: eqx.AbstractVar[jax.Array]  # int32 scalar (traced): ids below it are triangles
+    n_primitives: eqx.AbstractVar[jax.Array]  # int32 scalar (traced)
+    has_triangles: eqx.AbstractVar[bool]  # static: a kind the scene lacks is not compiled
+    has_spheres: eqx.AbstractVar[bool]
 
     def closest_hit(self, o, d, t_max, time=0.0) -> Hit:
         """Nearest hit with 0 < t < t_max of the ray `o + t d` (`o`, `d` of shape (3,), `d` unit) at
@@ -195,14 +223,6 @@ class AbstractAccel(eqx.Module):
 
     def any_hit_batch(self, o, d, t_max, time=0.0) -> jnp.ndarray:
         return jax.vmap(self.any_hit)(*_batch_args(o, d, t_max, time))
-
-    @property
-    def has_triangles(self) -> bool:
-        return self.n_triangles > 0
-
-    @property
-    def has_spheres(self) -> bool:
-        return self.n_primitives > self.n_triangles
 
 
 def _batch_args(o, d, t_max, time):

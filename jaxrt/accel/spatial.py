@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid import MAILBOX
-from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, rows_by_id, mailboxed_test
+from jaxrt.accel.primitives import (Counters, PrimitiveRows, RayConstants, mailboxed_test, padded, primitive_counts,
+                                    rows_by_id, stack_capacity)
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.accel.spatial_build import TreeArrays, build_bsp, build_kdtree, build_nested_grid, build_octree
 from jaxrt.geometry.slab import safe_denominator, safe_inverse, slab_entry
@@ -69,12 +70,14 @@ class _Lane(NamedTuple):
 class SpatialTree(AbstractQueuedAccel, strict=True):
     nodes: jax.Array  # (n_nodes, NODE_WIDTH)
     refs: jax.Array  # (max(n_refs, 1),)
-    rows: jax.Array  # (max(n_prims, 1), W + 1) primitive rows by global id; last column = id bits
+    rows: jax.Array  # (padded n_prims, W + 1) primitive rows by global id; last column = id bits
     lo: jax.Array  # (3,) scene box
     hi: jax.Array
+    n_triangles: jax.Array
+    n_primitives: jax.Array
+    has_triangles: bool = eqx.field(static=True)
+    has_spheres: bool = eqx.field(static=True)
     stack_size: int = eqx.field(static=True)
-    n_triangles: int = eqx.field(static=True)
-    n_primitives: int = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
 
@@ -161,13 +164,6 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
         return Counters(s.steps, s.nodes, s.tests)  # box_tests = splitting planes crossed
 
 
-def _padded(a: np.ndarray, fill) -> np.ndarray:
-    """`a` with rows appended up to the next power of two: trees of similar size then share shapes,
-    so a compiled program is reused across scenes and builds (padding is never reached)."""
-    n = 1 << max(len(a) - 1, 0).bit_length()
-    return np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) if n > len(a) else a
-
-
 def tree_accel(prims: PrimitiveRows, tree: TreeArrays, *, lanes: int = 1024, refill_every: int = 4) -> SpatialTree:
     """Device arrays of a built tree over `prims` (the scene box is the union of the primitive bounds)."""
     rows = rows_by_id(prims)
@@ -175,10 +171,10 @@ def tree_accel(prims: PrimitiveRows, tree: TreeArrays, *, lanes: int = 1024, ref
         lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
     else:
         lo, hi = np.full(3, np.inf, np.float32), np.full(3, -np.inf, np.float32)
-    return SpatialTree(nodes=jnp.asarray(_padded(tree.nodes, 0)), refs=jnp.asarray(_padded(tree.refs, -1)),
+    return SpatialTree(nodes=jnp.asarray(padded(tree.nodes, 0)), refs=jnp.asarray(padded(tree.refs, -1)),
                        rows=jnp.asarray(rows), lo=jnp.asarray(lo, jnp.float32), hi=jnp.asarray(hi, jnp.float32),
-                       stack_size=-(-(tree.depth + 1) // 8) * 8, n_triangles=prims.n_triangles,
-                       n_primitives=prims.count, lanes=lanes, refill_every=refill_every)
+                       **primitive_counts(prims), stack_size=stack_capacity(tree.depth), lanes=lanes,
+                       refill_every=refill_every)
 
 
 def _builder(build, kind):
