@@ -8,8 +8,8 @@
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.io.image import read_exr, read_linear_image, write_exr, write_png
 from jaxrt.camera import ThinLensCamera
-from jaxrt.options import RenderOptions
-from jaxrt.render import AdaptiveOptions, RenderResult, options_from_settings, render, render_pixels, render_tiles
+from jaxrt.options import AccelSpec, AdaptiveOptions, RenderOptions, options_from_settings
+from jaxrt.render import RenderResult, render, render_pixels, render_tiles
 from jaxrt.scene import (
     Camera, CompiledScene, DiskLight, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight,
     RenderSettings, Scene, SceneArrays, Sphere, SphereLight, Texture, compile_scene, load_scene,
@@ -24,7 +24,7 @@ from jaxrt.beam import BeamImage, BeamOptions, render_beams, render_beams_host
 __version__ = "0.1.0"
 
 __all__ = [
-    "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
+    "AccelSpec", "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "read_linear_image", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",

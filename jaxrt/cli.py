@@ -11,8 +11,7 @@ import argparse
 import os
 import sys
 
-# jaxrt.accel.ACCEL_BUILDERS' names, spelt out so that building the parser does not import jax (tested equal)
-ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")
+from jaxrt.options import ACCEL_NAMES  # noqa: F401 (the structures' names, tested equal to jaxrt.accel.ACCEL_BUILDERS)
 
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -94,34 +93,29 @@ BENCH_STUDIES = {
 }
 
 
+def _flag(key: str) -> str:
+    return "--" + {"accel_params": "accel-param"}.get(key, key.replace("_", "-"))
+
+
 def _add_scene_options(p) -> None:
-    """Settings shared by render and sweep: they override the scene file's tables."""
-    p.add_argument("--spp", type=int, help="samples per pixel (default: the scene's [render] spp)")
+    """Settings shared by render and sweep: they override the scene file's tables. The [render]
+    ones are made from their definitions (`jaxrt.options.RENDER_TABLE`): same names, defaults, limits."""
+    from jaxrt.options import RENDER_TABLE, table_setting
+
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0); one seed gives one image bit for bit")
     p.add_argument("--width", type=int, help="image width in pixels (default: the scene's camera)")
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
-    p.add_argument("--max-depth", type=int, help="surface interactions per path (1 = direct light only)")
-    p.add_argument("--min-throughput", type=float, help="adaptive depth control: stop paths below this throughput")
-    p.add_argument("--accel", choices=ACCEL_NAMES,
-                   help="acceleration structure (default: the scene's, else bvh); auto: chosen per scene by a cost model")
-    p.add_argument("--accel-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="a parameter of the structure's build, e.g. intersection_cost=40 (kdtree), max_leaf_size=4 "
-                   "(octree), keep_at_intermediate=true; repeatable (see README, Acceleration structures)")
-    p.add_argument("--bvh-split", choices=("sah", "midpoint", "median", "hierarchy"),
-                   help="BVH build (default: the scene's, else sah); hierarchy follows the scene's groups")
-    p.add_argument("--bvh-leaf-size", type=int, help="most primitives per BVH leaf, 1..7 (default 2)")
-    p.add_argument("--grid-density", type=float, help="uniform grid: cells per primitive (default 2)")
-    p.add_argument("--tile-size", type=int, help="tile edge in pixels (default 16)")
-    p.add_argument("--sampler", choices=("independent", "stratified", "sobol"), help="sample generator (default sobol)")
-    p.add_argument("--replicates", type=int, help="stratified / sobol: independently randomized point sets a pixel's "
-                   "samples are split into, for an honest variance of its mean (default 1: one set, the smallest "
-                   "error, no variance channels; 4 with --adaptive-error)")
-    p.add_argument("--filter", choices=("box", "tent", "gaussian"), help="pixel reconstruction filter (default box)")
-    p.add_argument("--light-samples", type=int, help="shadow rays per area light per shading point (default 1)")
-    p.add_argument("--glossy-samples", type=int, help="glossy rays per glossy hit (default 1)")
-    p.add_argument("--adaptive-error", type=float, help="adaptive sampling: target relative error of a pixel "
-                   "(0 = off, the default); pixels get --spp samples first, then more up to --max-spp")
-    p.add_argument("--max-spp", type=int, help="adaptive sampling: most samples per pixel (default 64)")
+    for key in RENDER_TABLE:
+        s = table_setting(key)
+        if s["kind"] is dict:  # accel_params: NAME=VALUE, repeatable
+            p.add_argument(_flag(key), action="append", default=[], metavar="NAME=VALUE",
+                           help=f"{s['help']}; NAME=VALUE, repeatable (see README, Acceleration structures)")
+            continue
+        limits = [f">= {s['minimum']}" if s["minimum"] is not None else "", f"<= {s['maximum']}" if s["maximum"] is not None else ""]
+        limits = ", ".join(x for x in limits if x)
+        default = s["default"]
+        p.add_argument(_flag(key), type=s["kind"], choices=s["choices"],
+                       help=f"{s['help']} (default: the scene's [render] {key}, else {default}" + (f"; {limits})" if limits else ")"))
     p.add_argument("--aperture", type=float, help="thin lens radius in world units (0 = pinhole)")
     p.add_argument("--focus-distance", type=float, help="distance of the plane in focus along the view direction")
 
@@ -169,9 +163,9 @@ def _with_overrides(scene, args):
     """Command-line settings, validated like the scene file's tables and named "command line"."""
     import jaxrt
 
-    overrides = {k: getattr(args, k) for k in ("spp", "max_depth", "min_throughput", "tile_size", "accel", "bvh_split",
-                                                "bvh_leaf_size", "grid_density", "sampler", "filter", "light_samples",
-                                                "glossy_samples", "adaptive_error", "max_spp", "replicates") if getattr(args, k) is not None}
+    from jaxrt.options import RENDER_TABLE
+
+    overrides = {k: getattr(args, k) for k in RENDER_TABLE if k != "accel_params" and getattr(args, k) is not None}
     if args.accel_param:
         same = args.accel is None or args.accel == scene.render.accel
         overrides["accel_params"] = {**(scene.render.accel_params if same else {}), **_accel_param_args(args.accel_param)}

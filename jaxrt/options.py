@@ -1,22 +1,68 @@
-"""Static render settings: they decide what is compiled (change one, and the program recompiles)."""
+"""Render settings, defined once.
+
+`RenderOptions` (what is compiled), `AdaptiveOptions` (refinement rounds) and `AccelSpec` (which
+structure is built, and how) are the definitions: each field states its default, its limits and
+its help here. The scene file's ``[render]`` table (`jaxrt.RenderSettings`), the command-line
+flags and the manifest are made from them (`RENDER_TABLE`), so a new option is one field here.
+
+This module does not import jax: the command line builds its parser from it without starting JAX.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
-from jaxrt.sampling.samplers import SAMPLERS
-
+SAMPLER_NAMES = ("independent", "stratified", "sobol")  # jaxrt.sampling.samplers implements them (tested equal)
 FILTERS = ("box", "tent", "gaussian")
+ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")  # = jaxrt.accel.ACCEL_BUILDERS (tested)
+BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
+MAX_LEAF_SIZE = 7  # the BVH's leaf count field has 3 bits (= jaxrt.accel.bvh_build.MAX_LEAF_SIZE, tested)
 GAUSSIAN_SIGMA, GAUSSIAN_RADIUS = 0.5, 1.5  # pixels
 TENT_RADIUS = 1.0  # pixels
 
 
+def setting(default, help: str, *, minimum=None, maximum=None, positive=False, choices=None, flag: bool = True):
+    """A field with its default, limits and help (`flag`: also a scene key and command-line flag)."""
+    kind = type(default)
+    meta = dict(help=help, kind=kind, minimum=minimum, maximum=maximum, positive=positive, choices=choices, flag=flag)
+    if isinstance(default, dict):
+        return field(default_factory=dict, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def problem(meta: dict, value) -> str | None:
+    """What is wrong with `value` for a setting (its expectation, as the messages say), or None."""
+    kind, choices = meta["kind"], meta["choices"]
+    if choices is not None:
+        return None if value in choices else f"expected one of {', '.join(map(repr, choices))}, got {value!r}"
+    if kind is bool:
+        return None if isinstance(value, bool) else f"expected true or false, got {value!r}"
+    if kind is int and (not isinstance(value, int) or isinstance(value, bool)):
+        return f"expected an integer, got {type(value).__name__} {value!r}"
+    if kind is float and (not isinstance(value, (int, float)) or isinstance(value, bool) or value != value):
+        return f"expected a number, got {type(value).__name__} {value!r}"
+    noun = "an integer" if kind is int else "a number"
+    if meta["positive"] and not value > 0:
+        return f"expected a positive number, got {value!r}"
+    if meta["minimum"] is not None and value < meta["minimum"]:
+        return f"expected {noun} >= {meta['minimum']}, got {value!r}"
+    if meta["maximum"] is not None and value > meta["maximum"]:
+        return f"expected {noun} <= {meta['maximum']}, got {value!r}"
+    return None
+
+
+def _check_fields(obj) -> None:
+    for f in dataclasses.fields(obj):
+        message = problem(f.metadata, getattr(obj, f.name)) if f.metadata and f.metadata["kind"] is not dict else None
+        if message:
+            raise ValueError(f"{type(obj).__name__}.{f.name}: {message}")
+
+
 @dataclass(frozen=True)
 class RenderOptions:
-    """How a pixel is computed.
+    """How a pixel is computed (static: change one, and the program recompiles).
 
-    * spp: samples per pixel (camera rays); a pixel is the mean of its samples.
-    * sampler: "independent", "stratified" or "sobol" (see `jaxrt.sampling.samplers`).
     * replicates: the stratified and sobol samplers can split a pixel's spp samples into this many
       independently randomized point sets (the largest divisor of spp not above it), so that the
       variance of the pixel's mean is estimated honestly from the spread of their means
@@ -29,14 +75,10 @@ class RenderOptions:
     * filter: pixel reconstruction by filter importance sampling: film positions are drawn from
       the filter ("box": the pixel's square; "tent": radius 1 px; "gaussian": sigma 0.5 px
       truncated at 1.5 px), so every sample has weight 1.
-    * light_samples: shadow rays per area light per shading point (soft shadows).
-    * glossy_samples: rays drawn from the glossy lobe per glossy hit (each carries 1/N).
-    * max_depth: surface interactions per path (1 = direct light only); min_throughput: adaptive
-      depth control, a child ray is traced only if its throughput (max channel) exceeds it.
-    * tile_size: pixels are traced in square blocks of tile_size^2 (ray coherence), `batch` pixels
-      per call of the compiled program (the progress and interrupt granularity). The image does
-      not depend on tile_size, tile order, batch or device count. `batch` must be a multiple of
-      64: then no pixel falls in the scalar tail of a vector loop (a batch of 36 was measured to
+    * tile_size, batch: pixels are traced in square blocks of tile_size^2 (ray coherence), `batch`
+      pixels per call of the compiled program (the progress and interrupt granularity). The image
+      does not depend on tile_size, tile order, batch or device count. `batch` must be a multiple
+      of 64: then no pixel falls in the scalar tail of a vector loop (a batch of 36 was measured to
       round one pixel differently; 64, 128 and 256 give the same bits, tested).
     * reverse_mode: run the ray tree (mirror, glossy and refraction rays) as a loop of fixed trip
       count (the full tree's size), so `jax.grad` / `jax.vjp` work through the render. The image
@@ -44,30 +86,25 @@ class RenderOptions:
       batch. Forward mode (`jax.jvp`, `jax.jacfwd`) needs no such option.
     """
 
-    spp: int = 4
-    max_depth: int = 5
-    min_throughput: float = 1e-3
-    tile_size: int = 16
-    batch: int = 256
-    sampler: str = "sobol"
-    filter: str = "box"
-    light_samples: int = 1
-    glossy_samples: int = 1
-    reverse_mode: bool = False
-    replicates: int = 1
+    spp: int = setting(4, "samples per pixel (camera rays); a pixel is the mean of its samples", minimum=1)
+    max_depth: int = setting(5, "surface interactions per path (1 = direct light only)", minimum=1)
+    min_throughput: float = setting(1e-3, "adaptive depth control: a child ray is traced only if its throughput "
+                                    "(max channel) exceeds this", minimum=0.0)
+    tile_size: int = setting(16, "tile edge in pixels (ray coherence; the image does not depend on it)", minimum=1)
+    batch: int = setting(256, "pixels per call of the compiled program (a multiple of 64)", minimum=64, flag=False)
+    sampler: str = setting("sobol", "sample generator", choices=SAMPLER_NAMES)
+    filter: str = setting("box", "pixel reconstruction filter", choices=FILTERS)
+    light_samples: int = setting(1, "shadow rays per area light per shading point (soft shadows)", minimum=1, maximum=1024)
+    glossy_samples: int = setting(1, "rays drawn from the glossy lobe per glossy hit (each carries 1/N)", minimum=1, maximum=64)
+    reverse_mode: bool = setting(False, "the ray tree as a fixed-trip loop, for jax.grad", flag=False)
+    replicates: int = setting(1, "stratified / sobol: independently randomized point sets a pixel's samples are split "
+                              "into, for an honest variance of its mean (1: one set, the smallest error, no variance "
+                              "channels)", minimum=1, maximum=1024)
 
     def __post_init__(self):
-        for name in ("spp", "max_depth", "tile_size", "batch", "light_samples", "glossy_samples", "replicates"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"RenderOptions.{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        if not isinstance(self.reverse_mode, bool):
-            raise ValueError(f"RenderOptions.reverse_mode must be True or False, got {self.reverse_mode!r}")
+        _check_fields(self)
         if self.batch % 64:
             raise ValueError(f"RenderOptions.batch must be a multiple of 64, got {self.batch!r}")
-        if self.sampler not in SAMPLERS:
-            raise ValueError(f"RenderOptions.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
-        if self.filter not in FILTERS:
-            raise ValueError(f"RenderOptions.filter must be one of {', '.join(FILTERS)}, got {self.filter!r}")
         # Point indices of deep glossy trees must fit in 32 bits (stratified / sobol index them).
         if self.spp * self.glossy_samples ** (self.max_depth - 1) * self.light_samples >= 2**32 and self.sampler != "independent":
             raise ValueError("spp * glossy_samples^(max_depth - 1) * light_samples must stay below 2^32 for the "
@@ -80,3 +117,89 @@ class RenderOptions:
         if self.sampler == "independent":
             return 1
         return self.spp // max(r for r in range(1, min(self.replicates, self.spp) + 1) if self.spp % r == 0)
+
+
+ADAPTIVE_REPLICATES = 4  # the scene file's and CLI's replicates with adaptive sampling (3 dof per pass)
+
+
+@dataclass(frozen=True)
+class AdaptiveOptions:
+    """Adaptive sampling: after `RenderOptions.spp` samples everywhere, pixels whose estimated
+    relative standard error ``stderr / (mean + floor)`` (worst channel) exceeds `error`, and their
+    3 x 3 neighbours, double their samples in each round, until they meet it or reach `max_spp`
+    (rounded down to a multiple of spp). Only those pixels are traced (compacted into full
+    batches), so converged regions cost nothing.
+    `floor` (radiance) keeps near-black pixels from demanding samples for a meaningless relative error."""
+
+    error: float = setting(0.05, "target relative error of a pixel's mean", positive=True)
+    max_spp: int = setting(64, "most samples per pixel", minimum=1)
+    floor: float = setting(1e-2, "radiance added to the mean in the relative error", minimum=0.0, flag=False)
+
+    def __post_init__(self):
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class AccelSpec:
+    """Which acceleration structure is built, and with which parameters of its build.
+    `bvh_split`, `bvh_leaf_size` and `grid_density` are shorthands for the BVHs' `method` and
+    `max_leaf_size` and the grid's `density`; `accel_params` holds any parameter of the build
+    (`jaxrt.accel.accel_parameters`) and wins over a shorthand."""
+
+    accel: str = setting("bvh", "acceleration structure; auto: chosen per scene by a cost model", choices=ACCEL_NAMES)
+    bvh_split: str = setting("sah", "BVH build; hierarchy follows the scene's groups", choices=BVH_SPLITS)
+    bvh_leaf_size: int = setting(2, "most primitives per BVH leaf", minimum=1, maximum=MAX_LEAF_SIZE)
+    grid_density: float = setting(2.0, "uniform grid: cells per primitive", positive=True)
+    accel_params: dict = setting({}, "parameters of the structure's build, e.g. intersection_cost = 40 (kdtree)")
+
+    def params_for(self, name: str) -> dict:
+        """Build parameters for structure `name`: the shorthands that apply to it, then
+        `accel_params` when they are for it (they name the parameters of `accel`'s build)."""
+        shorthand = {"bvh": dict(method=self.bvh_split, max_leaf_size=self.bvh_leaf_size),
+                     "bvh_stack": dict(method=self.bvh_split, max_leaf_size=self.bvh_leaf_size),
+                     "grid": dict(density=self.grid_density)}
+        return {**shorthand.get(name, {}), **(self.accel_params if name == self.accel else {})}
+
+
+def _table():
+    """Scene key -> (definition class, its field, what differs for the scene file and CLI)."""
+    table = {f.name: (cls, f.name, {}) for cls in (RenderOptions, AccelSpec) for f in dataclasses.fields(cls) if f.metadata["flag"]}
+    table["adaptive_error"] = (AdaptiveOptions, "error", dict(
+        default=0.0, positive=False, minimum=0.0,
+        help="adaptive sampling: target relative error of a pixel's mean (0 = off); pixels get spp samples first, "
+             "then more in rounds up to max_spp"))
+    table["max_spp"] = (AdaptiveOptions, "max_spp", dict(help="adaptive sampling: most samples per pixel"))
+    table["replicates"] = (RenderOptions, "replicates", dict(
+        default=0, minimum=0, help=_field(RenderOptions, "replicates").metadata["help"]
+        + f"; 0: automatic, 1, or {ADAPTIVE_REPLICATES} with adaptive sampling"))
+    return table
+
+
+def _field(cls, name: str) -> dataclasses.Field:
+    return next(f for f in dataclasses.fields(cls) if f.name == name)
+
+
+RENDER_TABLE = _table()
+
+
+def table_setting(key: str) -> dict:
+    """The metadata of scene key `key` (default, limits, help), as the scene file and CLI use it."""
+    cls, name, override = RENDER_TABLE[key]
+    f = _field(cls, name)
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    return {**f.metadata, "default": default, **override}
+
+
+def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | None]:
+    """A scene's [render] settings (`jaxrt.RenderSettings`) as (RenderOptions, AdaptiveOptions or None)."""
+    values = {key: getattr(settings, key) for key in RENDER_TABLE}
+    of = lambda cls: {name: values[key] for key, (c, name, _) in RENDER_TABLE.items() if c is cls}
+    adaptive = values["adaptive_error"] > 0
+    render = of(RenderOptions)
+    render["replicates"] = render["replicates"] or (ADAPTIVE_REPLICATES if adaptive else 1)
+    return RenderOptions(**render), (AdaptiveOptions(**of(AdaptiveOptions)) if adaptive else None)
+
+
+def accel_spec(settings) -> AccelSpec:
+    """A scene's [render] settings' structure and build parameters."""
+    return AccelSpec(**{f.name: getattr(settings, f.name) for f in dataclasses.fields(AccelSpec)})

@@ -18,7 +18,7 @@ import numpy as np
 from jaxrt.camera import ThinLensCamera
 from jaxrt.devices import resolve_devices
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
-from jaxrt.options import GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, RenderOptions
+from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, AdaptiveOptions, RenderOptions
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
@@ -117,27 +117,6 @@ def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptio
     return image.reshape(camera.height, camera.width, 3)
 
 
-ADAPTIVE_REPLICATES = 4  # the scene file's and CLI's replicates with adaptive sampling (3 dof per pass)
-
-
-@dataclass(frozen=True)
-class AdaptiveOptions:
-    """Adaptive sampling: after `RenderOptions.spp` samples everywhere, pixels whose estimated
-    relative standard error ``stderr / (mean + floor)`` (worst channel) exceeds `error`, and their
-    3 x 3 neighbours, double their samples in each round, until they meet it or reach `max_spp`
-    (rounded down to a multiple of spp). Only those pixels are traced (compacted into full
-    batches), so converged regions cost nothing.
-    `floor` (radiance) keeps near-black pixels from demanding samples for a meaningless relative error."""
-
-    error: float = 0.05
-    max_spp: int = 64
-    floor: float = 1e-2
-
-    def __post_init__(self):
-        if not self.error > 0:
-            raise ValueError(f"AdaptiveOptions.error must be > 0, got {self.error!r}")
-        if not isinstance(self.max_spp, int) or self.max_spp < 1:
-            raise ValueError(f"AdaptiveOptions.max_spp must be an integer >= 1, got {self.max_spp!r}")
 
 
 @dataclass
@@ -351,13 +330,3 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     variance = variance.astype(np.float32)
     return RenderResult(mean.reshape(h, w, 3), done.reshape(h, w), compile_seconds, render_seconds, n_done, len(tiles),
                         interrupted, count.reshape(h, w), variance.reshape(h, w, 3), rounds)
-
-
-def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | None]:
-    """A scene's [render] settings as (RenderOptions, AdaptiveOptions or None)."""
-    options = RenderOptions(spp=settings.spp, max_depth=settings.max_depth, min_throughput=settings.min_throughput,
-                            tile_size=settings.tile_size, sampler=settings.sampler, filter=settings.filter,
-                            light_samples=settings.light_samples, glossy_samples=settings.glossy_samples,
-                            replicates=settings.replicates or (ADAPTIVE_REPLICATES if settings.adaptive_error > 0 else 1))
-    adaptive = AdaptiveOptions(settings.adaptive_error, settings.max_spp) if settings.adaptive_error > 0 else None
-    return options, adaptive

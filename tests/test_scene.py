@@ -1,5 +1,6 @@
 """Scene files, the builder API, flattening of transform hierarchies, and every kind of bad input."""
 
+import dataclasses
 import glob
 import os
 import textwrap
@@ -186,10 +187,69 @@ def test_cli_rejects_bad_scene_without_traceback_or_output(tmp_path, capsys, nam
     assert not out.exists() and not (tmp_path / "out.png").exists()
 
 
-def test_cli_accel_names_are_the_registry():
+def test_the_option_names_are_the_registries():
+    from jaxrt.accel.bvh_build import MAX_LEAF_SIZE
     from jaxrt.cli import ACCEL_NAMES
+    from jaxrt.options import BVH_SPLITS
 
     assert sorted(ACCEL_NAMES) == sorted(jaxrt.accel.ACCEL_BUILDERS)
+    assert jaxrt.options.MAX_LEAF_SIZE == MAX_LEAF_SIZE
+    assert set(jaxrt.accel.bvh_build.SPLIT_METHODS) | {"hierarchy"} == set(BVH_SPLITS)
+
+
+def test_scene_table_cli_flags_and_manifest_are_made_from_the_option_definitions():
+    """Each [render] key is a field of RenderOptions, AccelSpec or AdaptiveOptions: the scene
+    table's default is the definition's (replicates and adaptive_error say "automatic" / "off"
+    instead), the CLI has its flag and states that default, and a manifest records the key.
+    Rejects a default or a help text written twice and let drift (the --tile-size help once said 32)."""
+    import argparse
+    import dataclasses
+
+    from jaxrt.cli import _parser
+    from jaxrt.manifest import _settings
+    from jaxrt.options import RENDER_TABLE, table_setting
+
+    settings = jaxrt.RenderSettings()
+    render_help = {a.dest: a.help for a in _parser()._subparsers._group_actions[0].choices["render"]._actions}
+    for key, (cls, name, override) in RENDER_TABLE.items():
+        definition = next(f for f in dataclasses.fields(cls) if f.name == name)
+        default = definition.default_factory() if definition.default is dataclasses.MISSING else definition.default
+        assert getattr(settings, key) == table_setting(key)["default"] == override.get("default", default), key
+        dest = "accel_param" if key == "accel_params" else key
+        assert dest in render_help, key
+        if key != "accel_params":
+            assert f"else {getattr(settings, key)}" in render_help[dest], (key, render_help[dest])
+    assert set(_settings(settings)) == set(RENDER_TABLE)
+    assert {f.name for f in dataclasses.fields(jaxrt.RenderSettings)} == set(RENDER_TABLE)
+    # a RenderOptions field that is not a scene key is a Python-only setting, said so at its definition
+    python_only = {f.name for f in dataclasses.fields(jaxrt.RenderOptions)} - {n for c, n, _ in RENDER_TABLE.values() if c is jaxrt.RenderOptions}
+    assert python_only == {"batch", "reverse_mode"}
+    assert isinstance(_parser(), argparse.ArgumentParser)
+    # the scene-format document's [render] table lists every key with the same default
+    import re
+    import tomllib
+
+    text = open(os.path.join(REPO, "docs", "scene-format.md")).read()
+    section = text.split("## `[render]`")[1].split("\n## ")[0]
+    rows = dict(re.findall(r"^\| `(\w+)` \|[^|]*\| `([^`]*)`", section, flags=re.M))
+    assert set(rows) == set(RENDER_TABLE)
+    for key, cell in rows.items():
+        assert tomllib.loads(f"x = {cell}")["x"] == getattr(settings, key), key
+
+
+def test_compile_scene_keeps_the_scenes_structure_settings_under_explicit_parameters():
+    """compile_scene(scene, accel=..., **params): the scene's settings that apply to the structure
+    stay, the arguments win, and a parameter the build lacks is an error naming it."""
+    scene = jaxrt.default_scene()
+    scene = scene.replace(render=dataclasses.replace(scene.render, bvh_split="median", bvh_leaf_size=1))
+    c = jaxrt.compile_scene(scene, accel="bvh_stack", volume="kdop", width=8, height=8)
+    assert (c.accel_name, c.accel_params) == ("bvh_stack", {"method": "median", "max_leaf_size": 1, "volume": "kdop"})
+    c = jaxrt.compile_scene(scene, max_leaf_size=3, width=8, height=8)
+    assert (c.accel_name, c.accel_params) == ("bvh", {"method": "median", "max_leaf_size": 3})
+    with pytest.raises(jaxrt.SceneError, match="compile_scene.volum: not a parameter of accel 'bvh_stack'"):
+        jaxrt.compile_scene(scene, accel="bvh_stack", volum="kdop")
+    with pytest.raises(jaxrt.SceneError, match="compile_scene: accel: expected one of"):
+        jaxrt.compile_scene(scene, accel="bhv")
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):

@@ -29,10 +29,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxrt.options import SAMPLER_NAMES as SAMPLERS  # the names are defined once, with the options
 from jaxrt.sampling import hashing as h
 from jaxrt.sampling.keys import dimension_seed, pixel_seed, point_bits
-
-SAMPLERS = ("independent", "stratified", "sobol")
 
 
 def sample_2d(sampler: str, key, pixel, point, n_points, dimension):

@@ -16,10 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel import AbstractAccel, build_accel, pack_primitives, resolve_auto
+from jaxrt.accel import ACCEL_BUILDERS, AbstractAccel, build_accel, pack_primitives, resolve_auto
 from jaxrt.camera import ThinLensCamera
-from jaxrt.errors import JaxrtError
-from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight
+from jaxrt.errors import JaxrtError, SceneError
+from jaxrt.options import accel_spec
+from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight, check_accel_params
 from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.textures import TEXTURE_KINDS, pack_textures
 
@@ -138,15 +139,18 @@ def area_light_rows(lights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None = None, height: int | None = None,
                   **accel_params) -> CompiledScene:
-    """Flatten, build the acceleration structure (host), and move everything to the device."""
+    """Flatten, build the acceleration structure (host), and move everything to the device.
+
+    The structure is the scene's ([render] accel and its parameters) unless `accel` names
+    another; keyword `accel_params` are parameters of its build, over the scene's."""
     start = time.perf_counter()
     flat: FlatScene = flatten(scene)
-    r = scene.render
-    name = accel or r.accel
-    if not accel_params:  # the scene's settings, when they are for this structure
-        legacy = {"bvh": dict(method=r.bvh_split, max_leaf_size=r.bvh_leaf_size), "grid": dict(density=r.grid_density)}
-        legacy["bvh_stack"] = legacy["bvh"]
-        accel_params = {**legacy.get(name, {}), **(r.accel_params if name == r.accel else {})}
+    spec = accel_spec(scene.render)
+    name = accel or spec.accel
+    if accel is not None and accel not in ACCEL_BUILDERS:
+        raise SceneError("compile_scene: accel", f"expected one of {', '.join(map(repr, ACCEL_BUILDERS))}, got {accel!r}")
+    # the scene's settings that apply to this structure, then the arguments'
+    accel_params = {**spec.params_for(name), **check_accel_params(name, accel_params, "compile_scene")}
     moving = flat.moving
     prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
     prims = prims._replace(hierarchy=flat.hierarchy)

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
 
 from jaxrt.errors import SceneError
-from jaxrt.accel import ACCEL_BUILDERS, accel_parameters
-from jaxrt.accel.bvh_build import MAX_LEAF_SIZE
+from jaxrt.accel import accel_parameters
+from jaxrt.options import BVH_SPLITS, RENDER_TABLE, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
 from jaxrt.scene import validate as v
 
@@ -460,18 +460,13 @@ def _table_of(cls):
     return check
 
 
-ACCEL_NAMES = tuple(ACCEL_BUILDERS)
-SAMPLER_NAMES = ("independent", "stratified", "sobol")
-FILTER_NAMES = ("box", "tent", "gaussian")
-BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
-
-
 _ACCEL_PARAM_RANGES = {"empty_bonus": (0.0, 1.0), "max_storage": (1.0, None)}  # (min, max) beyond ">= 0"
 _ACCEL_PARAM_CHOICES = {"volume": VOLUME_KINDS, "method": BVH_SPLITS}
 
 
-def _accel_params(accel: str, params: dict, where: str) -> dict:
-    """Parameters of the acceleration structure's build, typed after their defaults."""
+def check_accel_params(accel: str, params: dict, where: str) -> dict:
+    """Parameters of the acceleration structure's build, typed after their defaults (SceneError
+    naming `where`.key for one the build does not have or a value it cannot take)."""
     known = accel_parameters(accel)
     out = {}
     for key, value in params.items():
@@ -493,56 +488,44 @@ def _accel_params(accel: str, params: dict, where: str) -> dict:
     return out
 
 
-@dataclass(frozen=True)
-class RenderSettings(_Validated):
-    """How to render: samples per pixel, sampler and filter, ray counts, recursion limits, the
-    acceleration structure (`accel`, with its build's parameters in `accel_params`, e.g.
-    ``{"intersection_cost": 40.0}`` for the k-d tree; see `jaxrt.accel.accel_parameters`), and adaptive sampling (`adaptive_error` > 0 turns it on: pixels get
-    `spp` samples first, then more in rounds, up to `max_spp`, until the estimated relative error
-    of their mean is below `adaptive_error`)."""
+def _table_check(key: str):
+    """The scene file's validator of [render] key `key`, from its definition (`jaxrt.options`)."""
+    s = table_setting(key)
+    if s["kind"] is dict:
+        return lambda x, w: dict(v.table(x, w))
+    if s["choices"] is not None:
+        return v.choice(s["choices"])
+    if s["kind"] is int:
+        return lambda x, w: v.integer(x, w, minimum=s["minimum"], maximum=s["maximum"])
+    return lambda x, w: v.number(x, w, minimum=s["minimum"], maximum=s["maximum"], positive=s["positive"])
 
-    spp: int = 4
-    max_depth: int = 5
-    min_throughput: float = 1e-3
-    accel: str = "bvh"
-    bvh_split: str = "sah"
-    bvh_leaf_size: int = 2
-    grid_density: float = 2.0
-    accel_params: dict = field(default_factory=dict)
-    tile_size: int = 16
-    sampler: str = "sobol"
-    filter: str = "box"
-    light_samples: int = 1
-    glossy_samples: int = 1
-    adaptive_error: float = 0.0
-    max_spp: int = 64
-    replicates: int = 0  # 0: automatic, 1 (one point set) or 4 with adaptive sampling
-    _SPEC: ClassVar = dict(
-        replicates=lambda x, w: v.integer(x, w, minimum=0, maximum=1024),
-        sampler=v.choice(SAMPLER_NAMES),
-        filter=v.choice(FILTER_NAMES),
-        light_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=1024),
-        glossy_samples=lambda x, w: v.integer(x, w, minimum=1, maximum=64),
-        adaptive_error=lambda x, w: v.number(x, w, minimum=0.0),
-        max_spp=lambda x, w: v.integer(x, w, minimum=1),
-        spp=lambda x, w: v.integer(x, w, minimum=1),
-        max_depth=lambda x, w: v.integer(x, w, minimum=1),
-        min_throughput=lambda x, w: v.number(x, w, minimum=0.0),
-        accel=v.choice(ACCEL_NAMES),
-        bvh_split=v.choice(BVH_SPLITS),
-        bvh_leaf_size=lambda x, w: v.integer(x, w, minimum=1, maximum=MAX_LEAF_SIZE),
-        grid_density=lambda x, w: v.number(x, w, positive=True),
-        accel_params=lambda x, w: dict(v.table(x, w)),
-        tile_size=lambda x, w: v.integer(x, w, minimum=1),
-    )
 
-    def _check(self, where):
-        object.__setattr__(self, "accel_params", _accel_params(self.accel, self.accel_params, f"{where}.accel_params"))
-        if self.adaptive_error > 0 and self.max_spp < self.spp:
-            raise SceneError(f"{where}.max_spp", f"must be >= spp ({self.spp}) for adaptive sampling, got {self.max_spp}")
-        if self.adaptive_error > 0 and self.replicates == 1 and self.sampler != "independent":
-            raise SceneError(f"{where}.replicates", f"adaptive sampling with the {self.sampler} sampler needs a variance "
-                             "estimate: replicates >= 2 (or 0, automatic: 4)")
+def _table_field(key: str):
+    default = table_setting(key)["default"]
+    return (key, type(default), field(default_factory=dict) if isinstance(default, dict) else field(default=default))
+
+
+def _check_render(self, where):
+    object.__setattr__(self, "accel_params", check_accel_params(self.accel, self.accel_params, f"{where}.accel_params"))
+    if self.adaptive_error > 0 and self.max_spp < self.spp:
+        raise SceneError(f"{where}.max_spp", f"must be >= spp ({self.spp}) for adaptive sampling, got {self.max_spp}")
+    if self.adaptive_error > 0 and self.replicates == 1 and self.sampler != "independent":
+        raise SceneError(f"{where}.replicates", f"adaptive sampling with the {self.sampler} sampler needs a variance "
+                         "estimate: replicates >= 2 (or 0, automatic: 4)")
+
+
+# The [render] table: one key per field of `jaxrt.options.RENDER_TABLE` (RenderOptions, AccelSpec and
+# AdaptiveOptions), with their defaults and limits; a new option there is a new key here.
+RenderSettings = dataclasses.make_dataclass(
+    "RenderSettings", [_table_field(key) for key in RENDER_TABLE], bases=(_Validated,), frozen=True,
+    namespace=dict(__module__=__name__, _SPEC={key: _table_check(key) for key in RENDER_TABLE}, _check=_check_render,
+                   __doc__="""How to render: the scene file's [render] table. Its keys are the fields of
+    `RenderOptions` (samples, sampler, filter, ray counts, recursion limits), `AccelSpec` (the
+    acceleration structure `accel`, with its build's parameters in `accel_params`, e.g.
+    ``{"intersection_cost": 40.0}`` for the k-d tree; see `jaxrt.accel.accel_parameters`) and
+    adaptive sampling (`adaptive_error` > 0 turns it on: pixels get `spp` samples first, then more
+    in rounds, up to `max_spp`, until the estimated relative error of their mean is below
+    `adaptive_error`); see `jaxrt.options.RENDER_TABLE`."""))
 
 
 @dataclass(frozen=True)
