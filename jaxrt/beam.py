@@ -54,7 +54,7 @@ from jaxrt.devices import resolve_devices
 from jaxrt.options import RenderOptions
 from jaxrt.render import compile_program
 from jaxrt.sampling.keys import pixel_seed
-from jaxrt.scene.compile import SceneArrays
+from jaxrt.arrays import SceneArrays
 
 # A triangle seen within this relative margin of edge-on covers nothing (its edge planes coincide).
 _EDGE_ON = 1e-7

@@ -34,7 +34,7 @@ from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import concentric_disk, sample_phong_direction, to_world, uniform_cone
 from jaxrt.textures import texture_color
-from jaxrt.scene.compile import AREA_LIGHT_KINDS, SceneArrays
+from jaxrt.arrays import AREA_LIGHT_KINDS, SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
 SHADOW_SHORTEN = 1e-4

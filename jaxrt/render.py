@@ -22,7 +22,7 @@ from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, 
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
-from jaxrt.scene.compile import SceneArrays
+from jaxrt.arrays import SceneArrays
 
 
 # Dimensions of the camera decisions; every later decision hangs off ROOT (see integrator.Node).

@@ -3,15 +3,12 @@
 A texture is one packed row (`texture_rows`): kind, the two colors, frequency, smoothness, the
 (u, v) scale and the image index. Images are stacked into one array padded to the largest
 (`images`, with each one's size in `image_size`). Only the kinds a scene uses are compiled
-(`Features.texture_kinds`). Host-side packing is here too (`pack_textures`).
+(`Features.texture_kinds`). The host packs them (`jaxrt.scene.compile.pack_textures`).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
-
-from jaxrt.io.image import read_linear_image
 
 TEXTURE_KINDS = ("checker", "sine", "image")
 ROW = 12  # kind, color_a (3), color_b (3), frequency, smoothness, scale u, scale v, image index
@@ -57,26 +54,3 @@ def texture_color(kinds: tuple, rows, images, image_size, texture, uv):
             value = _bilinear(images, image_size, row[11].astype(jnp.int32), u, v)
         color = jnp.where(kind == TEXTURE_KINDS.index(name), value, color)
     return color
-
-
-def pack_textures(textures: dict, source: str) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
-    """Host: (names in order, rows (X, ROW), images (I, H, W, 3), sizes (I, 2))."""
-    names = list(textures)
-    rows = np.zeros((max(len(names), 1), ROW), np.float32)
-    images = []
-    for i, name in enumerate(names):
-        t = textures[name]
-        rows[i, 0] = TEXTURE_KINDS.index(t.type)
-        rows[i, 1:4], rows[i, 4:7] = t.color_a, t.color_b
-        rows[i, 7], rows[i, 8], rows[i, 9:11] = t.frequency, t.smoothness, t.scale
-        if t.type == "image":
-            rows[i, 11] = len(images)
-            images.append(read_linear_image(t.file, f"{source}: textures.{name}.file"))
-    if not images:
-        return names, rows, np.zeros((1, 1, 1, 3), np.float32), np.ones((1, 2), np.int32)
-    h = max(im.shape[0] for im in images)
-    w = max(im.shape[1] for im in images)
-    stack = np.zeros((len(images), h, w, 3), np.float32)
-    for k, im in enumerate(images):
-        stack[k, : im.shape[0], : im.shape[1]] = im
-    return names, rows, stack, np.array([im.shape[:2] for im in images], np.int32)

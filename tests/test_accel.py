@@ -310,3 +310,19 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
         if name == "bvh":  # packets of coherent rays carry per-ray times too
             pk = jax.tree.map(np.asarray, _packets(accel, o, d, np.full(len(o), np.inf, np.float32), time, 16))
             _assert_same(ref, pk)
+
+
+@pytest.mark.parametrize("name", ["bvh", "bvh_stack", "grid", "kdtree", "brute"])
+def test_scenes_of_similar_size_share_one_compiled_search(rng, name):
+    """Counts are traced and tables padded, so a second soup of another size (same padded
+    lengths) runs in the program compiled for the first, with its own exact answers. Rejects a
+    count made static again (a recompile: the cache grows to 2)."""
+    search = jax.jit(lambda a, o, d: a.closest_hit_batch(o, d, np.inf))
+    o, d = _random_rays(rng, 256, -1.5, 1.5)
+    soups = [_soup(rng, n, 4) for n in (280, 300)]
+    accels = [build_accel(name, prims) for prims in soups]
+    shape = lambda a: [x.shape for x in jax.tree.leaves(a)]
+    assert shape(accels[0]) == shape(accels[1]), "the two soups should pad to the same lengths"
+    for prims, accel in zip(soups, accels):
+        _assert_same(_closest(build_accel("brute", prims), o, d, cross_check=False), jax.tree.map(np.asarray, search(accel, o, d)))
+    assert search._cache_size() == 1

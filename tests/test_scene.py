@@ -268,3 +268,36 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
         r = run_cli(["render", path, "--no-progress", *args], tmp_path, capsys)
         assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert list(tmp_path.iterdir()) == [tmp_path / "scene.toml"]
+
+
+def _jaxrt_imports(module: str) -> set:
+    """jaxrt modules that `module`'s source imports (read with ast, nothing executed)."""
+    import ast
+    import importlib.util
+
+    tree = ast.parse(open(importlib.util.find_spec(module).origin).read())
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("jaxrt"):
+            found.add(node.module)
+            found.update(f"{node.module}.{a.name}" for a in node.names
+                         if importlib.util.find_spec(node.module).submodule_search_locations is not None
+                         and importlib.util.find_spec(f"{node.module}.{a.name}") is not None)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("jaxrt"))
+    return found
+
+
+def test_the_device_side_imports_no_host_code():
+    """The integrator and the device-side scene types reach, through their own imports (package
+    __init__ files, which re-export everything, aside), no scene file handling, flattening,
+    structure build or image reading: device code once imported the host bridge for its types.
+    Rejects an import of jaxrt.scene.*, jaxrt.io.* or a *_build module anywhere in that closure."""
+    seen, todo = set(), ["jaxrt.arrays", "jaxrt.integrator", "jaxrt.textures", "jaxrt.materials", "jaxrt.camera"]
+    while todo:
+        module = todo.pop()
+        if module not in seen:
+            seen.add(module)
+            todo.extend(_jaxrt_imports(module))
+    host = sorted(m for m in seen if m.startswith(("jaxrt.scene", "jaxrt.io")) or m.endswith("_build"))
+    assert not host, host

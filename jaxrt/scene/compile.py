@@ -1,5 +1,5 @@
 """The one host -> device step: a `Scene` becomes `SceneArrays` (a pytree of jax arrays with static
-`Features`) and a `ThinLensCamera`.
+`Features`, defined in `jaxrt.arrays`) and a `ThinLensCamera`.
 
 `Features` is decided here, on the host, from what the scene contains: a program is compiled
 only with the code paths it needs (no lens sampling without an aperture, no time sampling
@@ -11,81 +11,19 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel import ACCEL_BUILDERS, AbstractAccel, build_accel, pack_primitives, resolve_auto
+from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_primitives, resolve_auto
+from jaxrt.arrays import AREA_LIGHT_KINDS, Features, Materials, SceneArrays  # noqa: F401 (re-exported)
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.options import accel_spec
 from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight, check_accel_params
 from jaxrt.scene.flatten import FlatScene, flatten
-from jaxrt.textures import TEXTURE_KINDS, pack_textures
-
-AREA_LIGHT_KINDS = ("quad", "disk", "sphere")
-
-
-@dataclass(frozen=True)
-class Features:
-    """What the compiled program must contain; absent features are skipped at trace time."""
-
-    has_triangles: bool
-    has_spheres: bool
-    has_point_lights: bool
-    has_mirror: bool
-    has_dielectric: bool
-    has_emission: bool
-    has_glossy: bool = False
-    has_motion: bool = False
-    area_light_kinds: tuple = ()  # which of AREA_LIGHT_KINDS the scene has
-    texture_kinds: tuple = ()  # which of textures.TEXTURE_KINDS its materials use
-
-    @property
-    def has_area_lights(self) -> bool:
-        return bool(self.area_light_kinds)
-
-
-class Materials(eqx.Module):
-    """Per-material arrays, indexed by material id. All are differentiable."""
-
-    diffuse: jax.Array  # (M, 3)
-    specular: jax.Array  # (M, 3)
-    exponent: jax.Array  # (M,)
-    mirror: jax.Array  # (M, 3)
-    glossy: jax.Array  # (M, 3)
-    transmission: jax.Array  # (M, 3)
-    ior: jax.Array  # (M,)
-    emission: jax.Array  # (M, 3)
-    texture: jax.Array = None  # (M,) int32 index into SceneArrays.texture_rows, -1 for none
-
-
-class SceneArrays(eqx.Module):
-    """Everything a render reads, as arrays; `features` is static and decides what is compiled."""
-
-    accel: AbstractAccel
-    triangles: jax.Array  # (T, 9) world-space vertices (original order, for re-evaluating hits)
-    triangle_normals: jax.Array  # (T, 9) shading normals at the corners
-    triangles_end: jax.Array  # (T, 9) vertices at time 1 (a copy of `triangles` is not kept when static: (1, 9))
-    triangle_normals_end: jax.Array
-    triangle_material: jax.Array  # (T,)
-    spheres: jax.Array  # (S, 4)
-    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
-    sphere_material: jax.Array  # (S,)
-    materials: Materials
-    light_position: jax.Array  # (L, 3)
-    light_intensity: jax.Array  # (L, 3)
-    area_lights: jax.Array  # (A, 14): point, u, v, unit normal, area, radius (see `area_light_rows`)
-    area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
-    area_light_radiance: jax.Array  # (A, 3)
-    background: jax.Array  # (3,)
-    triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners
-    texture_rows: jax.Array = None  # (X, textures.ROW)
-    images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
-    image_size: jax.Array = None  # (I, 2) rows, columns of each
-    features: Features = eqx.field(static=True, default=None)
-
+from jaxrt.io.image import read_linear_image
+from jaxrt.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
 
 @dataclass(frozen=True)
 class CompiledScene:
@@ -135,6 +73,30 @@ def area_light_rows(lights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         radiance.append(light.radiance)
     return (np.asarray(rows, np.float32).reshape(-1, 14), np.asarray(kinds, np.int32),
             np.asarray(radiance, np.float32).reshape(-1, 3))
+
+
+def pack_textures(textures: dict, source: str) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+    """Textures as `jaxrt.textures` reads them: (names in order, rows (X, ROW), images (I, H, W, 3),
+    sizes (I, 2)); image files are read here."""
+    names = list(textures)
+    rows = np.zeros((max(len(names), 1), TEXTURE_ROW), np.float32)
+    images = []
+    for i, name in enumerate(names):
+        t = textures[name]
+        rows[i, 0] = TEXTURE_KINDS.index(t.type)
+        rows[i, 1:4], rows[i, 4:7] = t.color_a, t.color_b
+        rows[i, 7], rows[i, 8], rows[i, 9:11] = t.frequency, t.smoothness, t.scale
+        if t.type == "image":
+            rows[i, 11] = len(images)
+            images.append(read_linear_image(t.file, f"{source}: textures.{name}.file"))
+    if not images:
+        return names, rows, np.zeros((1, 1, 1, 3), np.float32), np.ones((1, 2), np.int32)
+    h = max(im.shape[0] for im in images)
+    w = max(im.shape[1] for im in images)
+    stack = np.zeros((len(images), h, w, 3), np.float32)
+    for k, im in enumerate(images):
+        stack[k, : im.shape[0], : im.shape[1]] = im
+    return names, rows, stack, np.array([im.shape[:2] for im in images], np.int32)
 
 
 def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None = None, height: int | None = None,

@@ -1,0 +1,81 @@
+"""The device-side scene: `SceneArrays` (a pytree of jax arrays) and its static `Features`.
+
+What a render reads, and nothing that builds it: this module imports no host code (scene files,
+flattening, structure builds, image reading), so the device side (integrator, render, beams)
+depends on these types only. `jaxrt.scene.compile` makes them from a `Scene`.
+
+`Features` is decided on the host from what the scene contains: a program is compiled only with
+the code paths it needs (no lens sampling without an aperture, no time sampling without motion,
+no area-light loop without area lights, no glossy rays without glossy materials).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+
+from jaxrt.accel.primitives import AbstractAccel
+
+AREA_LIGHT_KINDS = ("quad", "disk", "sphere")
+
+
+@dataclass(frozen=True)
+class Features:
+    """What the compiled program must contain; absent features are skipped at trace time."""
+
+    has_triangles: bool
+    has_spheres: bool
+    has_point_lights: bool
+    has_mirror: bool
+    has_dielectric: bool
+    has_emission: bool
+    has_glossy: bool = False
+    has_motion: bool = False
+    area_light_kinds: tuple = ()  # which of AREA_LIGHT_KINDS the scene has
+    texture_kinds: tuple = ()  # which of textures.TEXTURE_KINDS its materials use
+
+    @property
+    def has_area_lights(self) -> bool:
+        return bool(self.area_light_kinds)
+
+
+class Materials(eqx.Module):
+    """Per-material arrays, indexed by material id. All are differentiable."""
+
+    diffuse: jax.Array  # (M, 3)
+    specular: jax.Array  # (M, 3)
+    exponent: jax.Array  # (M,)
+    mirror: jax.Array  # (M, 3)
+    glossy: jax.Array  # (M, 3)
+    transmission: jax.Array  # (M, 3)
+    ior: jax.Array  # (M,)
+    emission: jax.Array  # (M, 3)
+    texture: jax.Array = None  # (M,) int32 index into SceneArrays.texture_rows, -1 for none
+
+
+class SceneArrays(eqx.Module):
+    """Everything a render reads, as arrays; `features` is static and decides what is compiled."""
+
+    accel: AbstractAccel
+    triangles: jax.Array  # (T, 9) world-space vertices (original order, for re-evaluating hits)
+    triangle_normals: jax.Array  # (T, 9) shading normals at the corners
+    triangles_end: jax.Array  # (T, 9) vertices at time 1 (a copy of `triangles` is not kept when static: (1, 9))
+    triangle_normals_end: jax.Array
+    triangle_material: jax.Array  # (T,)
+    spheres: jax.Array  # (S, 4)
+    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
+    sphere_material: jax.Array  # (S,)
+    materials: Materials
+    light_position: jax.Array  # (L, 3)
+    light_intensity: jax.Array  # (L, 3)
+    area_lights: jax.Array  # (A, 14): point, u, v, unit normal, area, radius (see `area_light_rows`)
+    area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
+    area_light_radiance: jax.Array  # (A, 3)
+    background: jax.Array  # (3,)
+    triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners
+    texture_rows: jax.Array = None  # (X, textures.ROW)
+    images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
+    image_size: jax.Array = None  # (I, 2) rows, columns of each
+    features: Features = eqx.field(static=True, default=None)
