@@ -51,6 +51,7 @@ from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.devices import resolve_devices
+from jaxrt.driver import HostLoop, pipelined
 from jaxrt.options import RenderOptions
 from jaxrt.render import compile_program
 from jaxrt.sampling.keys import pixel_seed
@@ -648,33 +649,26 @@ def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: 
     image = np.zeros((n_pixels, 3), np.float32)
     unresolved = np.zeros(n_pixels, np.float32)
     done = np.zeros(n_pixels, bool)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    n_done = 0
 
-        bar = tqdm(total=len(ids), unit="batch", desc="beams", leave=False)
-    n_done, interrupted = 0, False
-    t1 = time.perf_counter()
-    try:
-        for batch_ids in ids:
-            values, unres, _ = program(scene, camera, key, jnp.asarray(batch_ids))
-            keep = batch_ids >= 0
-            image[batch_ids[keep]] = np.asarray(values)[keep]
-            unresolved[batch_ids[keep]] = np.asarray(unres)[keep]
-            done[batch_ids[keep]] = True
-            n_done += 1
-            if bar is not None:
-                bar.update(1)
-            if on_batch is not None:
-                on_batch(n_done, len(ids))
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if bar is not None:
-            bar.close()
+    def fold(batch_ids, out):
+        keep = batch_ids >= 0
+        image[batch_ids[keep]] = np.asarray(out[0])[keep]
+        unresolved[batch_ids[keep]] = np.asarray(out[1])[keep]
+        done[batch_ids[keep]] = True
+
+    def batch_done():
+        nonlocal n_done
+        n_done += 1
+        loop.step()
+        if on_batch is not None:
+            on_batch(n_done, len(ids))
+
+    with HostLoop(progress, len(ids), "batch", "beams") as loop:
+        pipelined(ids, lambda batch_ids: program(scene, camera, key, jnp.asarray(batch_ids)), fold, batch_done)
     shape = (camera.height, camera.width)
     return BeamRender(image.reshape(shape + (3,)), unresolved.reshape(shape), done.reshape(shape), compile_seconds,
-                      time.perf_counter() - t1, n_done, len(ids), interrupted)
+                      loop.seconds, n_done, len(ids), loop.interrupted)
 
 
 def beam_options_from_args(items) -> BeamOptions:

@@ -17,6 +17,7 @@ import numpy as np
 
 from jaxrt.camera import ThinLensCamera
 from jaxrt.devices import resolve_devices
+from jaxrt.driver import HostLoop, pipelined
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, AdaptiveOptions, RenderOptions
 from jaxrt.sampling.keys import pixel_seed
@@ -250,47 +251,30 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     last = np.zeros((n_pix, 3), np.float32)  # the float32 sum of a single pass, for an exact mean
     count = np.zeros(n_pix, np.int64)
 
-    pending = []  # one call in flight: the host's work overlaps the next batch (measured 1.6x at 4 spp)
+    def dispatch(batch):
+        ids, first = batch
+        return compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32))
 
-    def collect():
-        ids, (s, s2) = pending.pop()
-        s, s2 = np.asarray(s), np.asarray(s2)
+    def fold(batch, out):
+        ids = batch[0]
+        s, s2 = np.asarray(out[0]), np.asarray(out[1])
         keep = ids >= 0
         np.add.at(total, ids[keep], s[keep])  # a pixel may appear more than once in a batch
         np.add.at(total_sq, ids[keep], s2[keep])
         last[ids[keep]] = s[keep]
         np.add.at(count, ids[keep], options.spp)
 
-    def run(ids, first):
-        """Dispatch a batch, then fold in the previous one; returns whether one was folded in."""
-        out = compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32))
-        had = bool(pending)
-        if had:
-            collect()
-        pending.append((ids, out))
-        return had
+    n_done, rounds = 0, 0
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    def first_pass_done():
+        nonlocal n_done
+        n_done += 1
+        loop.step()
+        if on_tile is not None:
+            on_tile(n_done, len(tiles))
 
-        bar = tqdm(total=len(tiles), unit="tile", desc="render", leave=False)
-    n_done, rounds, interrupted = 0, 0, False
-    t1 = time.perf_counter()
-    try:
-        def first_pass_done():
-            nonlocal n_done
-            n_done += 1
-            if bar is not None:
-                bar.update(1)
-            if on_tile is not None:
-                on_tile(n_done, len(tiles))
-
-        for ids in tiles:
-            if run(ids, np.zeros(ids.shape, np.uint32)):
-                first_pass_done()
-        collect()
-        first_pass_done()
+    with HostLoop(progress, len(tiles), "tile", "render") as loop:
+        pipelined(((ids, np.zeros(ids.shape, np.uint32)) for ids in tiles), dispatch, fold, first_pass_done)
         limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
         while adaptive is not None:
             noisy = (_relative_error(total, total_sq, count, options.replicate_size, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
@@ -308,19 +292,9 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
             ids = np.full(n_batches * size, -1, np.int32)
             firsts = np.zeros(n_batches * size, np.uint32)
             ids[: len(pix)], firsts[: len(pix)] = pix, first
-            if bar is not None:
-                bar.reset(total=n_batches)
-                bar.set_description(f"adaptive round {rounds}: {len(need)} px")
-            for b in range(n_batches):
-                if run(ids[b * size : (b + 1) * size], firsts[b * size : (b + 1) * size]) and bar is not None:
-                    bar.update(1)
-            collect()
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if bar is not None:
-            bar.close()
-    render_seconds = time.perf_counter() - t1
+            loop.restart(n_batches, f"adaptive round {rounds}: {len(need)} px")
+            pipelined(zip(ids.reshape(-1, size), firsts.reshape(-1, size)), dispatch, fold, loop.step)
+    interrupted, render_seconds = loop.interrupted, loop.seconds
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit

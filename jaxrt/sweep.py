@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.devices import resolve_devices
+from jaxrt.driver import HostLoop, pipelined
 from jaxrt.errors import JaxrtError
 from jaxrt.options import RenderOptions
 from jaxrt.params import apply, parameter, prepare
@@ -100,26 +101,12 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
 
     images = np.zeros((k_total, n_pix, 3), np.float32) if keep_images else None
     done = np.zeros(k_total, bool)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_calls * len(batches), unit="batch", desc="sweep", leave=False)
-    interrupted = False
-    t1 = time.perf_counter()
-    try:
+    with HostLoop(progress, n_calls * len(batches), "batch", "sweep") as loop:
         for call in range(n_calls):
             vals = tuple(jnp.asarray(v[pick[call]]) for v in values)
             block = np.zeros((per_call, n_pix, 3), np.float32)
-            pending = None
-            for ids in batches:  # one batch in flight: the host's scatter overlaps the next batch
-                out = compiled_fn(arrays, camera, key, jnp.asarray(ids), vals)
-                if pending is not None:
-                    _scatter(block, *pending)
-                pending = (ids, out)
-                if bar is not None:
-                    bar.update(1)
-            _scatter(block, *pending)
+            pipelined(batches, lambda ids: compiled_fn(arrays, camera, key, jnp.asarray(ids), vals),
+                      lambda ids, out: _scatter(block, ids, out), loop.step)
             for j, k in enumerate(pick[call]):
                 if call * per_call + j >= k_total:
                     break  # padding
@@ -129,15 +116,10 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
                 done[k] = True
                 if on_variant is not None:
                     on_variant(int(k), image)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if bar is not None:
-            bar.close()
     if images is not None:
         images = images.reshape(k_total, camera.height, camera.width, 3)
     return SweepResult(images, {p.path: v for p, v in zip(resolved, values)}, done, compile_seconds,
-                       time.perf_counter() - t1, interrupted, len(devices))
+                       loop.seconds, loop.interrupted, len(devices))
 
 
 def _scatter(block, ids, out):

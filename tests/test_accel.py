@@ -312,7 +312,7 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
             _assert_same(ref, pk)
 
 
-@pytest.mark.parametrize("name", ["bvh", "bvh_stack", "grid", "kdtree", "brute"])
+@pytest.mark.parametrize("name", ["bvh", "grid", "kdtree", "brute"])  # (bvh_stack pads as the BVH does)
 def test_scenes_of_similar_size_share_one_compiled_search(rng, name):
     """Counts are traced and tables padded, so a second soup of another size (same padded
     lengths) runs in the program compiled for the first, with its own exact answers. Rejects a

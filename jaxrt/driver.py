@@ -1,0 +1,69 @@
+"""The host side of every batched render (tiles, adaptive rounds, sweeps, beams, fits' renders).
+
+A compiled program is called batch after batch; the host folds each batch's output into its
+arrays while the next batch runs (`pipelined`: one call in flight; measured 1.6x at 4 spp over
+waiting for each), a progress bar counts the batches, and Ctrl-C stops the loop keeping every
+batch already folded in (`HostLoop.interrupted`). What a batch computes, and how its output is
+kept, are the caller's.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Iterable
+
+
+class HostLoop:
+    """A progress bar (or none), the interrupt flag and the loop's wall time; use as
+    ``with HostLoop(progress, total, unit, desc) as loop: ...``. Ctrl-C inside the block ends it
+    with ``loop.interrupted`` set; `seconds` is the time spent inside."""
+
+    def __init__(self, progress: bool, total: int, unit: str, desc: str):
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=unit, desc=desc, leave=False)
+        self.interrupted = False
+        self.seconds = 0.0
+
+    def step(self) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def restart(self, total: int, desc: str) -> None:
+        """A new stage (an adaptive round): the bar counts its `total` batches."""
+        if self.bar is not None:
+            self.bar.reset(total=total)
+            self.bar.set_description(desc)
+
+    def __enter__(self) -> HostLoop:
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, kind, value, traceback) -> bool:
+        self.seconds = time.perf_counter() - self._start
+        if self.bar is not None:
+            self.bar.close()
+        if kind is KeyboardInterrupt:
+            self.interrupted = True
+            return True  # the finished batches are kept; the one in flight is dropped
+        return False
+
+
+def pipelined(items: Iterable, dispatch: Callable, fold: Callable, on_folded: Callable[[], None] | None = None) -> None:
+    """For each item: `dispatch(item)` starts its batch (JAX dispatches asynchronously); then the
+    previous item's `fold(item, output)` runs on the host while this one computes. `on_folded()`
+    follows each fold (progress, callbacks)."""
+    pending = None
+    for item in items:
+        out = dispatch(item)
+        if pending is not None:
+            fold(*pending)
+            if on_folded is not None:
+                on_folded()
+        pending = (item, out)
+    if pending is not None:
+        fold(*pending)
+        if on_folded is not None:
+            on_folded()
