@@ -649,7 +649,6 @@ def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: 
     image = np.zeros((n_pixels, 3), np.float32)
     unresolved = np.zeros(n_pixels, np.float32)
     done = np.zeros(n_pixels, bool)
-    n_done = 0
 
     def fold(batch_ids, out):
         keep = batch_ids >= 0
@@ -657,18 +656,11 @@ def render_beams_host(scene: SceneArrays, camera: ThinLensCamera, key, options: 
         unresolved[batch_ids[keep]] = np.asarray(out[1])[keep]
         done[batch_ids[keep]] = True
 
-    def batch_done():
-        nonlocal n_done
-        n_done += 1
-        loop.step()
-        if on_batch is not None:
-            on_batch(n_done, len(ids))
-
-    with HostLoop(progress, len(ids), "batch", "beams") as loop:
-        pipelined(ids, lambda batch_ids: program(scene, camera, key, jnp.asarray(batch_ids)), fold, batch_done)
+    with HostLoop(progress, len(ids), "batch", "beams", on_step=on_batch) as loop:
+        pipelined(ids, lambda batch_ids: program(scene, camera, key, jnp.asarray(batch_ids)), fold, loop.step)
     shape = (camera.height, camera.width)
     return BeamRender(image.reshape(shape + (3,)), unresolved.reshape(shape), done.reshape(shape), compile_seconds,
-                      loop.seconds, n_done, len(ids), loop.interrupted)
+                      loop.seconds, loop.done, len(ids), loop.interrupted)
 
 
 def beam_options_from_args(items) -> BeamOptions:

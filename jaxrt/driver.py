@@ -14,11 +14,14 @@ from typing import Callable, Iterable
 
 
 class HostLoop:
-    """A progress bar (or none), the interrupt flag and the loop's wall time; use as
-    ``with HostLoop(progress, total, unit, desc) as loop: ...``. Ctrl-C inside the block ends it
-    with ``loop.interrupted`` set; `seconds` is the time spent inside."""
+    """A progress bar (or none), the count of batches done, the interrupt flag and the loop's wall
+    time; use as ``with HostLoop(progress, total, unit, desc) as loop: ...``. `step()` counts a
+    batch and calls `on_step(done, total)` (tests interrupt through it). Ctrl-C inside the block
+    ends it with ``loop.interrupted`` set; `seconds` is the time spent inside."""
 
-    def __init__(self, progress: bool, total: int, unit: str, desc: str):
+    def __init__(self, progress: bool, total: int, unit: str, desc: str,
+                 on_step: Callable[[int, int], None] | None = None):
+        self.total, self.done, self.on_step = total, 0, on_step
         self.bar = None
         if progress:
             from tqdm import tqdm
@@ -28,11 +31,15 @@ class HostLoop:
         self.seconds = 0.0
 
     def step(self) -> None:
+        self.done += 1
         if self.bar is not None:
             self.bar.update(1)
+        if self.on_step is not None:
+            self.on_step(self.done, self.total)
 
     def restart(self, total: int, desc: str) -> None:
-        """A new stage (an adaptive round): the bar counts its `total` batches."""
+        """A new stage (an adaptive round) of `total` batches: counted from 0, without `on_step`."""
+        self.total, self.done, self.on_step = total, 0, None
         if self.bar is not None:
             self.bar.reset(total=total)
             self.bar.set_description(desc)

@@ -37,3 +37,13 @@ def test_other_errors_are_not_swallowed():
     with pytest.raises(ValueError, match="bad batch"):
         with HostLoop(False, 1, "batch", "test"):
             raise ValueError("bad batch")
+
+
+def test_steps_are_counted_and_reported_per_stage():
+    seen = []
+    with HostLoop(False, 3, "batch", "test", on_step=lambda done, total: seen.append((done, total))) as loop:
+        pipelined(range(3), lambda i: i, lambda i, out: None, loop.step)
+        first = loop.done
+        loop.restart(2, "round 1")
+        pipelined(range(2), lambda i: i, lambda i, out: None, loop.step)
+    assert first == 3 and loop.done == 2 and seen == [(1, 3), (2, 3), (3, 3)]  # on_step: the first stage's
