@@ -111,8 +111,9 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     name = accel or spec.accel
     if accel is not None and accel not in ACCEL_BUILDERS:
         raise SceneError("compile_scene: accel", f"expected one of {', '.join(map(repr, ACCEL_BUILDERS))}, got {accel!r}")
-    # the scene's settings that apply to this structure, then the arguments'
-    accel_params = {**spec.params_for(name), **check_accel_params(name, accel_params, "compile_scene")}
+    # the scene's settings that apply to this structure, then the arguments' ("auto" refuses any, below)
+    explicit = accel_params if name == "auto" else check_accel_params(name, accel_params, "compile_scene")
+    accel_params = {**spec.params_for(name), **explicit}
     moving = flat.moving
     prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
     prims = prims._replace(hierarchy=flat.hierarchy)
