@@ -5,13 +5,15 @@ structure is built, and how) are the definitions: each field states its default,
 its help here. The scene file's ``[render]`` table (`jaxrt.RenderSettings`), the command-line
 flags and the manifest are made from them (`RENDER_TABLE`), so a new option is one field here.
 
-This module does not import jax: the command line builds its parser from it without starting JAX.
+This module does not import jax (nor does `jaxrt.validate`, whose checks it uses).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+
+import jaxrt.validate as v
 
 SAMPLER_NAMES = ("independent", "stratified", "sobol")  # jaxrt.sampling.samplers implements them (tested equal)
 FILTERS = ("box", "tent", "gaussian")
@@ -31,32 +33,25 @@ def setting(default, help: str, *, minimum=None, maximum=None, positive=False, c
     return field(default=default, metadata=meta)
 
 
-def problem(meta: dict, value) -> str | None:
-    """What is wrong with `value` for a setting (its expectation, as the messages say), or None."""
-    kind, choices = meta["kind"], meta["choices"]
-    if choices is not None:
-        return None if value in choices else f"expected one of {', '.join(map(repr, choices))}, got {value!r}"
+def checker(meta: dict):
+    """The validator `(value, where) -> value` of a setting's metadata (`jaxrt.validate`): one check
+    for the Python options, the scene file's [render] table and the command line."""
+    kind = meta["kind"]
+    if kind is dict:
+        return lambda x, w: dict(v.table(x, w))
+    if meta["choices"] is not None:
+        return v.choice(meta["choices"])
     if kind is bool:
-        return None if isinstance(value, bool) else f"expected true or false, got {value!r}"
-    if kind is int and (not isinstance(value, int) or isinstance(value, bool)):
-        return f"expected an integer, got {type(value).__name__} {value!r}"
-    if kind is float and (not isinstance(value, (int, float)) or isinstance(value, bool) or value != value):
-        return f"expected a number, got {type(value).__name__} {value!r}"
-    noun = "an integer" if kind is int else "a number"
-    if meta["positive"] and not value > 0:
-        return f"expected a positive number, got {value!r}"
-    if meta["minimum"] is not None and value < meta["minimum"]:
-        return f"expected {noun} >= {meta['minimum']}, got {value!r}"
-    if meta["maximum"] is not None and value > meta["maximum"]:
-        return f"expected {noun} <= {meta['maximum']}, got {value!r}"
-    return None
+        return v.boolean
+    if kind is int:
+        return lambda x, w: v.integer(x, w, minimum=meta["minimum"], maximum=meta["maximum"])
+    return lambda x, w: v.number(x, w, minimum=meta["minimum"], maximum=meta["maximum"], positive=meta["positive"])
 
 
 def _check_fields(obj) -> None:
+    """Each field against its setting; the error (a ValueError) names `Class.field`."""
     for f in dataclasses.fields(obj):
-        message = problem(f.metadata, getattr(obj, f.name)) if f.metadata and f.metadata["kind"] is not dict else None
-        if message:
-            raise ValueError(f"{type(obj).__name__}.{f.name}: {message}")
+        checker(f.metadata)(getattr(obj, f.name), f"{type(obj).__name__}.{f.name}")
 
 
 @dataclass(frozen=True)

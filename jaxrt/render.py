@@ -264,10 +264,10 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
         last[ids[keep]] = s[keep]
         np.add.at(count, ids[keep], options.spp)
 
-    rounds, n_done = 0, None
+    rounds, n_done = 0, None  # n_done: the first pass's tiles (the rounds count their own batches)
     with HostLoop(progress, len(tiles), "tile", "render", on_step=on_tile) as loop:
         pipelined(((ids, np.zeros(ids.shape, np.uint32)) for ids in tiles), dispatch, fold, loop.step)
-        n_done = loop.done  # the first pass's tiles (the rounds count their own batches)
+        n_done = loop.done
         limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
         while adaptive is not None:
             noisy = (_relative_error(total, total_sq, count, options.replicate_size, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
@@ -288,8 +288,8 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
             loop.restart(n_batches, f"adaptive round {rounds}: {len(need)} px")
             pipelined(zip(ids.reshape(-1, size), firsts.reshape(-1, size)), dispatch, fold, loop.step)
     interrupted, render_seconds = loop.interrupted, loop.seconds
-    if interrupted and n_done is None:
-        n_done = loop.done  # the first pass's tiles (the rounds count their own batches)
+    if n_done is None:  # interrupted in the first pass
+        n_done = loop.done
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit

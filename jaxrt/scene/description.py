@@ -14,9 +14,9 @@ from typing import Any, ClassVar, Union
 
 from jaxrt.errors import SceneError
 from jaxrt.accel import accel_parameters
-from jaxrt.options import BVH_SPLITS, RENDER_TABLE, table_setting
+from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
-from jaxrt.scene import validate as v
+import jaxrt.validate as v
 
 FOV_AXES = ("x", "y")
 
@@ -488,18 +488,6 @@ def check_accel_params(accel: str, params: dict, where: str) -> dict:
     return out
 
 
-def _table_check(key: str):
-    """The scene file's validator of [render] key `key`, from its definition (`jaxrt.options`)."""
-    s = table_setting(key)
-    if s["kind"] is dict:
-        return lambda x, w: dict(v.table(x, w))
-    if s["choices"] is not None:
-        return v.choice(s["choices"])
-    if s["kind"] is int:
-        return lambda x, w: v.integer(x, w, minimum=s["minimum"], maximum=s["maximum"])
-    return lambda x, w: v.number(x, w, minimum=s["minimum"], maximum=s["maximum"], positive=s["positive"])
-
-
 def _table_field(key: str):
     default = table_setting(key)["default"]
     return (key, type(default), field(default_factory=dict) if isinstance(default, dict) else field(default=default))
@@ -518,7 +506,7 @@ def _check_render(self, where):
 # AdaptiveOptions), with their defaults and limits; a new option there is a new key here.
 RenderSettings = dataclasses.make_dataclass(
     "RenderSettings", [_table_field(key) for key in RENDER_TABLE], bases=(_Validated,), frozen=True,
-    namespace=dict(__module__=__name__, _SPEC={key: _table_check(key) for key in RENDER_TABLE}, _check=_check_render,
+    namespace=dict(__module__=__name__, _SPEC={key: checker(table_setting(key)) for key in RENDER_TABLE}, _check=_check_render,
                    __doc__="""How to render: the scene file's [render] table. Its keys are the fields of
     `RenderOptions` (samples, sampler, filter, ray counts, recursion limits), `AccelSpec` (the
     acceleration structure `accel`, with its build's parameters in `accel_params`, e.g.

@@ -1,4 +1,4 @@
-"""Field validators shared by the scene file loader and the Python builder.
+"""Field validators shared by the scene file loader, the Python builder and the render options.
 
 Each takes `(value, where)` and returns the normalized value or raises `SceneError(where, ...)`,
 where `where` names the file and key path.
