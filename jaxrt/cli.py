@@ -11,6 +11,8 @@ import argparse
 import os
 import sys
 
+from jaxrt.compile_cache import describe_counts
+
 from jaxrt.options import ACCEL_NAMES  # noqa: F401 (the structures' names, tested equal to jaxrt.accel.ACCEL_BUILDERS)
 
 EXIT_INPUT_ERROR = 2
@@ -125,6 +127,10 @@ def _add_host_options(p) -> None:
                    "the image is the same bits on any count")
     p.add_argument("--fma", action="store_true", help="allow FMA contraction (about 2%% faster; a sweep then "
                    "matches single renders only to an ULP or so, see jaxrt.devices)")
+    p.add_argument("--compile-cache", metavar="DIR", help="keep compiled programs in DIR so that the next run of "
+                   "the same scene and options compiles nothing (default: $JAXRT_COMPILE_CACHE, else "
+                   "~/.cache/jaxrt/xla)")
+    p.add_argument("--no-compile-cache", action="store_true", help="compile every program afresh, store nothing")
 
 
 def _positive(name, value):
@@ -247,7 +253,7 @@ def _render(args) -> int:
 
     built = label(compiled.accel_name, compiled.accel_params)
     print(f"{cam.width}x{cam.height}, {spp}, accel {built}{' (auto)' if scene.render.accel == 'auto' else ''}: "
-          f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s, "
+          f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s{describe_counts()}, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
     return 0
@@ -304,7 +310,7 @@ def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> in
         return _interrupted(result.batches_done, result.batches_total, written)
     finite = bool(np.isfinite(result.image).all())
     unresolved = float(result.unresolved.sum())
-    print(f"{cam.width}x{cam.height}, beams: compile {result.compile_seconds:.2f} s, render {result.render_seconds:.2f} s, "
+    print(f"{cam.width}x{cam.height}, beams: compile {result.compile_seconds:.2f} s{describe_counts()}, render {result.render_seconds:.2f} s, "
           f"unresolved area {unresolved:.3g} px -> {written}" + ("" if finite else "  WARNING: the image has non-finite pixels"))
     return 0
 
@@ -417,7 +423,7 @@ def _sweep(args) -> int:
               f"{manifest_path} to {out}", file=sys.stderr)
         return EXIT_INTERRUPTED
     print(f"{k_total} variants {compiled.camera.width}x{compiled.camera.height}, {options.spp} spp on "
-          f"{result.devices} device(s): compile {result.compile_seconds:.2f} s, render {result.render_seconds:.2f} s "
+          f"{result.devices} device(s): compile {result.compile_seconds:.2f} s{describe_counts()}, render {result.render_seconds:.2f} s "
           f"-> {out}/variant_*.exr, contact_sheet.png, sweep.json")
     return 0
 
@@ -514,7 +520,9 @@ def _bench(args) -> int:
 
 
 def _configure_host(args) -> None:
-    """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have."""
+    """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have.
+    Then the compile cache (a folder already in use in this process stays)."""
+    from jaxrt.compile_cache import default_cache_dir, use_compile_cache
     from jaxrt.devices import configure_host
 
     fma = args.fma
@@ -528,6 +536,8 @@ def _configure_host(args) -> None:
     except RuntimeError:  # only once JAX has started (a call from Python)
         print("jaxrt: warning: JAX has already started in this process; device count and FMA mode unchanged",
               file=sys.stderr)
+    if not args.no_compile_cache:
+        use_compile_cache(args.compile_cache or default_cache_dir())
 
 
 def main(argv=None) -> int:

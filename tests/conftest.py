@@ -1,5 +1,7 @@
 import os
+import shutil
 import subprocess
+import tempfile
 
 # Two host devices for the sharding tests (must be set before JAX starts its backend); everything
 # else runs on the default device as before.
@@ -11,6 +13,22 @@ import pytest  # noqa: E402
 
 # Strict JAX in tests: implicit rank promotion hides shape bugs.
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# One compile cache for the whole run, shared by the xdist workers and the fresh processes the CLI
+# tests start (through the environment): a program that two modules build alike compiles once.
+# It starts empty, so the suite's time is a fresh clone's; set JAXRT_COMPILE_CACHE to a folder of
+# your own to keep it between runs (it is never removed then).
+from jaxrt.compile_cache import ENV as _CACHE_ENV, use_compile_cache  # noqa: E402
+
+_OWN_CACHE = _CACHE_ENV not in os.environ
+if _OWN_CACHE:
+    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxrt-test-compile-cache-")
+use_compile_cache(os.environ[_CACHE_ENV])
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE and not os.environ.get("PYTEST_XDIST_WORKER"):  # the process that made it removes it
+        shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED_MESHES = os.path.join(os.path.dirname(REPO), "shared", "meshes")
@@ -114,7 +132,7 @@ SLOW = {
         "test_where_the_fit_fails_it_says_so[textureless]",
     ],
     "test_render.py": [
-        "test_cli_default_scene_writes_finite_exr_and_png",
+        "test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing",
         "test_diffuse_quad_under_point_light_matches_closed_form",
         "test_every_structure_renders_the_brute_force_image",
         "test_forward_mode_derivatives_match_finite_differences",

@@ -319,20 +319,34 @@ def test_vmapped_sweep_equals_loop_of_renders(key):
 # ---------------------------------------------------------------- the CLI's default scene
 
 
-def test_cli_default_scene_writes_finite_exr_and_png(tmp_path):
+def test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing(tmp_path):
     """The README's first command, as a fresh process: the installed entry point, with nothing
-    shared with other tests."""
+    shared with other tests but an empty compile cache of its own. Run again in another fresh
+    process, it loads every program from that cache, compiles none, and writes the same bits."""
+    import re
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", "--no-progress"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr
-    image, header = jaxrt.read_exr(str(tmp_path / "render.exr"))
+    def run(folder):
+        folder.mkdir()
+        r = subprocess.run([sys.executable, "-m", "jaxrt.cli", "render", "--no-progress",
+                            "--compile-cache", str(tmp_path / "cache")], cwd=folder,
+                           capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr
+        hits, compiled = map(int, re.search(r"\((\d+) programs? from the cache, (\d+) compiled\)", r.stdout).groups())
+        return r, hits, compiled
+
+    r, hits, compiled = run(tmp_path / "first")
+    assert hits == 0 and compiled > 0, r.stdout
+    image, header = jaxrt.read_exr(str(tmp_path / "first" / "render.exr"))
     assert image.shape == (240, 320, 3) and np.isfinite(image).all() and image.mean() > 0.01
     assert header["jaxrt_partial"] == "0"
-    assert (tmp_path / "render.png").stat().st_size > 1000
+    assert (tmp_path / "first" / "render.png").stat().st_size > 1000
     assert "compile" in r.stdout and "render" in r.stdout
+
+    r, hits, compiled_again = run(tmp_path / "second")
+    assert (hits, compiled_again) == (compiled, 0), r.stdout
+    np.testing.assert_array_equal(jaxrt.read_exr(str(tmp_path / "second" / "render.exr"))[0], image)
 
 
 def test_every_structure_renders_the_brute_force_image(key):
