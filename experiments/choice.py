@@ -6,8 +6,9 @@
 
 Scenes: spot and the bunny (closed meshes), the teapot in a stadium (the 6k-triangle teapot, one
 unit across, at the centre of a 400-unit floor inside a ring of 192 large stand triangles),
-evenly spread triangles (as many as the stadium's, uniform in a box) and clumps (the same count
-in eight dense clusters far apart). Rays: primary rays of a camera framing the object of
+evenly spread triangles (as many as the stadium's, uniform in a box), clumps (the same count
+in eight dense clusters far apart), and three small scenes where brute force is in the running:
+the Cornell box (36 triangles) and 128 and 512 spread triangles. Rays: primary rays of a camera framing the object of
 interest (the teapot in the stadium, else the whole scene) and incoherent rays from random
 points of that object's box in random directions.
 
@@ -39,6 +40,7 @@ from jaxrt.accel.auto import CANDIDATES, TERMS, choose_accel, label  # noqa: E40
 from jaxrt.io.mesh import load_mesh  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jaxrt", "data")
+SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
 OTHERS = (("kdtree", {}), ("octree", {}))  # measured as fixed choices, not candidates of the model
 
 
@@ -88,6 +90,13 @@ def scenes(rng):
     clumps = rng.uniform(-40, 40, (8, 3))
     centers = clumps[rng.integers(0, 8, n)] + rng.normal(scale=0.3, size=(n, 3))
     out["clumps"] = (_random_triangles(rng, centers, 0.05), None)
+    # small scenes, where brute force is a candidate that can win
+    from jaxrt.scene import load_scene
+    from jaxrt.scene.flatten import flatten
+
+    out["cornell box"] = (flatten(load_scene(os.path.join(SCENES, "cornell_box.toml"))).triangles.astype(np.float64), None)
+    for count in (128, 512):
+        out[f"{count} spread"] = (_random_triangles(rng, rng.uniform(-10, 10, (count, 3)), 1.5), None)
     return out
 
 

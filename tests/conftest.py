@@ -17,13 +17,13 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # One compile cache for the whole run, shared by the xdist workers and the fresh processes the CLI
 # tests start (through the environment): a program that two modules build alike compiles once.
 # It starts empty, so the suite's time is a fresh clone's; set JAXRT_COMPILE_CACHE to a folder of
-# your own to keep it between runs (it is never removed then).
-from jaxrt.compile_cache import ENV as _CACHE_ENV, use_compile_cache  # noqa: E402
+# your own to keep it between runs (it is never removed then), or to off to run without one.
+from jaxrt.compile_cache import ENV as _CACHE_ENV, default_cache_dir, use_compile_cache  # noqa: E402
 
 _OWN_CACHE = _CACHE_ENV not in os.environ
 if _OWN_CACHE:
     os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxrt-test-compile-cache-")
-use_compile_cache(os.environ[_CACHE_ENV])
+use_compile_cache(default_cache_dir())
 
 
 def pytest_unconfigure(config):

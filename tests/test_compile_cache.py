@@ -5,6 +5,7 @@ test_render.py.)"""
 import os
 
 import jax
+import pytest
 
 import jaxrt.compile_cache as cc
 
@@ -25,7 +26,9 @@ def test_the_cache_folder_follows_the_environment_and_can_be_turned_off(monkeypa
 
 def test_a_folder_in_use_stays_and_one_that_cannot_be_made_is_a_warning(monkeypatch, tmp_path, capsys):
     in_use = jax.config.jax_compilation_cache_dir  # conftest's, for the whole run
-    assert in_use and os.path.isdir(in_use)
+    if not in_use:
+        pytest.skip(f"the suite runs without a compile cache ({cc.ENV} turns it off)")
+    assert os.path.isdir(in_use)
     assert cc.use_compile_cache(str(tmp_path / "other")) == in_use  # JAX opens its cache once
     assert not (tmp_path / "other").exists()
 

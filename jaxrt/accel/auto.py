@@ -1,6 +1,6 @@
 """``accel = "auto"``: the structure and its parameters chosen per scene by a cost model.
 
-For each candidate (`CANDIDATES`: BVH leaf sizes and uniform-grid densities) the host builds the
+For each candidate (`CANDIDATES`: BVH leaf sizes, uniform-grid densities and brute force) the host builds the
 tree or the cell lists and computes the expected work of a ray, for the two kinds of rays a
 renderer traces, added together:
 
@@ -17,6 +17,9 @@ renderer traces, added together:
   cell, and the references of the cell a random reference lies in (sum n_c^2 / sum n_c). This is
   what the line terms miss for a small dense object in a large sparse scene (the teapot in a
   stadium): its few crowded cells are a small part of the box, but where the rays are.
+* Brute force tests every (padded) row for either kind of ray and no boxes: I = its row count
+  for each. It has no traversal loop around the tests, so its cost per test is a fraction of a
+  tree's, and it wins on small scenes (the Cornell box).
 
 The predicted time is ``b*B + i*I`` with b, i per structure (`COST_NS`), fitted by
 `experiments/choice.py` to measured times over its scenes (the terms count a line's whole
@@ -32,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxrt.accel.brute import brute_chunks
 from jaxrt.accel.bvh_build import make_tree
 from jaxrt.accel.grid_build import build_grid
 from jaxrt.accel.primitives import PrimitiveRows
@@ -39,7 +43,7 @@ from jaxrt.accel.primitives import PrimitiveRows
 # (structure, build parameters) the model chooses among
 CANDIDATES = (("bvh", {"max_leaf_size": 1}), ("bvh", {"max_leaf_size": 2}), ("bvh", {"max_leaf_size": 4}),
               ("grid", {"density": 0.5}), ("grid", {"density": 1.0}), ("grid", {"density": 2.0}),
-              ("grid", {"density": 4.0}))
+              ("grid", {"density": 4.0}), ("brute", {}))
 # ns per box (cell) test and per primitive test, as fitted by `python experiments/choice.py --refit`
 # (choice.json: 5 scenes, 16384 rays each; the grid's cell cost comes out 0, absorbed by its references)
 COST_NS = {"bvh": (33.5, 318.6), "grid": (0.0, 187.5)}
@@ -105,7 +109,14 @@ def grid_terms(prims: PrimitiveRows, *, density: float = 2.0, max_resolution: in
     return tuple(float(a + b) for a, b in zip(grid_line_terms(g), grid_start_terms(g)))
 
 
-TERMS = {"bvh": bvh_terms, "grid": grid_terms}
+def brute_terms(prims: PrimitiveRows) -> tuple[float, float]:
+    """(0, primitive tests) per ray, as `bvh_terms`: a closest-hit ray of brute force tests every
+    (padded) row, wherever it starts, so a line and a ray leaving a surface cost the same."""
+    n_chunks, chunk = brute_chunks(prims.count)
+    return 0.0, 2.0 * n_chunks * chunk
+
+
+TERMS = {"bvh": bvh_terms, "grid": grid_terms, "brute": brute_terms}
 
 
 def label(name: str, params: dict) -> str:

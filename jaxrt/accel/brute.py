@@ -74,11 +74,20 @@ def brute_length(n: int) -> int:
     return -(-n // power) * power
 
 
-def build_brute(prims: PrimitiveRows, chunk: int = 2048) -> BruteForce:
-    """Host build: pad the rows (`brute_length`) to whole chunks (at least one, so empty scenes work)."""
-    n = prims.count
+CHUNK = 2048  # rows tested together (one scan step)
+
+
+def brute_chunks(n: int, chunk: int = CHUNK) -> tuple[int, int]:
+    """(chunks, rows per chunk) for `n` primitives: `brute_length(n)` rows rounded up to whole
+    chunks, at least one (so empty scenes work). Every closest-hit ray tests them all."""
     chunk = max(1, min(chunk, brute_length(n)))
-    n_chunks = max(1, -(-brute_length(n) // chunk))
+    return max(1, -(-brute_length(n) // chunk)), chunk
+
+
+def build_brute(prims: PrimitiveRows, chunk: int = CHUNK) -> BruteForce:
+    """Host build: pad the rows (`brute_chunks`)."""
+    n = prims.count
+    n_chunks, chunk = brute_chunks(n, chunk)
     rows = np.zeros((n_chunks * chunk, prims.rows.shape[1]), np.float32)
     ids = np.full(n_chunks * chunk, -1, np.int32)
     rows[:n] = prims.rows
