@@ -169,9 +169,17 @@ def _with_overrides(scene, args):
     """Command-line settings, validated like the scene file's tables and named "command line"."""
     import jaxrt
 
-    from jaxrt.options import RENDER_TABLE
+    from jaxrt.errors import JaxrtError
+    from jaxrt.options import RENDER_TABLE, implied_accel
 
     overrides = {k: getattr(args, k) for k in RENDER_TABLE if k != "accel_params" and getattr(args, k) is not None}
+    if args.accel is None and scene.render.accel == "auto":  # e.g. --bvh-split asks for the BVH
+        try:
+            implied = implied_accel(overrides)
+        except ValueError as e:
+            raise JaxrtError(f"command line: {e}") from None
+        if implied:
+            overrides["accel"] = args.accel = implied
     if args.accel_param:
         same = args.accel is None or args.accel == scene.render.accel
         overrides["accel_params"] = {**(scene.render.accel_params if same else {}), **_accel_param_args(args.accel_param)}

@@ -141,7 +141,8 @@ class AccelSpec:
     `max_leaf_size` and the grid's `density`; `accel_params` holds any parameter of the build
     (`jaxrt.accel.accel_parameters`) and wins over a shorthand."""
 
-    accel: str = setting("bvh", "acceleration structure; auto: chosen per scene by a cost model", choices=ACCEL_NAMES)
+    accel: str = setting("auto", "acceleration structure; auto: chosen per scene by a cost model (a bvh_* or "
+                         "grid_density setting without accel names the BVH or the grid)", choices=ACCEL_NAMES)
     bvh_split: str = setting("sah", "BVH build; hierarchy follows the scene's groups", choices=BVH_SPLITS)
     bvh_leaf_size: int = setting(2, "most primitives per BVH leaf", minimum=1, maximum=MAX_LEAF_SIZE)
     grid_density: float = setting(2.0, "uniform grid: cells per primitive", positive=True)
@@ -154,6 +155,19 @@ class AccelSpec:
                      "bvh_stack": dict(method=self.bvh_split, max_leaf_size=self.bvh_leaf_size),
                      "grid": dict(density=self.grid_density)}
         return {**shorthand.get(name, {}), **(self.accel_params if name == self.accel else {})}
+
+
+# the shorthands' structure: setting one without naming `accel` asks for it (else "auto" would ignore it)
+SHORTHAND_STRUCTURE = {"bvh_split": "bvh", "bvh_leaf_size": "bvh", "grid_density": "grid"}
+
+
+def implied_accel(given) -> str | None:
+    """The structure that the shorthand settings among `given` (names) ask for, or None. Shorthands
+    of two structures at once are a ValueError naming them."""
+    wanted = {SHORTHAND_STRUCTURE[k]: k for k in sorted(given) if k in SHORTHAND_STRUCTURE}
+    if len(wanted) > 1:
+        raise ValueError(f"{' and '.join(wanted.values())} are settings of different structures; name accel")
+    return next(iter(wanted), None)
 
 
 def _table():

@@ -1,6 +1,8 @@
 """accel = "auto": the cost model's geometric terms against Monte Carlo lines, and the choice as
 compile_scene, the scene file and the CLI make it."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,8 @@ from jaxrt.accel.bvh_build import make_tree
 from jaxrt.accel.grid_build import build_grid
 
 from accel_oracle import soup
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def isotropic_lines(rng, lo, hi, n):
@@ -96,13 +100,29 @@ def test_auto_picks_the_least_predicted_candidate_and_avoids_the_grid_for_a_teap
     assert min(i for k, (_, i) in choose_accel(even).terms.items() if k.startswith("grid")) < 20
 
 
+def test_auto_takes_brute_force_for_the_cornell_box_and_a_tree_for_thousands_of_triangles(rng):
+    """Measured in experiments/choice.py (choice.json, one run): brute force took 256 ns per
+    incoherent ray on the Cornell box's 36 triangles, 3.9x less than the best tree or grid, and
+    13-40x more than the best at 5.8k-69k triangles. Its terms are the rows it really tests."""
+    from jaxrt.accel.brute import build_brute
+
+    cornell = jaxrt.compile_scene(jaxrt.load_scene(os.path.join(REPO, "scenes", "cornell_box.toml")), accel="auto")
+    assert cornell.accel_name == "brute" and type(cornell.arrays.accel).__name__ == "BruteForce"
+    soup_prims = pack_primitives((rng.uniform(-10, 10, (5000, 1, 3)) + rng.uniform(-0.3, 0.3, (5000, 3, 3))).astype(np.float32),
+                                 np.zeros((0, 4)))
+    choice = choose_accel(soup_prims)
+    assert choice.name != "brute" and choice.predicted_ns["brute"] > 5 * choice.predicted_ns[label(choice.name, choice.params)]
+    rows = build_brute(soup_prims).rows
+    assert choice.terms["brute"] == (0.0, 2.0 * rows.shape[0] * rows.shape[1])  # a line and a ray from a surface
+
+
 def test_compile_scene_records_what_auto_built_and_refuses_parameters(tmp_path):
     path = tmp_path / "auto.toml"
     path.write_text('[camera]\nposition = [0, 0, 3]\nlook_at = [0, 0, 0]\n[render]\naccel = "auto"\n'
                     '[materials.m]\ndiffuse = 0.5\n[[shapes]]\ntype = "sphere"\ncenter = [0, 0, 0]\nradius = 1.0\nmaterial = "m"\n')
     c = jaxrt.compile_scene(jaxrt.load_scene(str(path)))
     assert (c.accel_name, c.accel_params) in [(n, p) for n, p in CANDIDATES]
-    assert type(c.arrays.accel).__name__ == {"bvh": "BVH", "grid": "UniformGrid"}[c.accel_name]
+    assert type(c.arrays.accel).__name__ == {"bvh": "BVH", "grid": "UniformGrid", "brute": "BruteForce"}[c.accel_name]
     with pytest.raises(jaxrt.JaxrtError, match="chooses its own parameters"):
         jaxrt.compile_scene(jaxrt.load_scene(str(path)), accel="auto", density=2.0)
     bad = tmp_path / "bad.toml"

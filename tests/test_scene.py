@@ -241,7 +241,7 @@ def test_compile_scene_keeps_the_scenes_structure_settings_under_explicit_parame
     """compile_scene(scene, accel=..., **params): the scene's settings that apply to the structure
     stay, the arguments win, and a parameter the build lacks is an error naming it."""
     scene = jaxrt.default_scene()
-    scene = scene.replace(render=dataclasses.replace(scene.render, bvh_split="median", bvh_leaf_size=1))
+    scene = scene.replace(render=dataclasses.replace(scene.render, accel="bvh", bvh_split="median", bvh_leaf_size=1))
     c = jaxrt.compile_scene(scene, accel="bvh_stack", volume="kdop", width=8, height=8)
     assert (c.accel_name, c.accel_params) == ("bvh_stack", {"method": "median", "max_leaf_size": 1, "volume": "kdop"})
     c = jaxrt.compile_scene(scene, max_leaf_size=3, width=8, height=8)
@@ -250,6 +250,27 @@ def test_compile_scene_keeps_the_scenes_structure_settings_under_explicit_parame
         jaxrt.compile_scene(scene, accel="bvh_stack", volum="kdop")
     with pytest.raises(jaxrt.SceneError, match="compile_scene: accel: expected one of"):
         jaxrt.compile_scene(scene, accel="bhv")
+
+
+def test_a_structures_setting_without_accel_asks_for_that_structure(tmp_path, capsys):
+    """accel defaults to auto, which takes no parameters: a bvh_* or grid_density key (or flag)
+    without accel asks for the BVH or the grid instead of being ignored; both at once is an error."""
+    from jaxrt.cli import _parser, _with_overrides
+
+    assert jaxrt.load_scene(write(tmp_path, MINIMAL)).render.accel == "auto"
+    for extra, accel in (('bvh_split = "median"', "bvh"), ("bvh_leaf_size = 3", "bvh"), ("grid_density = 3.0", "grid"),
+                         ('accel = "brute"\ngrid_density = 3.0', "brute")):
+        text = MINIMAL + f"\n[render]\n{extra}\n"
+        assert jaxrt.load_scene(write(tmp_path, text)).render.accel == accel, extra
+    text = MINIMAL + '\n[render]\nbvh_split = "median"\ngrid_density = 3.0\n'
+    with pytest.raises(jaxrt.SceneError, match=r"render.accel: bvh_split and grid_density are settings of different structures"):
+        jaxrt.load_scene(write(tmp_path, text))
+    scene = jaxrt.load_scene(write(tmp_path, MINIMAL))
+    over = lambda *argv: _with_overrides(scene, _parser().parse_args(["render", *argv])).render
+    assert (over("--bvh-split", "median").accel, over("--bvh-split", "median").bvh_split) == ("bvh", "median")
+    assert over("--grid-density", "3").accel == "grid" and over().accel == "auto"
+    with pytest.raises(jaxrt.JaxrtError, match="command line: bvh_leaf_size and grid_density"):
+        over("--bvh-leaf-size", "3", "--grid-density", "3")
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):

@@ -45,8 +45,9 @@ CANDIDATES = (("bvh", {"max_leaf_size": 1}), ("bvh", {"max_leaf_size": 2}), ("bv
               ("grid", {"density": 0.5}), ("grid", {"density": 1.0}), ("grid", {"density": 2.0}),
               ("grid", {"density": 4.0}), ("brute", {}))
 # ns per box (cell) test and per primitive test, as fitted by `python experiments/choice.py --refit`
-# (choice.json: 5 scenes, 16384 rays each; the grid's cell cost comes out 0, absorbed by its references)
-COST_NS = {"bvh": (33.5, 318.6), "grid": (0.0, 187.5)}
+# (choice.json: 8 scenes, 36-69k triangles, 16384 rays each; the grid's cell cost comes out 0, absorbed by its
+# references; brute force's is per padded row and ray)
+COST_NS = {"bvh": (26.8, 180.0), "grid": (0.0, 124.0), "brute": (0.0, 7.3)}
 
 
 @dataclass(frozen=True)

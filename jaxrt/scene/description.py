@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Union
 
 from jaxrt.errors import SceneError
 from jaxrt.accel import accel_parameters
-from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, table_setting
+from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, implied_accel, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
 import jaxrt.validate as v
 
@@ -502,12 +502,25 @@ def _check_render(self, where):
                          "estimate: replicates >= 2 (or 0, automatic: 4)")
 
 
+def _render_from_dict(cls, d, where: str, **extra):
+    """As `from_dict`, but a shorthand of one structure (bvh_split, grid_density, ...) with no
+    `accel` key asks for that structure (`jaxrt.options.implied_accel`)."""
+    if isinstance(d, dict) and "accel" not in d:
+        try:
+            implied = implied_accel(d)
+        except ValueError as e:
+            raise SceneError(f"{where}.accel", str(e)) from None
+        if implied:
+            d = {**d, "accel": implied}
+    return _Validated.from_dict.__func__(cls, d, where, **extra)
+
+
 # The [render] table: one key per field of `jaxrt.options.RENDER_TABLE` (RenderOptions, AccelSpec and
 # AdaptiveOptions), with their defaults and limits; a new option there is a new key here.
 RenderSettings = dataclasses.make_dataclass(
     "RenderSettings", [_table_field(key) for key in RENDER_TABLE], bases=(_Validated,), frozen=True,
     namespace=dict(__module__=__name__, _SPEC={key: checker(table_setting(key)) for key in RENDER_TABLE}, _check=_check_render,
-                   __doc__="""How to render: the scene file's [render] table. Its keys are the fields of
+                   from_dict=classmethod(_render_from_dict), __doc__="""How to render: the scene file's [render] table. Its keys are the fields of
     `RenderOptions` (samples, sampler, filter, ray counts, recursion limits), `AccelSpec` (the
     acceleration structure `accel`, with its build's parameters in `accel_params`, e.g.
     ``{"intersection_cost": 40.0}`` for the k-d tree; see `jaxrt.accel.accel_parameters`) and
