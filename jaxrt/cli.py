@@ -83,7 +83,7 @@ BENCH_STUDIES = {
     "traversal": "traversal formulations against Embree, and build/per-ray scaling 1k..1M triangles (~15 min)",
     "structures": "every structure and bounding volume against Embree on real meshes (~10 min)",
     "parameters": "cost per ray against each structure's parameters; the cost model b*B + i*I (~5 min)",
-    "choice": "the teapot in a stadium, evenly spread and clumped primitives; accel='auto' against the best (~12 min)",
+    "choice": "the teapot in a stadium, evenly spread and clumped primitives, small scenes; accel='auto' against the best (~13 min)",
     "accuracy": "RMSE against time for every sampler and structure, 8 seeds, 3 scenes; equal-time images (~36 min)",
     "fewer_rays": "adaptive depth control, any-hit shadow rays and adaptive sampling at equal time (~6 min)",
     "distributed": "convergence of the samplers, adaptive sampling, what each feature costs to compile (~5 min)",
@@ -91,6 +91,7 @@ BENCH_STUDIES = {
     "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
+    "profile": "where a sample's time goes in render: camera, hits, surface, direct light, ray tree, host loop (~4 min)",
     "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
 }
 

@@ -43,6 +43,11 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample,
     """Radiance of camera sample `sample` of pixel `pid` with the pixel's seed (`keys.pixel_seed`):
     film, lens and time, then trace. The sample belongs to replicate ``sample // replicate_size``
     (see `jaxrt.sampling.samplers`)."""
+    return trace(scene, *camera_ray(scene, camera, seed, pid, sample, options), options)
+
+
+def camera_ray(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample, options: RenderOptions):
+    """The camera ray of a sample: (origin, direction, Context, root Node), as `trace` takes them."""
     n_points = jnp.uint32(options.replicate_size)
     col = (pid % camera.width).astype(jnp.float32)
     row = (pid // camera.width).astype(jnp.float32)
@@ -52,7 +57,7 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample,
     time = camera.sample_time(draw(DIM_TIME)[0]) if scene.features.has_motion else jnp.float32(0.0)
     o, d = camera.generate_ray(col + 0.5 + offset[0], row + 0.5 + offset[1], lens)
     node = Node(jnp.uint32(0), jnp.asarray(sample, jnp.uint32), n_points, jnp.uint32(ROOT_DIMENSION))
-    return trace(scene, o, d, Context(seed, time), node, options)
+    return o, d, Context(seed, time), node
 
 
 def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int,
