@@ -16,8 +16,8 @@ consecutive stages are what each step adds:
 5. `render`: the whole ray tree (`camera_sample`): the secondary rays and the stack loop around them;
 6. `render_tiles`: the host loop (tiles of `options.batch`, progress, scatter) around 5.
 
-Shadow rays alone: `any_hit` of the shadow rays the first vertex casts (from its surface point
-to one light sample each), timed by themselves, to split step 4. Scenes: the default scene and
+Shadow rays alone: `any_hit` of one shadow ray per sample, from the first vertex to the first
+light (an area light's corner, else the first point light), timed by itself, to split step 4. Scenes: the default scene and
 the Cornell box under its area light, with `auto`'s structure (brute force there) and the BVH.
 Writes experiments/results/profile.json and profile.png.
 """
@@ -75,8 +75,8 @@ def stage_program(stage, options):
 
 
 def shadow_rays(scene, camera, key, pixel_ids, options):
-    """One shadow ray per camera sample, from its first hit to a point of the first area light
-    (or the first point light), and a program that traces them with any_hit (per-ray while_loop
+    """One shadow ray per camera sample, from its first hit to the corner of the first area light
+    (else the first point light), and a program that traces them with any_hit (per-ray while_loop
     under vmap, as `direct_light` does)."""
     from jaxrt.geometry.ray import offset_origin
 
@@ -84,7 +84,8 @@ def shadow_rays(scene, camera, key, pixel_ids, options):
         o, d, ctx, node = camera_ray(scene, camera, pixel_seed(key, pid), pid, k, options)
         h = scene.accel.closest_hit(o, d, jnp.inf, ctx.time)
         s = evaluate_hit(scene, o, d, h.prim, h.t, ctx.time)
-        target = scene.area_lights[0, :3] if scene.area_lights.shape[0] else scene.light_position[0]
+        # the light tables are padded to one row when empty: the features say which are real
+        target = scene.area_lights[0, :3] if scene.features.has_area_lights else scene.light_position[0]
         origin = offset_origin(s.p, s.n_geom, target - s.p, s.extent)
         w = target - origin
         dist = jnp.linalg.norm(w)
@@ -106,7 +107,7 @@ def profile_scene(name, scene, accel, size, spp):
     args = (compiled.arrays, compiled.camera, jax.random.key(0), jnp.arange(size[0] * size[1], dtype=jnp.int32))
     n = size[0] * size[1] * spp
     row = {"scene": name, "accel": compiled.accel_name, "accel_params": compiled.accel_params,
-           "width": size[0], "height": size[1], "spp": spp, "samples": n, "ns_per_sample": {}, "compile_s": {}}
+           "width": size[0], "height": size[1], "spp": spp, "samples": n, "compile_s": {}}
     runs = {}
     for stage in STAGES[:-1]:
         fn = stage_program(stage, options)
@@ -130,8 +131,9 @@ def profile_scene(name, scene, accel, size, spp):
     fn, shadow_args = shadow_rays(*args, options)
     jax.block_until_ready(fn(*shadow_args))
     row["shadow_ns_per_ray"] = best_of(lambda: jax.block_until_ready(fn(*shadow_args))) / n * 1e9
-    row["shadow_rays_per_sample"] = options.light_samples * max(1, int(compiled.arrays.area_lights.shape[0])
-                                                                + int(compiled.arrays.light_position.shape[0]))
+    arrays = compiled.arrays  # direct_light: light_samples rays per area light, one per point light
+    row["shadow_rays_per_sample"] = (options.light_samples * arrays.area_lights.shape[0] * arrays.features.has_area_lights
+                                     + arrays.light_position.shape[0] * arrays.features.has_point_lights)
     ns = row["ns_per_sample"]
     print(f"{name} ({compiled.accel_name}, {size[0]}x{size[1]}, {spp} spp): "
           + ", ".join(f"{s} {ns[s]:.0f}" for s in STAGES) + f" ns/sample; one shadow ray {row['shadow_ns_per_ray']:.0f} ns",

@@ -12,7 +12,6 @@ import os
 import sys
 
 from jaxrt.compile_cache import describe_counts
-
 from jaxrt.options import ACCEL_NAMES  # noqa: F401 (the structures' names, tested equal to jaxrt.accel.ACCEL_BUILDERS)
 
 EXIT_INPUT_ERROR = 2
@@ -180,7 +179,7 @@ def _with_overrides(scene, args):
         except ValueError as e:
             raise JaxrtError(f"command line: {e}") from None
         if implied:
-            overrides["accel"] = args.accel = implied
+            overrides["accel"] = implied
     if args.accel_param:
         same = args.accel is None or args.accel == scene.render.accel
         overrides["accel_params"] = {**(scene.render.accel_params if same else {}), **_accel_param_args(args.accel_param)}
