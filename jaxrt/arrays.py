@@ -17,8 +17,7 @@ import equinox as eqx
 import jax
 
 from jaxrt.accel.primitives import AbstractAccel
-
-AREA_LIGHT_KINDS = ("quad", "disk", "sphere")
+from jaxrt.shading.lights import AREA_LIGHT_KINDS
 
 
 @dataclass(frozen=True)
@@ -70,7 +69,7 @@ class SceneArrays(eqx.Module):
     materials: Materials
     light_position: jax.Array  # (L, 3)
     light_intensity: jax.Array  # (L, 3)
-    area_lights: jax.Array  # (A, 14): point, u, v, unit normal, area, radius (see `area_light_rows`)
+    area_lights: jax.Array  # (A, lights.ROW): point, u, v, unit normal, area, radius (`jaxrt.shading.lights`)
     area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
     area_light_radiance: jax.Array  # (A, 3)
     background: jax.Array  # (3,)

@@ -27,14 +27,15 @@ import jax.numpy as jnp
 from jaxrt.geometry.ray import normalize, offset_origin, reflect, safe_sqrt
 from jaxrt.geometry.sphere import evaluate_sphere
 from jaxrt.geometry.triangle import evaluate_triangle
-from jaxrt.materials import brdf_times_cos, specular_children
+from jaxrt.shading.lights import sample_area_light
+from jaxrt.shading.materials import brdf_times_cos, specular_children
 from jaxrt.options import RenderOptions
 from jaxrt.sampling.hashing import combine
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
-from jaxrt.sampling.warps import concentric_disk, sample_phong_direction, to_world, uniform_cone
-from jaxrt.textures import texture_color
-from jaxrt.arrays import AREA_LIGHT_KINDS, SceneArrays
+from jaxrt.sampling.warps import sample_phong_direction
+from jaxrt.shading.textures import texture_color
+from jaxrt.arrays import SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
 SHADOW_SHORTEN = 1e-4
@@ -125,43 +126,6 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     entering = jnp.dot(d, n_g) < 0
     flip = jnp.where(entering, 1.0, -1.0)
     return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv, extent)
-
-
-def sample_area_light(kinds: tuple, row, kind, x, u):
-    """A direction from `x` towards area light `row`, drawn with `u`: (wi, distance to the light
-    point, factor, valid). The reflected radiance estimate is ``f cos_i * radiance * factor``
-    (factor = cos_light * area / dist^2 for area sampling, 1 / pdf_solid_angle for the sphere cone)."""
-    p, eu, ev, n, area, radius = row[:3], row[3:6], row[6:9], row[9:12], row[12], row[13]
-    results = []
-    for name in kinds:
-        if name in ("quad", "disk"):
-            ab = u if name == "quad" else concentric_disk(u)
-            w = p + ab[0] * eu + ab[1] * ev - x
-            dist2 = jnp.dot(w, w)
-            dist = jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
-            wi = w / dist
-            cos_l = -jnp.dot(n, wi)
-            results.append((wi, dist, jnp.where(cos_l > 0, cos_l * area / jnp.where(dist2 > 0, dist2, 1.0), 0.0),
-                            (cos_l > 0) & (dist2 > 0)))
-        else:  # sphere: uniform in the cone it subtends (a point inside gets nothing)
-            dc = p - x
-            d2 = jnp.dot(dc, dc)
-            outside = d2 > radius * radius
-            sin2 = jnp.where(outside, radius * radius / jnp.where(d2 > 0, d2, 1.0), 1.0)
-            cos_max = safe_sqrt(1.0 - sin2)
-            one_minus = sin2 / (1.0 + cos_max)
-            axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
-            wi = normalize(to_world(uniform_cone(u, one_minus), axis))
-            b = jnp.dot(wi, dc)
-            perp = dc - b * wi  # not d2 - b^2, which cancels catastrophically for small, far spheres
-            dist = b - safe_sqrt(radius * radius - jnp.dot(perp, perp))
-            results.append((wi, dist, 2.0 * jnp.pi * one_minus, outside))
-    wi, dist, factor, ok = results[0]
-    for i, (w2, d2_, f2, ok2) in enumerate(results[1:], start=1):
-        sel = kind == AREA_LIGHT_KINDS.index(kinds[i])
-        wi, dist, factor, ok = (jnp.where(sel, w2, wi), jnp.where(sel, d2_, dist), jnp.where(sel, f2, factor),
-                                jnp.where(sel, ok2, ok))
-    return wi, dist, factor, ok
 
 
 def _unblocked(scene, s: Surface, target, lit, time):

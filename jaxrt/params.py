@@ -27,6 +27,7 @@ from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError
 from jaxrt.scene.compile import CompiledScene, SceneArrays
 from jaxrt.scene.description import PointLight
+from jaxrt.shading.lights import emitter_material_id
 
 CAMERA_FIELDS = {"position": 3, "look_at": 3, "up": 3, "fov": 0, "aperture": 0, "focus_distance": 0, "shutter": 2}
 MATERIAL_FIELDS = {"diffuse": 3, "specular": 3, "exponent": 0, "mirror": 3, "glossy": 3, "transmission": 3, "ior": 0,
@@ -128,7 +129,7 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
             raise fail(f"an area light's sweepable field is radiance (its size and pose are geometry, built into "
                        f"the acceleration structure: compile one scene per value)")
         row = sum(not isinstance(l, PointLight) for l in before)
-        emitter = len(scene.materials) + row  # flatten appends one emissive material per area light, in order
+        emitter = emitter_material_id(len(scene.materials), row)
         radiance = _row_parameter(path, ("area_light_radiance",), row, 3)
         emission = _row_parameter(path, ("materials.emission",), emitter, 3)
         return dataclasses.replace(radiance, set=lambda s, c, v: emission.set(*radiance.set(s, c, v), v),

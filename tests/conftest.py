@@ -1,3 +1,4 @@
+import glob
 import os
 import shutil
 import subprocess
@@ -131,6 +132,8 @@ SLOW = {
         "test_where_the_fit_fails_it_says_so[noisy target]",
         "test_where_the_fit_fails_it_says_so[textureless]",
     ],
+    "test_pins.py": [f"test_example_scene_renders_its_pinned_bits[{os.path.basename(p)}]"
+                     for p in glob.glob(os.path.join(REPO, "scenes", "*.toml"))],
     "test_render.py": [
         "test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing",
         "test_diffuse_quad_under_point_light_matches_closed_form",

@@ -13,7 +13,7 @@ import jaxrt
 from jaxrt.render import DIM_FILM
 from jaxrt.sampling.samplers import sample_2d
 from jaxrt.scene.compile import pack_textures
-from jaxrt.textures import TEXTURE_KINDS, texture_color
+from jaxrt.shading.textures import TEXTURE_KINDS, texture_color
 
 from conftest import REPO, run_cli
 from test_render import np_camera_ray

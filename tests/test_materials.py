@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrt.materials import brdf_times_cos, fresnel_dielectric, specular_children
+from jaxrt.shading.materials import brdf_times_cos, fresnel_dielectric, specular_children
 
 
 def _albedo(kd, ks, exponent, theta_o, n_dirs=400_000, seed=0):

@@ -314,7 +314,8 @@ def test_the_device_side_imports_no_host_code():
     __init__ files, which re-export everything, aside), no scene file handling, flattening,
     structure build or image reading: device code once imported the host bridge for its types.
     Rejects an import of jaxrt.scene.*, jaxrt.io.* or a *_build module anywhere in that closure."""
-    seen, todo = set(), ["jaxrt.arrays", "jaxrt.integrator", "jaxrt.textures", "jaxrt.materials", "jaxrt.camera"]
+    seen, todo = set(), ["jaxrt.arrays", "jaxrt.integrator", "jaxrt.shading.textures", "jaxrt.shading.materials",
+            "jaxrt.shading.lights", "jaxrt.camera"]
     while todo:
         module = todo.pop()
         if module not in seen:

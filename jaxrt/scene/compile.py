@@ -16,14 +16,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_primitives, resolve_auto
-from jaxrt.arrays import AREA_LIGHT_KINDS, Features, Materials, SceneArrays  # noqa: F401 (re-exported)
+from jaxrt.arrays import Features, Materials, SceneArrays  # noqa: F401 (re-exported)
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.options import accel_spec
-from jaxrt.scene.description import DiskLight, PointLight, QuadLight, Scene, SphereLight, check_accel_params
+from jaxrt.scene.description import PointLight, Scene, area_lights, check_accel_params
 from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.io.image import read_linear_image
-from jaxrt.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
+from jaxrt.shading.lights import AREA_LIGHT_KINDS, ROW as LIGHT_ROW, area_light_rows
+from jaxrt.shading.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
 
 @dataclass(frozen=True)
 class CompiledScene:
@@ -46,37 +47,8 @@ def make_camera(scene: Scene, width: int | None = None, height: int | None = Non
                                  fov_axis=c.fov_axis, aperture=c.lens_radius, focus_distance=c.focus, shutter=c.shutter)
 
 
-def area_light_rows(lights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area lights as rows: a point on it is ``p + a u + b v`` with (a, b) in the unit square (quad)
-    or the unit disk (disk); a sphere uses p (center) and radius."""
-    rows, kinds, radiance = [], [], []
-    for light in lights:
-        row = np.zeros(14)
-        if isinstance(light, QuadLight):
-            u, v = np.asarray(light.edge_u, float), np.asarray(light.edge_v, float)
-            cross = np.cross(u, v)
-            row[:3], row[3:6], row[6:9] = light.corner, u, v
-            row[9:12], row[12] = cross / np.linalg.norm(cross), np.linalg.norm(cross)
-        elif isinstance(light, DiskLight):
-            n = np.asarray(light.normal, float)
-            n /= np.linalg.norm(n)
-            t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-            t /= np.linalg.norm(t)
-            row[:3], row[3:6], row[6:9] = light.center, light.radius * t, light.radius * np.cross(n, t)
-            row[9:12], row[12], row[13] = n, np.pi * light.radius**2, light.radius
-        elif isinstance(light, SphereLight):
-            row[:3], row[12], row[13] = light.center, 4 * np.pi * light.radius**2, light.radius
-        else:
-            continue
-        rows.append(row)
-        kinds.append(AREA_LIGHT_KINDS.index({QuadLight: "quad", DiskLight: "disk", SphereLight: "sphere"}[type(light)]))
-        radiance.append(light.radiance)
-    return (np.asarray(rows, np.float32).reshape(-1, 14), np.asarray(kinds, np.int32),
-            np.asarray(radiance, np.float32).reshape(-1, 3))
-
-
 def pack_textures(textures: dict, source: str) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
-    """Textures as `jaxrt.textures` reads them: (names in order, rows (X, ROW), images (I, H, W, 3),
+    """Textures as `jaxrt.shading.textures` reads them: (names in order, rows (X, ROW), images (I, H, W, 3),
     sizes (I, 2)); image files are read here."""
     names = list(textures)
     rows = np.zeros((max(len(names), 1), TEXTURE_ROW), np.float32)
@@ -129,7 +101,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     materials = Materials(arr("diffuse"), arr("specular"), arr("exponent", ()), arr("mirror"), arr("glossy"),
                           arr("transmission"), arr("ior", ()), arr("emission"), jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
-    area_rows, area_kinds, area_radiance = area_light_rows(scene.lights)
+    area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
     used = set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
     used_mats = [mats[i] for i in sorted(used)]
     features = Features(
@@ -160,7 +132,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         materials=materials,
         light_position=_nonempty(np.array([l.position for l in point_lights], f32).reshape(-1, 3), (1, 3)),
         light_intensity=_nonempty(np.array([l.intensity for l in point_lights], f32).reshape(-1, 3), (1, 3)),
-        area_lights=_nonempty(area_rows, (1, 14)),
+        area_lights=_nonempty(area_rows, (1, LIGHT_ROW)),
         area_light_kind=_nonempty(area_kinds, (1,)),
         area_light_radiance=_nonempty(area_radiance, (1, 3)),
         background=jnp.asarray(scene.background, jnp.float32),

@@ -272,6 +272,16 @@ LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "spher
 AREA_LIGHTS = (QuadLight, DiskLight, SphereLight)
 
 
+def light_kind(light) -> str:
+    """The light's `type` name (`LIGHT_TYPES`; for area lights also its `jaxrt.shading.lights` kind)."""
+    return next(name for name, cls in LIGHT_TYPES.items() if type(light) is cls)
+
+
+def area_lights(scene) -> list[tuple[str, object]]:
+    """(kind name, light) of the scene's area lights, in scene order (the device's row order)."""
+    return [(light_kind(l), l) for l in scene.lights if isinstance(l, AREA_LIGHTS)]
+
+
 def _transform_step(step, where):
     if not isinstance(step, dict) or len(step) != 1:
         raise SceneError(where, f"expected a table with exactly one of translate, rotate, scale, matrix; got {step!r}")

@@ -15,9 +15,9 @@ import numpy as np
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
 from jaxrt.io.mesh import load_mesh, load_mesh_uvs, vertex_normals
-from jaxrt.scene.description import DiskLight, Group, Material, MeshInstance, Quad, QuadLight, Scene, Sphere, SphereLight
+from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, Sphere, area_lights
+from jaxrt.shading.lights import AREA_LIGHTS
 
-DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
 
 
 @dataclass(frozen=True)
@@ -54,17 +54,6 @@ def step_matrix(step: dict) -> np.ndarray:
 
 def local_matrix(steps) -> np.ndarray:
     return tf.compose([step_matrix(s) for s in steps])
-
-
-def _disk_polygon(light: DiskLight) -> np.ndarray:
-    c, n = np.asarray(light.center, np.float64), np.asarray(light.normal, np.float64)
-    n = n / np.linalg.norm(n)
-    t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    t /= np.linalg.norm(t)
-    b = np.cross(n, t)
-    a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
-    rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
-    return np.concatenate([c[None], rim])
 
 
 def flatten(scene: Scene) -> FlatScene:
@@ -147,27 +136,19 @@ def flatten(scene: Scene) -> FlatScene:
         return nodes
 
     tree = walk(scene.shapes, "shapes", np.eye(4), np.eye(4), None)
-    # Area lights: emissive, non-reflecting geometry, one material each (static, world space).
-    for light in scene.lights:
-        if not isinstance(light, (QuadLight, DiskLight, SphereLight)):
-            continue
+    # Area lights: emissive, non-reflecting geometry, one material each (static, world space),
+    # the shape each kind's `emitter` gives
+    for kind, light in area_lights(scene):
         materials.append(Material(diffuse=0.0, emission=light.radiance))
         mat_id = len(materials) - 1
-        if isinstance(light, SphereLight):
+        emitter = AREA_LIGHTS[kind].emitter(light)
+        if emitter[0] == "sphere":
             tree.append(("sphere", len(sph)))
-            row = np.r_[np.asarray(light.center, np.float64), light.radius]
-            sph.append(row)
-            sph_end.append(row)
+            sph.append(emitter[1])
+            sph_end.append(emitter[1])
             sph_m.append(mat_id)
-            continue
-        if isinstance(light, QuadLight):
-            c, u, w = (np.asarray(x, np.float64) for x in (light.corner, light.edge_u, light.edge_v))
-            v, f = np.stack([c, c + u, c + u + w, c + w]), np.array([[0, 1, 2], [0, 2, 3]])
-        else:  # a fan around the center, oriented so that its normal is the light's
-            v = _disk_polygon(light)
-            k = np.arange(1, DISK_SEGMENTS + 1)
-            f = np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
-        tree.append(add_triangles(v, f, None, np.eye(4), np.eye(4), mat_id))
+        else:
+            tree.append(add_triangles(emitter[1], emitter[2], None, np.eye(4), np.eye(4), mat_id))
 
     def ids(node):  # global primitive ids: triangles first, then spheres
         if isinstance(node, list):

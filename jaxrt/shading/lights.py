@@ -1,0 +1,148 @@
+"""Area lights from one kind table: how the host packs each kind into a device row, what geometry
+rays see of it (an emitter of its own material), and how the device samples a direction to it.
+
+A new kind of area light is one `AreaLightKind` here plus one entry in `AREA_LIGHTS` (and its
+description class in `jaxrt.scene.description.LIGHT_TYPES`, under the same name). The device code
+compiles only the kinds a scene has (`Features.area_light_kinds`).
+
+Device row (`ROW` floats): point, u, v, unit normal, area, radius. A point on a quad is
+``p + a u + b v`` with (a, b) in the unit square, on a disk with (a, b) in the unit disk; a
+sphere uses p (center) and radius. Host functions take the description object (duck-typed: this
+module imports no scene handling, so device code can import it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.geometry.ray import normalize, safe_sqrt
+from jaxrt.sampling.warps import concentric_disk, to_world, uniform_cone
+
+ROW = 14
+DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
+
+
+@dataclass(frozen=True)
+class AreaLightKind:
+    """pack(light) -> (ROW,) float64; emitter(light) -> ("sphere", (4,) center and radius) or
+    ("triangles", vertices (V, 3), faces (F, 3)); sample(row, x, u) -> (wi, distance to the light
+    point, factor, valid), where the reflected radiance estimate is ``f cos_i * radiance * factor``."""
+
+    pack: Callable
+    emitter: Callable
+    sample: Callable
+
+
+def _disk_frame(normal):
+    """The unit normal and two unit in-plane axes of a disk."""
+    n = np.asarray(normal, np.float64)
+    n = n / np.linalg.norm(n)
+    t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    return n, t, np.cross(n, t)
+
+
+def _pack_quad(light):
+    u, v = np.asarray(light.edge_u, np.float64), np.asarray(light.edge_v, np.float64)
+    cross = np.cross(u, v)
+    return np.r_[light.corner, u, v, cross / np.linalg.norm(cross), np.linalg.norm(cross), 0.0]
+
+
+def _pack_disk(light):
+    n, t, b = _disk_frame(light.normal)
+    return np.r_[light.center, light.radius * t, light.radius * b, n, np.pi * light.radius**2, light.radius]
+
+
+def _pack_sphere(light):
+    return np.r_[light.center, np.zeros(9), 4 * np.pi * light.radius**2, light.radius]
+
+
+def _quad_emitter(light):
+    c, u, w = (np.asarray(x, np.float64) for x in (light.corner, light.edge_u, light.edge_v))
+    return "triangles", np.stack([c, c + u, c + u + w, c + w]), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _disk_emitter(light):
+    """A fan of `DISK_SEGMENTS` triangles around the center, oriented so its normal is the light's."""
+    c = np.asarray(light.center, np.float64)
+    _, t, b = _disk_frame(light.normal)
+    a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
+    rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
+    k = np.arange(1, DISK_SEGMENTS + 1)
+    return "triangles", np.concatenate([c[None], rim]), np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
+
+
+def _sphere_emitter(light):
+    return "sphere", np.r_[np.asarray(light.center, np.float64), light.radius]
+
+
+def _sample_by_area(warp):
+    """Area sampling of a planar light: the point ``p + a u + b v`` with (a, b) = warp(u)."""
+
+    def sample(row, x, u):
+        p, eu, ev, n, area = row[:3], row[3:6], row[6:9], row[9:12], row[12]
+        ab = warp(u)
+        w = p + ab[0] * eu + ab[1] * ev - x
+        dist2 = jnp.dot(w, w)
+        dist = jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
+        wi = w / dist
+        cos_l = -jnp.dot(n, wi)
+        factor = jnp.where(cos_l > 0, cos_l * area / jnp.where(dist2 > 0, dist2, 1.0), 0.0)
+        return wi, dist, factor, (cos_l > 0) & (dist2 > 0)
+
+    return sample
+
+
+def _sample_sphere(row, x, u):
+    """Uniform in the cone the sphere subtends (a point inside it gets nothing)."""
+    p, radius = row[:3], row[13]
+    dc = p - x
+    d2 = jnp.dot(dc, dc)
+    outside = d2 > radius * radius
+    sin2 = jnp.where(outside, radius * radius / jnp.where(d2 > 0, d2, 1.0), 1.0)
+    cos_max = safe_sqrt(1.0 - sin2)
+    one_minus = sin2 / (1.0 + cos_max)
+    axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
+    wi = normalize(to_world(uniform_cone(u, one_minus), axis))
+    b = jnp.dot(wi, dc)
+    perp = dc - b * wi  # not d2 - b^2, which cancels catastrophically for small, far spheres
+    dist = b - safe_sqrt(radius * radius - jnp.dot(perp, perp))
+    return wi, dist, 2.0 * jnp.pi * one_minus, outside
+
+
+# name (as in the scene file's light `type`) -> kind; the order is the device's kind index
+AREA_LIGHTS = {
+    "quad": AreaLightKind(_pack_quad, _quad_emitter, _sample_by_area(lambda u: u)),
+    "disk": AreaLightKind(_pack_disk, _disk_emitter, _sample_by_area(concentric_disk)),
+    "sphere": AreaLightKind(_pack_sphere, _sphere_emitter, _sample_sphere),
+}
+AREA_LIGHT_KINDS = tuple(AREA_LIGHTS)
+
+
+def area_light_rows(lights: list[tuple[str, object]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows (A, ROW), kind indices (A,), radiance (A, 3)) of the area lights, given as (kind
+    name, light) in scene order."""
+    rows = [AREA_LIGHTS[kind].pack(light) for kind, light in lights]
+    return (np.asarray(rows, np.float32).reshape(-1, ROW), np.array([AREA_LIGHT_KINDS.index(k) for k, _ in lights], np.int32),
+            np.asarray([light.radiance for _, light in lights], np.float32).reshape(-1, 3))
+
+
+def emitter_material_id(n_scene_materials: int, row: int) -> int:
+    """The material id of area light `row`'s emitter: flattening appends one emissive material per
+    area light, in order, after the scene's own."""
+    return n_scene_materials + row
+
+
+def sample_area_light(kinds: tuple, row, kind, x, u):
+    """A direction from `x` towards the area light `row` of kind index `kind`, drawn with `u`;
+    `kinds` are the compiled kinds (only those are traced). See `AreaLightKind.sample`."""
+    results = [AREA_LIGHTS[name].sample(row, x, u) for name in kinds]
+    out = results[0]
+    for name, other in zip(kinds[1:], results[1:]):
+        sel = kind == AREA_LIGHT_KINDS.index(name)
+        out = tuple(jnp.where(sel, b, a) for a, b in zip(out, other))
+    return out
