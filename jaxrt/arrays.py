@@ -17,7 +17,6 @@ import equinox as eqx
 import jax
 
 from jaxrt.accel.primitives import AbstractAccel
-from jaxrt.shading.lights import AREA_LIGHT_KINDS
 
 
 @dataclass(frozen=True)
@@ -32,8 +31,8 @@ class Features:
     has_emission: bool
     has_glossy: bool = False
     has_motion: bool = False
-    area_light_kinds: tuple = ()  # which of AREA_LIGHT_KINDS the scene has
-    texture_kinds: tuple = ()  # which of textures.TEXTURE_KINDS its materials use
+    area_light_kinds: tuple = ()  # which of `shading.lights.AREA_LIGHT_KINDS` the scene has
+    texture_kinds: tuple = ()  # which of `shading.textures.TEXTURE_KINDS` its materials use
 
     @property
     def has_area_lights(self) -> bool:
@@ -70,7 +69,7 @@ class SceneArrays(eqx.Module):
     light_position: jax.Array  # (L, 3)
     light_intensity: jax.Array  # (L, 3)
     area_lights: jax.Array  # (A, lights.ROW): point, u, v, unit normal, area, radius (`jaxrt.shading.lights`)
-    area_light_kind: jax.Array  # (A,) index into AREA_LIGHT_KINDS
+    area_light_kind: jax.Array  # (A,) index into `jaxrt.shading.lights.AREA_LIGHT_KINDS`
     area_light_radiance: jax.Array  # (A, 3)
     background: jax.Array  # (3,)
     triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners

@@ -24,17 +24,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxrt.geometry.ray import normalize, offset_origin, reflect, safe_sqrt
-from jaxrt.geometry.sphere import evaluate_sphere
-from jaxrt.geometry.triangle import evaluate_triangle
+from jaxrt.geometry.ray import offset_origin, safe_sqrt
 from jaxrt.shading.lights import sample_area_light
-from jaxrt.shading.materials import brdf_times_cos, specular_children
+from jaxrt.shading.materials import brdf_times_cos, glossy_child, reflectance, specular_children
 from jaxrt.options import RenderOptions
 from jaxrt.sampling.hashing import combine
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
-from jaxrt.sampling.warps import sample_phong_direction
-from jaxrt.shading.textures import texture_color
 from jaxrt.arrays import SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
@@ -74,55 +70,16 @@ class Surface(NamedTuple):
     extent: jnp.ndarray = 0.0  # magnitude of the coordinates p is computed from (bounds its rounding)
 
 
-def _at_time(start_rows, end_rows, k, time, moving: bool):
-    """Row k of a primitive table at `time`; static scenes read (and keep) only the start rows."""
-    if not moving:
-        return start_rows[k]
-    return start_rows[k] + time * (end_rows[k] - start_rows[k])
-
-
 def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
-    """Re-evaluate the found primitive loop-free, so derivatives reach rays, lights and materials."""
-    feats = scene.features
-    n_tri = scene.accel.n_triangles
+    """Re-evaluate the found primitive loop-free (its kind's `surface`, `jaxrt.shapes`), so
+    derivatives reach rays, lights and materials."""
     hit = prim >= 0
-    zero3 = jnp.zeros(3, jnp.float32)
-    p, n_g, n_s, mat = zero3, zero3 + jnp.array([0, 0, 1.0]), zero3 + jnp.array([0, 0, 1.0]), jnp.int32(0)
-    extent = jnp.float32(0.0)
-    textured = bool(feats.texture_kinds)
-    uv = jnp.zeros(2, jnp.float32)
-    if feats.has_triangles:
-        k = jnp.clip(prim, 0, scene.triangles.shape[0] - 1)
-        v = _at_time(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
-        vn = _at_time(scene.triangle_normals, scene.triangle_normals_end, k, time, feats.has_motion).reshape(3, 3)
-        _, b1, b2, n = evaluate_triangle(o, d, v[0], v[1], v[2])
-        b0 = 1.0 - b1 - b2
-        p = b0 * v[0] + b1 * v[1] + b2 * v[2]
-        n_g = normalize(n)
-        n_s = normalize(b0 * vn[0] + b1 * vn[1] + b2 * vn[2])
-        n_s = jnp.where(jnp.dot(n_s, n_g) < 0, -n_s, n_s)
-        mat = scene.triangle_material[k]
-        extent = jnp.max(jnp.abs(v))
-        if textured:
-            c = scene.triangle_uv[k].reshape(3, 2)
-            uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
-    if feats.has_spheres:
-        k = jnp.clip(prim - n_tri, 0, scene.spheres.shape[0] - 1)
-        sph = _at_time(scene.spheres, scene.spheres_end, k, time, feats.has_motion)
-        _, n_sph = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
-        p_s = sph[:3] + sph[3] * n_sph  # on the surface exactly, not o + t d
-        is_sph = prim >= n_tri
-        p = jnp.where(is_sph, p_s, p)
-        n_g = jnp.where(is_sph, n_sph, n_g)
-        n_s = jnp.where(is_sph, n_sph, n_s)
-        mat = jnp.where(is_sph, scene.sphere_material[k], mat)
-        extent = jnp.where(is_sph, jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), extent)
-        if textured:  # longitude, latitude
-            # of the equator point on other lanes: arcsin's infinite slope at a clipped +-1 (and
-            # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
-            n_uv = jnp.where(is_sph & (jnp.abs(n_sph[1]) < 1.0), n_sph, jnp.array([1.0, 0.0, 0.0]))
-            uv_s = jnp.stack([0.5 + jnp.arctan2(n_uv[2], n_uv[0]) / (2 * jnp.pi), 0.5 + jnp.arcsin(n_uv[1]) / jnp.pi])
-            uv = jnp.where(is_sph, uv_s, uv)
+    kinds = scene.accel.kinds
+    if kinds.present:
+        p, n_g, n_s, mat, extent, uv = kinds.surfaces(scene, o, d, prim, t_search, time)
+    else:  # an empty scene: every ray misses
+        p, n_g, mat, extent = jnp.zeros(3, jnp.float32), jnp.array([0.0, 0.0, 1.0]), jnp.int32(0), jnp.float32(0.0)
+        n_s, uv = n_g, jnp.zeros(2, jnp.float32)
     entering = jnp.dot(d, n_g) < 0
     flip = jnp.where(entering, 1.0, -1.0)
     return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv, extent)
@@ -143,13 +100,9 @@ def _unblocked(scene, s: Surface, target, lit, time):
 
 def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, node: Node, options: RenderOptions):
     """Radiance reflected (diffuse + Phong highlight) from point lights and area lights."""
-    feats, m = scene.features, scene.materials
-    kd, ks, exponent = m.diffuse[material], m.specular[material], m.exponent[material]
-    if feats.texture_kinds:
-        tex = m.texture[material]
-        color = texture_color(feats.texture_kinds, scene.texture_rows, scene.images, scene.image_size, tex, s.uv)
-        kd = jnp.where(tex >= 0, kd * color, kd)
-    needs = s.hit & ((jnp.max(kd) > 0) | (jnp.max(ks) > 0))
+    feats = scene.features
+    kd, ks, exponent = lobes = reflectance(scene, material, s.uv)
+    needs = s.hit & lobes.reflects
     total = jnp.zeros(3, jnp.float32)
     if feats.has_point_lights:
         def one_point_light(acc, light):
@@ -226,13 +179,10 @@ def _children(scene: SceneArrays, d, s: Surface, node: Node, ctx: Context, optio
             out.append((d_refr, w_refr, node.child(_REFRACT)))
     if feats.has_glossy:
         g = options.glossy_samples
-        glossy, exponent = m.glossy[s.material], m.exponent[s.material]
-        axis = reflect(d, s.n_shade)
         seed = combine(node.dim, _GLOSSY_DIRECTION)
         for j in range(g):
             u = sample_2d_seeded(options.sampler, ctx.seed, node.point * g + j, node.count * g, seed)
-            wi = sample_phong_direction(u, axis, exponent)
-            w = jnp.where(jnp.dot(wi, s.n_geom) > 0, glossy / g, 0.0)
+            wi, w = glossy_child(scene, s.material, d, s.n_shade, s.n_geom, u, g)
             out.append((wi, w, node.child(_GLOSSY_CHILD, g, j)))
     return out
 

@@ -225,7 +225,7 @@ def test_grid_overlap_is_exact_for_triangles(rng):
     tri = np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.01]]])
     filler = rng.uniform(0, 1, (200, 1, 3)) + 0.001 * rng.normal(size=(200, 3, 3))
     prims = pack_primitives(np.concatenate([tri, filler]), np.zeros((0, 4)))
-    g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi)
+    g = build_grid(prims.rows, prims.first_ids, prims.lo, prims.hi)
     cells_of_diagonal = np.sum(g.cell_prims == 0)
     assert g.n_cells >= 27 and cells_of_diagonal < 0.5 * g.n_cells
     assert cells_of_diagonal >= g.resolution.max()  # it does cross a line of cells

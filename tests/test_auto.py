@@ -67,7 +67,7 @@ def test_the_geometric_terms_are_the_expected_tests_of_random_lines(rng):
         leaf_of[tree.order[tree.first[leaf]:tree.first[leaf] + tree.count[leaf]]] = leaf
     np.testing.assert_allclose(bvh_start_terms(tree), (1.0 + 2.0 * tree.level[leaf_of].mean(), 2.0), rtol=1e-12)
 
-    g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=1.0)
+    g = build_grid(prims.rows, prims.first_ids, prims.lo, prims.hi, density=1.0)
     size = (g.hi.astype(np.float64) - g.lo) / g.resolution
     idx = np.stack(np.meshgrid(*[np.arange(r) for r in g.resolution], indexing="ij"), -1).reshape(-1, 3)
     cells = idx[np.lexsort((idx[:, 0], idx[:, 1], idx[:, 2]))]  # x fastest, as the CSR lists

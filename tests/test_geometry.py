@@ -8,8 +8,8 @@ import trimesh
 
 from jaxrt.geometry import transform as tf
 from jaxrt.geometry.slab import safe_inverse, slab_entry
-from jaxrt.geometry.sphere import evaluate_sphere, intersect_sphere
-from jaxrt.geometry.triangle import evaluate_triangle, intersect_triangle, watertight_ray
+from jaxrt.shapes.sphere import evaluate_sphere, intersect_sphere
+from jaxrt.shapes.triangle import evaluate_triangle, intersect_triangle, watertight_ray
 
 from accel_oracle import moller_trumbore_f64
 

@@ -9,7 +9,7 @@ import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from jaxrt.geometry.triangle import intersect_triangle, watertight_ray
+from jaxrt.shapes.triangle import intersect_triangle, watertight_ray
 
 coord = st.floats(-100.0, 100.0, allow_nan=False, width=32)
 vec = st.tuples(coord, coord, coord)

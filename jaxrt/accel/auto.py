@@ -106,7 +106,7 @@ def grid_terms(prims: PrimitiveRows, *, density: float = 2.0, max_resolution: in
     """Expected (cells visited, references tested) per ray, as `bvh_terms`."""
     if prims.count == 0:
         return 1.0, 0.0
-    g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
+    g = build_grid(prims.rows, prims.first_ids, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
     return tuple(float(a + b) for a, b in zip(grid_line_terms(g), grid_start_terms(g)))
 
 

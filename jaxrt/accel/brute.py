@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, primitive_counts, ray_constants
+from jaxrt.shapes import PrimitiveKinds
 
 
 class BruteForce(AbstractAccel, strict=True):
@@ -15,16 +15,11 @@ class BruteForce(AbstractAccel, strict=True):
 
     rows: jax.Array  # (n_chunks, chunk, 9 or 18)
     ids: jax.Array  # (n_chunks, chunk) global ids, -1 for padding
-    n_triangles: jax.Array
+    kinds: PrimitiveKinds
     n_primitives: jax.Array
-    has_triangles: bool = eqx.field(static=True)
-    has_spheres: bool = eqx.field(static=True)
 
     def _chunk(self, rc, rows, ids, t_max):
-        is_sphere = ids >= self.n_triangles
-        hit, t, b1, b2 = jax.vmap(
-            lambda row, s: intersect_row(rc, row, s, t_max, self.has_triangles, self.has_spheres)
-        )(rows, is_sphere)
+        hit, t, b1, b2 = jax.vmap(lambda row, gid: intersect_row(rc, row, gid, t_max, self.kinds))(rows, ids)
         hit = hit & (ids >= 0)
         t = jnp.where(hit, t, jnp.inf)
         t_min = jnp.min(t)

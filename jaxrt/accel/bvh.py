@@ -23,10 +23,11 @@ import numpy as np
 
 from jaxrt.accel.bvh_build import LEAF_COUNT_BITS, make_tree, octant_layout
 from jaxrt.accel.bvh_packets import PacketTraversal, packet_layout, trace_packets
+from jaxrt.shapes import PrimitiveKinds
 from jaxrt.accel.primitives import Counters, Hit, PrimitiveRows, RayConstants, keep_closer, padded, padded_length, primitive_counts
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
-from jaxrt.geometry.triangle import WatertightRay, watertight_ray
+from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
 
@@ -54,10 +55,8 @@ class BVH(AbstractQueuedAccel, strict=True):
     rows: jax.Array  # (padded n_prims, W + 1) primitive rows in leaf order; last column = global id bits
     packets: PacketTraversal  # the same tree in the two-child layout, for packets of coherent rays
     n_nodes: jax.Array  # int32 scalar: nodes per octant layout (the rest of the stride is padding)
-    n_triangles: jax.Array
+    kinds: PrimitiveKinds
     n_primitives: jax.Array
-    has_triangles: bool = eqx.field(static=True)
-    has_spheres: bool = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
@@ -86,8 +85,7 @@ class BVH(AbstractQueuedAccel, strict=True):
         t, prim, b1, b2 = s.t, s.prim, s.b1, s.b2
         for k in range(self.max_leaf_size):
             r = self.rows[jnp.minimum(first + k, self.rows.shape[0] - 1)]
-            t, prim, b1, b2 = keep_closer(rc, r, _bits(r[-1]), k < count, t, (t, prim, b1, b2), self.n_triangles,
-                                          self.has_triangles, self.has_spheres)
+            t, prim, b1, b2 = keep_closer(rc, r, _bits(r[-1]), k < count, t, (t, prim, b1, b2), self.kinds)
         node = jnp.where(done, s.node, jnp.where(enter & ~is_leaf, s.node + 1, skip))
         if any_hit:
             node = jnp.where(prim >= 0, self.n_nodes, node)

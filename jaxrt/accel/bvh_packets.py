@@ -22,7 +22,7 @@ from jaxrt.accel.bvh_build import BVHTree, two_child_layout
 from jaxrt.accel.primitives import Hit, RayConstants, _batch_args, keep_closer, padded, stack_capacity
 from jaxrt.accel.queue import run_queue
 from jaxrt.geometry.slab import safe_inverse, slab_entry
-from jaxrt.geometry.triangle import watertight_ray
+from jaxrt.shapes.triangle import watertight_ray
 
 _DONE = np.int32(np.iinfo(np.int32).min)
 
@@ -59,7 +59,7 @@ class PacketTraversal(eqx.Module, strict=True):
         return _Packet(cols(o), cols(d), cols(inv), wt, time, jnp.int32(0), jnp.int32(0), jnp.zeros(self.stack_size, jnp.int32),
                        jnp.asarray(t_max, jnp.float32), jnp.full(p, -1, jnp.int32), jnp.zeros(p), jnp.zeros(p))
 
-    def step(self, s: _Packet, rows, n_triangles, has_triangles: bool, has_spheres: bool, max_leaf: int,
+    def step(self, s: _Packet, rows, kinds, max_leaf: int,
              any_hit: bool) -> _Packet:
         done = s.cur == _DONE
         is_leaf = s.cur < 0
@@ -79,8 +79,7 @@ class PacketTraversal(eqx.Module, strict=True):
         for k in range(max_leaf):
             r = rows[jnp.minimum(leaf[0] + k, rows.shape[0] - 1)]
             gid = jax.lax.bitcast_convert_type(r[-1], jnp.int32)
-            t, prim, b1, b2 = keep_closer(rc, r, gid, k < count, t_live, (t, prim, b1, b2), n_triangles, has_triangles,
-                                          has_spheres)
+            t, prim, b1, b2 = keep_closer(rc, r, gid, k < count, t_live, (t, prim, b1, b2), kinds)
         inf = jnp.float32(jnp.inf)
         left_first = jnp.min(jnp.where(l_hit, l_near, inf)) <= jnp.min(jnp.where(r_hit, r_near, inf))
         both = go_l & go_r
@@ -115,7 +114,7 @@ def trace_packets(accel, o, d, t_max, time, *, packet: int, any_hit: bool, lanes
     pk = accel.packets
 
     def step(s):
-        return pk.step(s, accel.rows, accel.n_triangles, accel.has_triangles, accel.has_spheres, accel.max_leaf_size, any_hit)
+        return pk.step(s, accel.rows, accel.kinds, accel.max_leaf_size, any_hit)
 
     if any_hit:
         emit = lambda s: s.prim >= 0

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import make_tree, two_child_layout
+from jaxrt.shapes import PrimitiveKinds
 from jaxrt.accel.primitives import (ROW_WIDTH, AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, padded,
                                     primitive_counts, ray_constants, stack_capacity)
 from jaxrt.geometry.slab import safe_inverse
@@ -33,10 +34,8 @@ class StackBVH(AbstractAccel, strict=True):
     leaves: jax.Array  # (n_leaves, 2)
     rows: jax.Array  # (padded n_prims, 9 or 18) primitive rows in leaf order
     ids: jax.Array  # (padded n_prims,) global primitive id of each row (-1: padding)
-    n_triangles: jax.Array
+    kinds: PrimitiveKinds
     n_primitives: jax.Array
-    has_triangles: bool = eqx.field(static=True)
-    has_spheres: bool = eqx.field(static=True)
     stack_size: int = eqx.field(static=True)
     max_leaf_size: int = eqx.field(static=True)
     volume: str = eqx.field(static=True, default="aabb")
@@ -71,8 +70,7 @@ class StackBVH(AbstractAccel, strict=True):
             for k in range(self.max_leaf_size):
                 valid = is_leaf & (k < leaf[1])
                 r = jnp.minimum(leaf[0] + k, n_rows - 1)
-                t, prim, b1, b2 = keep_closer(rc, self.rows[r], self.ids[r], valid, t, (t, prim, b1, b2), self.n_triangles,
-                                              self.has_triangles, self.has_spheres)
+                t, prim, b1, b2 = keep_closer(rc, self.rows[r], self.ids[r], valid, t, (t, prim, b1, b2), self.kinds)
             # next node: the nearer child; the farther one is pushed when both are entered
             both = l_hit & r_hit
             left_first = l_near <= r_near

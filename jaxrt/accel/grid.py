@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid_build import build_grid
+from jaxrt.shapes import PrimitiveKinds
 from jaxrt.accel.primitives import Counters, PrimitiveRows, RayConstants, mailboxed_test, padded, primitive_counts, rows_by_id
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.slab import safe_inverse, slab_entry
-from jaxrt.geometry.triangle import WatertightRay, watertight_ray
+from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
 MAILBOX = 8
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
@@ -59,10 +60,8 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
     cell_prims: jax.Array  # (padded n_refs,)
     rows: jax.Array  # (padded n_prims, W + 1) primitive rows by global id; last column = id bits
     resolution: jax.Array  # (3,) int32 cells per axis (traced: grids of other resolutions share the program)
-    n_triangles: jax.Array
+    kinds: PrimitiveKinds
     n_primitives: jax.Array
-    has_triangles: bool = eqx.field(static=True)
-    has_spheres: bool = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
 
@@ -95,8 +94,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
         # (a) test the next primitive of this cell, unless the mailbox says it was just tested
         rc = RayConstants(s.o, s.d, s.wt, s.time)
         (t, prim, b1, b2), mailbox, fresh = mailboxed_test(rc, self.cell_prims, self.rows, s.k, in_list, s.mailbox,
-                                                           (s.t, s.prim, s.b1, s.b2), self.n_triangles,
-                                                           self.has_triangles, self.has_spheres)
+                                                           (s.t, s.prim, s.b1, s.b2), self.kinds)
         # (b) the list is done: finish if the best hit is inside this cell, else step to the next cell
         t_exit = jnp.min(s.t_next)
         leave = ~in_list & ~s.done
@@ -131,7 +129,7 @@ class UniformGrid(AbstractQueuedAccel, strict=True):
 def build_grid_accel(prims: PrimitiveRows, *, density: float = 2.0, max_resolution: int = 256, lanes: int = 1024,
                      refill_every: int = 4) -> UniformGrid:
     """Host build of the uniform grid over the packed primitives."""
-    g = build_grid(prims.rows, prims.n_triangles, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
+    g = build_grid(prims.rows, prims.first_ids, prims.lo, prims.hi, density=density, max_resolution=max_resolution)
     rows = rows_by_id(prims)
     refs = g.cell_prims if len(g.cell_prims) else np.full(1, -1, np.int32)
     size = ((g.hi.astype(np.float64) - g.lo) / g.resolution).astype(np.float32)

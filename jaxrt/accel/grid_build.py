@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxrt.shapes import SHAPES, kind_index
 from jaxrt.geometry.bounds import group_bounds, round_outward
 
 
@@ -40,36 +41,14 @@ def grid_resolution(lo, hi, n_prims: int, density: float = 2.0, max_resolution: 
     return np.clip(np.ceil(extent / cell), 1, max_resolution).astype(np.int64)
 
 
-def _triangle_box_overlap(v, center, half):
-    """SAT test of triangles `v` (M, 3, 3) against boxes (M, 3) center / half size. Returns (M,) bool."""
-    v = v - center[:, None, :]
-    e = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2]], axis=1)  # (M, 3 edges, 3)
-    ok = np.ones(len(v), bool)
-    # 9 axes: box axis x edge
-    for a in range(3):
-        unit = np.zeros(3)
-        unit[a] = 1.0
-        axes = np.cross(unit[None, None, :], e)  # (M, 3, 3)
-        proj = np.einsum("mkj,mij->mki", axes, v)  # (M, axis k, vertex i)
-        r = np.einsum("mkj,mj->mk", np.abs(axes), half)
-        ok &= ~((proj.min(axis=2) > r) | (proj.max(axis=2) < -r)).any(axis=1)
-    # 3 box face normals
-    ok &= ~((v.min(axis=1) > half) | (v.max(axis=1) < -half)).any(axis=1)
-    # triangle plane
-    n = np.cross(e[:, 0], e[:, 1])
-    d = np.einsum("mj,mj->m", n, v[:, 0])
-    r = np.einsum("mj,mj->m", np.abs(n), half)
-    ok &= np.abs(d) <= r
-    return ok
-
-
-def cell_overlaps(rows: np.ndarray, n_triangles: int, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, g_lo, size, res,
+def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, g_lo, size, res,
                   chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
     """(cell index (x fastest), primitive id) for every cell of the grid `g_lo + ijk * size` (`res`
     cells per axis) that primitive `ids[j]` (bounds `lo[j]`, `hi[j]`) overlaps; sorted by cell, then id.
 
-    Candidates come from the bounding-box cell ranges; static triangles and spheres are then tested
-    exactly, moving primitives are kept in every cell of their whole-motion box."""
+    Candidates come from the bounding-box cell ranges; static primitives are then tested exactly
+    (their kind's `box_overlap`; `first_ids`: where each kind's global ids start), moving ones are
+    kept in every cell of their whole-motion box."""
     ids = np.asarray(ids, np.int64)
     res = np.asarray(res, np.int64)
     # candidate cells by the bounds padded as much as the cells are below: a box ending exactly on
@@ -96,15 +75,11 @@ def cell_overlaps(rows: np.ndarray, n_triangles: int, ids: np.ndarray, lo: np.nd
         p = ids[j]
         keep = np.ones(len(p), bool)
         still = np.ones(len(p), bool) if moving is None else ~moving[p]
-        is_tri = (p < n_triangles) & still
-        is_sph = (p >= n_triangles) & still
-        if is_tri.any():
-            tri = rows[p[is_tri], :9].astype(np.float64).reshape(-1, 3, 3)
-            keep[is_tri] = _triangle_box_overlap(tri, center[is_tri], half[is_tri])
-        if is_sph.any():
-            s = rows[p[is_sph], :4].astype(np.float64)
-            q = np.clip(s[:, :3], center[is_sph] - half[is_sph], center[is_sph] + half[is_sph])
-            keep[is_sph] = np.sum((q - s[:, :3]) ** 2, axis=1) <= (s[:, 3] * (1 + 1e-6)) ** 2
+        kind = kind_index(first_ids, p)
+        for i, shape in enumerate(SHAPES.values()):
+            mine = (kind == i) & still
+            if mine.any():
+                keep[mine] = shape.box_overlap(rows[p[mine], :9].astype(np.float64), center[mine], half[mine])
         cells.append(ijk[keep, 0] + res[0] * (ijk[keep, 1] + res[1] * ijk[keep, 2]))
         prims.append(p[keep])
     cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)
@@ -113,16 +88,16 @@ def cell_overlaps(rows: np.ndarray, n_triangles: int, ids: np.ndarray, lo: np.nd
     return cell[order], prim[order]
 
 
-def build_grid(rows: np.ndarray, n_triangles: int, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,
+def build_grid(rows: np.ndarray, first_ids, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,
                max_resolution: int = 256) -> GridArrays:
-    """Build over packed primitive rows (triangles first, then spheres) with their float32 bounds."""
+    """Build over packed primitive rows (kind after kind, `first_ids` where each starts) with their float32 bounds."""
     n = len(rows)
     g_lo, g_hi = group_bounds(lo, hi) if n else (np.zeros(3), np.zeros(3))
     g_lo, g_hi = round_outward(g_lo, g_hi)
     res = grid_resolution(g_lo, g_hi, n, density, max_resolution)
     size = (g_hi.astype(np.float64) - g_lo) / res
     size = np.where(size > 0, size, 1.0)
-    cell, prim = cell_overlaps(rows, n_triangles, np.arange(n), lo, hi, g_lo, size, res)
+    cell, prim = cell_overlaps(rows, first_ids, np.arange(n), lo, hi, g_lo, size, res)
     n_cells = int(np.prod(res))
     cell_start = np.searchsorted(cell, np.arange(n_cells + 1)).astype(np.int32)
     return GridArrays(g_lo.astype(np.float32), g_hi.astype(np.float32), res, cell_start, prim.astype(np.int32))

@@ -1,6 +1,7 @@
 """The primitive table that every acceleration structure indexes, and the per-primitive test.
 
-Global primitive ids: triangles first (``0 .. n_triangles-1``), then spheres. Quads are stored as
+Global primitive ids run kind after kind (`jaxrt.shapes.SHAPES`: triangles ``0 .. n_triangles-1``,
+then spheres); the structures test a row through `PrimitiveKinds` without knowing the kinds. Quads are stored as
 two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
 
 Moving primitives (motion blur) have rows of 18 floats: the 9 of their pose at time 0, then the 9
@@ -18,12 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.geometry.bounds import round_outward, sphere_bounds, triangle_bounds
-from jaxrt.geometry.sphere import intersect_sphere
-from jaxrt.geometry.triangle import WatertightRay, intersect_triangle, watertight_ray
-
-ROW_WIDTH = 9  # a triangle's three vertices; a sphere uses the first four floats
-MOTION_ROW_WIDTH = 2 * ROW_WIDTH  # pose at time 0, then at time 1
+from jaxrt.geometry.bounds import round_outward
+from jaxrt.shapes import SHAPES, PrimitiveKinds
+from jaxrt.shapes.motion import MOTION_ROW_WIDTH, ROW_WIDTH, row_at_time  # noqa: F401 (re-exported)
+from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
 
 class Hit(NamedTuple):
@@ -59,16 +58,26 @@ class PrimitiveRows(NamedTuple):
     def count(self) -> int:
         return len(self.rows)
 
+    @property
+    def counts(self) -> dict:
+        """Primitives of each kind (global ids run kind after kind, in `SHAPES` order)."""
+        return {"triangle": self.n_triangles, "sphere": self.count - self.n_triangles}
 
-def _static_rows(triangles, spheres):
-    rows = np.zeros((len(triangles) + len(spheres), ROW_WIDTH), np.float32)
-    rows[: len(triangles)] = triangles.reshape(-1, 9)
-    rows[len(triangles) :, :4] = spheres
+    @property
+    def first_ids(self) -> np.ndarray:
+        return np.cumsum([0] + [self.counts[name] for name in SHAPES][:-1])
+
+
+def _static_rows(geometry: dict):
+    """Rows (float32, kind after kind in `SHAPES` order) and their bounds, of {kind: geometry}."""
+    rows = np.concatenate([SHAPES[name].pack(geometry[name]).astype(np.float32) for name in SHAPES])
     # Bounds of the float32 rows as traced.
-    t_lo, t_hi = triangle_bounds(rows[: len(triangles)].reshape(-1, 3, 3).astype(np.float64))
-    s32 = rows[len(triangles) :, :4].astype(np.float64)
-    s_lo, s_hi = sphere_bounds(s32[:, :3], s32[:, 3])
-    return rows, np.concatenate([t_lo, s_lo]), np.concatenate([t_hi, s_hi])
+    boxes, start = [], 0
+    for name in SHAPES:
+        n = len(geometry[name])
+        boxes.append(SHAPES[name].bounds(rows[start:start + n].astype(np.float64)))
+        start += n
+    return rows, np.concatenate([b[0] for b in boxes]), np.concatenate([b[1] for b in boxes])
 
 
 def pack_primitives(triangles: np.ndarray, spheres: np.ndarray, triangles_end: np.ndarray | None = None,
@@ -79,13 +88,13 @@ def pack_primitives(triangles: np.ndarray, spheres: np.ndarray, triangles_end: n
     are moving (18 wide) and the bounds cover the whole motion."""
     triangles = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
     spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
-    rows, lo, hi = _static_rows(triangles, spheres)
+    rows, lo, hi = _static_rows({"triangle": triangles, "sphere": spheres})
     t_end = triangles if triangles_end is None else np.asarray(triangles_end, np.float64).reshape(-1, 3, 3)
     s_end = spheres if spheres_end is None else np.asarray(spheres_end, np.float64).reshape(-1, 4)
     if t_end.shape != triangles.shape or s_end.shape != spheres.shape:
         raise ValueError("the end poses must have the same shapes as the start poses")
     if np.any(t_end != triangles) or np.any(s_end != spheres):
-        rows_end, lo_end, hi_end = _static_rows(t_end, s_end)
+        rows_end, lo_end, hi_end = _static_rows({"triangle": t_end, "sphere": s_end})
         rows = np.concatenate([rows, rows_end], axis=1)
         lo, hi = np.minimum(lo, lo_end), np.maximum(hi, hi_end)
     lo, hi = round_outward(lo, hi)  # so that a float32 box always contains the float32 rows
@@ -103,40 +112,17 @@ def ray_constants(o, d, time=0.0) -> RayConstants:
     return RayConstants(o, d, watertight_ray(o, d), jnp.asarray(time, jnp.float32))
 
 
-def row_at_time(row, time):
-    """A row's geometry at `time`: moving rows (start then end pose) are interpolated; static rows
-    (and the id column the structures append) are returned as they are."""
-    if row.shape[-1] < MOTION_ROW_WIDTH:
-        return row
-    return [row[k] + time * (row[ROW_WIDTH + k] - row[k]) for k in range(ROW_WIDTH)]
+def intersect_row(rc: RayConstants, row, gid, t_max, kinds: PrimitiveKinds):
+    """Test one packed row (of global id `gid`) at the ray's time: (hit, t, b1, b2)."""
+    return kinds.intersect(rc, row_at_time(row, rc.time), gid, t_max)
 
 
-def intersect_row(rc: RayConstants, row, is_sphere, t_max, has_triangles: bool, has_spheres: bool):
-    """Test one packed row. Types absent from the scene are skipped at trace time (static flags)."""
-    row = row_at_time(row, rc.time)
-    if not (has_triangles or has_spheres):  # empty scene: nothing to hit
-        f = jnp.zeros_like(row[0])
-        return jnp.zeros(f.shape, bool), f + jnp.inf, f, f
-    if has_triangles:
-        hit, t, b1, b2 = intersect_triangle(rc.wt, row, t_max)
-    if has_spheres:
-        s_hit, s_t = intersect_sphere(rc.o, rc.d, row, t_max)
-        if not has_triangles:
-            return s_hit, s_t, jnp.zeros_like(s_t), jnp.zeros_like(s_t)
-        hit = jnp.where(is_sphere, s_hit, hit)
-        t = jnp.where(is_sphere, s_t, t)
-        b1 = jnp.where(is_sphere, 0.0, b1)
-        b2 = jnp.where(is_sphere, 0.0, b2)
-    return hit, t, b1, b2
-
-
-def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, n_triangles, has_triangles: bool,
-                has_spheres: bool):
+def keep_closer(rc: RayConstants, row, gid, valid, t_limit, best, kinds: PrimitiveKinds):
     """Test primitive `gid` (packed `row`) against the ray and keep it if it is closer than `best`
     = (t, prim, b1, b2). Exact ties (rays through shared vertices) go to the lowest id, as in brute
     force, so every structure picks the same primitive. `t_limit` bounds the test (usually best t)."""
     t, prim, b1, b2 = best
-    hit, tk, u, v = intersect_row(rc, row, gid >= n_triangles, t_limit, has_triangles, has_spheres)
+    hit, tk, u, v = intersect_row(rc, row, gid, t_limit, kinds)
     better = valid & hit & ((tk < t) | ((tk == t) & (gid < prim)))
     return jnp.where(better, tk, t), jnp.where(better, gid, prim), jnp.where(better, u, b1), jnp.where(better, v, b2)
 
@@ -160,11 +146,10 @@ def stack_capacity(depth: int) -> int:
 
 
 def primitive_counts(prims: PrimitiveRows) -> dict:
-    """The fields every structure holds about its primitive table: the counts as traced int32
-    scalars (a scene of another size reuses the program) and which kinds exist as static flags
-    (an absent kind is not compiled)."""
-    return dict(n_triangles=jnp.asarray(prims.n_triangles, jnp.int32), n_primitives=jnp.asarray(prims.count, jnp.int32),
-                has_triangles=prims.n_triangles > 0, has_spheres=prims.count > prims.n_triangles)
+    """The fields every structure holds about its primitive table: the kinds behind its ids
+    (`PrimitiveKinds`: where each starts, traced, and which exist, static) and the count (traced:
+    a scene of another size reuses the program)."""
+    return dict(kinds=PrimitiveKinds.of_counts(prims.counts), n_primitives=jnp.asarray(prims.count, jnp.int32))
 
 
 def rows_by_id(prims: PrimitiveRows) -> np.ndarray:
@@ -175,15 +160,14 @@ def rows_by_id(prims: PrimitiveRows) -> np.ndarray:
     return rows
 
 
-def mailboxed_test(rc: RayConstants, refs, rows, k, in_list, mailbox, best, n_triangles, has_triangles: bool,
-                has_spheres: bool):
+def mailboxed_test(rc: RayConstants, refs, rows, k, in_list, mailbox, best, kinds: PrimitiveKinds):
     """Test list entry `refs[k]` (a global id into `rows`) if `in_list`, unless the mailbox (the ids
     tested last) holds it: a primitive listed in several cells is tested once per ray. Returns the
     updated best (t, prim, b1, b2), the mailbox, and whether a test was made."""
     pid = refs[jnp.clip(k, 0, refs.shape[0] - 1)]
     row = rows[jnp.clip(pid, 0, rows.shape[0] - 1)]
     fresh = in_list & ~jnp.any(mailbox == pid)
-    best = keep_closer(rc, row, pid, fresh, best[0], best, n_triangles, has_triangles, has_spheres)
+    best = keep_closer(rc, row, pid, fresh, best[0], best, kinds)
     mailbox = jnp.where(fresh, jnp.roll(mailbox, 1).at[0].set(pid), mailbox)
     return best, mailbox, fresh
 
@@ -195,10 +179,8 @@ class AbstractAccel(eqx.Module):
     found primitive loop-free ("search, then evaluate").
     """
 
-    n_triangles: eqx.AbstractVar[jax.Array]  # int32 scalar (traced): ids below it are triangles
+    kinds: eqx.AbstractVar[PrimitiveKinds]  # the primitive kinds behind the global ids
     n_primitives: eqx.AbstractVar[jax.Array]  # int32 scalar (traced)
-    has_triangles: eqx.AbstractVar[bool]  # static: a kind the scene lacks is not compiled
-    has_spheres: eqx.AbstractVar[bool]
 
     def closest_hit(self, o, d, t_max, time=0.0) -> Hit:
         """Nearest hit with 0 < t < t_max of the ray `o + t d` (`o`, `d` of shape (3,), `d` unit) at

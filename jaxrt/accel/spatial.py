@@ -31,12 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.grid import MAILBOX
+from jaxrt.shapes import PrimitiveKinds
 from jaxrt.accel.primitives import (Counters, PrimitiveRows, RayConstants, mailboxed_test, padded, primitive_counts,
                                     rows_by_id, stack_capacity)
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.accel.spatial_build import TreeArrays, build_bsp, build_kdtree, build_nested_grid, build_octree
 from jaxrt.geometry.slab import safe_denominator, safe_inverse, slab_entry
-from jaxrt.geometry.triangle import WatertightRay, watertight_ray
+from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
 T_SLACK = 1e-5
 _bits = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
@@ -73,10 +74,8 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
     rows: jax.Array  # (padded n_prims, W + 1) primitive rows by global id; last column = id bits
     lo: jax.Array  # (3,) scene box
     hi: jax.Array
-    n_triangles: jax.Array
+    kinds: PrimitiveKinds
     n_primitives: jax.Array
-    has_triangles: bool = eqx.field(static=True)
-    has_spheres: bool = eqx.field(static=True)
     stack_size: int = eqx.field(static=True)
     lanes: int = eqx.field(static=True, default=1024)
     refill_every: int = eqx.field(static=True, default=4)
@@ -107,8 +106,7 @@ class SpatialTree(AbstractQueuedAccel, strict=True):
         # (a) the next primitive of the current node's own list
         rc = RayConstants(s.o, s.d, s.wt, s.time)
         (t, prim, b1, b2), mailbox, fresh = mailboxed_test(rc, self.refs, self.rows, s.k, in_list, s.mailbox,
-                                                           (s.t, s.prim, s.b1, s.b2), self.n_triangles,
-                                                           self.has_triangles, self.has_spheres)
+                                                           (s.t, s.prim, s.b1, s.b2), self.kinds)
         # (b) the list is done: descend (inner node) or finish / pop (leaf)
         expand = ~in_list & ~s.done
         nrow = self.nodes[s.node]

@@ -180,7 +180,7 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
         res = np.asarray(resolution(lo, hi, len(ids), depth), np.int64)
         size = (hi - lo) / res
         size = np.where(size > 0, size, 1.0)
-        cell, prim = cell_overlaps(prims.rows, prims.n_triangles, ids, plo[ids], phi[ids], lo, size, res)
+        cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], lo, size, res)
         own = np.zeros(0, np.int64)
         if keep_at_intermediate:
             spread = np.bincount(prim, minlength=prims.count)[prim] >= keep_min_cells

@@ -5,17 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def triangle_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of triangles `(N, 3, 3)` (vertex, xyz) -> `(N, 3)` min and max."""
-    return tri.min(axis=1), tri.max(axis=1)
-
-
-def sphere_bounds(center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of spheres, centers `(N, 3)`, radii `(N,)`."""
-    r = np.asarray(radius)[:, None]
-    return center - r, center + r
-
-
 def group_bounds(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Union of boxes `(N, 3)`; an empty group gives an inverted (empty) box that no ray enters."""
     if len(lo) == 0:

@@ -1,14 +1,52 @@
-"""Whitted-style scattering: the BRDF evaluated for point lights, and the deterministic children
-(mirror reflection, Fresnel-weighted dielectric reflection and refraction) of a hit.
+"""Materials: what a hit reflects. The lobes direct light evaluates (`reflectance`: Lambert with its
+texture, and the Phong highlight; `brdf_times_cos`), the deterministic children (mirror
+reflection, Fresnel-weighted dielectric reflection and refraction: `specular_children`) and the
+glossy lobe's sampled children (`glossy_child`).
 
 All functions are loop-free and differentiable in the material parameters and directions.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 
+from jaxrt.arrays import SceneArrays
 from jaxrt.geometry.ray import normalize, reflect, safe_sqrt
+from jaxrt.sampling.warps import sample_phong_direction
+from jaxrt.shading.textures import texture_color
+
+
+class Reflectance(NamedTuple):
+    """The lobes lights are evaluated against at a hit."""
+
+    diffuse: jnp.ndarray  # (3,) Lambert albedo, texture applied
+    specular: jnp.ndarray  # (3,) Phong highlight
+    exponent: jnp.ndarray
+
+    @property
+    def reflects(self):
+        return (jnp.max(self.diffuse) > 0) | (jnp.max(self.specular) > 0)
+
+
+def reflectance(scene: SceneArrays, material, uv) -> Reflectance:
+    """Material `material`'s lobes at texture coordinates `uv` (a texture scales the diffuse albedo)."""
+    feats, m = scene.features, scene.materials
+    kd = m.diffuse[material]
+    if feats.texture_kinds:
+        tex = m.texture[material]
+        color = texture_color(feats.texture_kinds, scene.texture_rows, scene.images, scene.image_size, tex, uv)
+        kd = jnp.where(tex >= 0, kd * color, kd)
+    return Reflectance(kd, m.specular[material], m.exponent[material])
+
+
+def glossy_child(scene: SceneArrays, material, d, n_shade, n_geom, u, count: int):
+    """One of `count` glossy rays of a hit, drawn from the Phong lobe about the mirror direction
+    with `u`: (direction, weight); directions below the surface weigh nothing."""
+    m = scene.materials
+    wi = sample_phong_direction(u, reflect(d, n_shade), m.exponent[material])
+    return wi, jnp.where(jnp.dot(wi, n_geom) > 0, m.glossy[material] / count, 0.0)
 
 
 def brdf_times_cos(kd, ks, exponent, n, wo, wi):

@@ -1,4 +1,6 @@
-"""Watertight ray-triangle intersection (Woop, Benthin, Wald 2013) and its differentiable re-evaluation.
+"""Triangles: host packing, bounds and box overlap; on the device the watertight ray-triangle
+intersection (Woop, Benthin, Wald 2013), used by every structure's search, and the
+differentiable re-evaluation of a found hit as a surface.
 
 The search kernel works on scalars per ray (vmapped by the caller), so batched it operates on
 separate x/y/z arrays. Triangles are packed rows ``[v0 xyz, v1 xyz, v2 xyz]`` (9 floats).
@@ -9,6 +11,44 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.geometry.ray import normalize
+from jaxrt.shapes.motion import pose_at
+
+
+def pack(triangles: np.ndarray) -> np.ndarray:
+    """Rows (N, 9) of triangles (N, 3, 3) (vertex, xyz)."""
+    return np.asarray(triangles).reshape(-1, 9)
+
+
+def bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 3) min and max of rows (N, 9)."""
+    tri = rows.reshape(-1, 3, 3)
+    return tri.min(axis=1), tri.max(axis=1)
+
+
+def box_overlap(rows: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """SAT test of rows (M, 9) (float64) against boxes (M, 3) center / half size: (M,) bool."""
+    v = rows.reshape(-1, 3, 3) - center[:, None, :]
+    e = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2]], axis=1)  # (M, 3 edges, 3)
+    ok = np.ones(len(v), bool)
+    # 9 axes: box axis x edge
+    for a in range(3):
+        unit = np.zeros(3)
+        unit[a] = 1.0
+        axes = np.cross(unit[None, None, :], e)  # (M, 3, 3)
+        proj = np.einsum("mkj,mij->mki", axes, v)  # (M, axis k, vertex i)
+        r = np.einsum("mkj,mj->mk", np.abs(axes), half)
+        ok &= ~((proj.min(axis=2) > r) | (proj.max(axis=2) < -r)).any(axis=1)
+    # 3 box face normals
+    ok &= ~((v.min(axis=1) > half) | (v.max(axis=1) < -half)).any(axis=1)
+    # triangle plane
+    n = np.cross(e[:, 0], e[:, 1])
+    d = np.einsum("mj,mj->m", n, v[:, 0])
+    r = np.einsum("mj,mj->m", np.abs(n), half)
+    ok &= np.abs(d) <= r
+    return ok
 
 
 def _pick(k, a0, a1, a2):
@@ -109,3 +149,30 @@ def evaluate_triangle(o, d, v0, v1, v2):
     b1 = jnp.dot(jnp.cross(p - v0, e2), n) / nn
     b2 = jnp.dot(jnp.cross(e1, p - v0), n) / nn
     return t, b1, b2, n
+
+
+def intersect(rc, row, t_max):
+    """The search's test of one packed row (see `intersect_triangle`): (hit, t, b1, b2)."""
+    return intersect_triangle(rc.wt, row, t_max)
+
+
+def surface(scene, o, d, k, t_search, time, mine):
+    """Triangle `k` of `scene` (`SceneArrays`) re-evaluated where the ray meets it, at `time`:
+    (point, geometric normal, shading normal, material, extent, uv). Normals are unit, not yet
+    turned to face the ray; uv only when the scene has textures. (`mine`, the lanes whose
+    primitive is a triangle, is not needed here: every lane's evaluation is finite.)"""
+    feats = scene.features
+    k = jnp.clip(k, 0, scene.triangles.shape[0] - 1)
+    v = pose_at(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
+    vn = pose_at(scene.triangle_normals, scene.triangle_normals_end, k, time, feats.has_motion).reshape(3, 3)
+    _, b1, b2, n = evaluate_triangle(o, d, v[0], v[1], v[2])
+    b0 = 1.0 - b1 - b2
+    p = b0 * v[0] + b1 * v[1] + b2 * v[2]
+    n_g = normalize(n)
+    n_s = normalize(b0 * vn[0] + b1 * vn[1] + b2 * vn[2])
+    n_s = jnp.where(jnp.dot(n_s, n_g) < 0, -n_s, n_s)
+    uv = jnp.zeros(2, jnp.float32)
+    if feats.texture_kinds:
+        c = scene.triangle_uv[k].reshape(3, 2)
+        uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
+    return p, n_g, n_s, scene.triangle_material[k], jnp.max(jnp.abs(v)), uv

@@ -1,0 +1,70 @@
+"""Primitive kinds, one module each, behind one table (`SHAPES`) that the structures and the
+integrator call without knowing the kinds.
+
+Each kind's module has, on the host, `pack` (its geometry as packed rows of `motion.ROW_WIDTH`
+floats), `bounds` and `box_overlap` (for the builds); on the device, `intersect(rc, row, t_max)
+-> (hit, t, b1, b2)` (the search's test) and `surface(scene, o, d, k, t_search, time, mine)` (the
+differentiable re-evaluation of a found hit). Global primitive ids run kind after kind in the
+order of `SHAPES` (triangles first, then spheres); `PrimitiveKinds` holds where each kind's ids
+start (traced, so scenes of other sizes reuse a program) and which kinds are present (static, so
+an absent kind is not compiled).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.shapes import sphere, triangle
+
+SHAPES = {"triangle": triangle, "sphere": sphere}
+SHAPE_NAMES = tuple(SHAPES)
+
+
+class PrimitiveKinds(eqx.Module):
+    """The kinds behind a structure's global primitive ids."""
+
+    first_ids: jax.Array  # (len(SHAPES),) int32: the first global id of each kind
+    present: tuple = eqx.field(static=True)  # the names of the kinds with primitives, in SHAPES order
+
+    @staticmethod
+    def of_counts(counts: dict) -> "PrimitiveKinds":
+        """From {kind name: number of primitives} (host)."""
+        n = [int(counts.get(name, 0)) for name in SHAPE_NAMES]
+        return PrimitiveKinds(jnp.asarray(np.cumsum([0] + n[:-1]), jnp.int32),
+                              tuple(name for name, k in zip(SHAPE_NAMES, n) if k > 0))
+
+    def first_id(self, name: str):
+        return self.first_ids[SHAPE_NAMES.index(name)]
+
+    def select(self, gid, per_kind):
+        """Compose per-kind results (one tuple per present kind, in order) lane by lane: the first
+        present kind fills every lane, each later kind takes the lanes from its first id on."""
+        out = per_kind[0]
+        for name, values in zip(self.present[1:], per_kind[1:]):
+            mine = gid >= self.first_id(name)
+            out = tuple(jnp.where(mine, b, a) for a, b in zip(out, values))
+        return out
+
+    def intersect(self, rc, row, gid, t_max):
+        """The search's test of packed `row`, global id `gid`: (hit, t, b1, b2)."""
+        if not self.present:  # empty scene: nothing to hit
+            f = jnp.zeros_like(row[0])
+            return jnp.zeros(f.shape, bool), f + jnp.inf, f, f
+        return self.select(gid, [SHAPES[name].intersect(rc, row, t_max) for name in self.present])
+
+    def surfaces(self, scene, o, d, prim, t_search, time):
+        """Each present kind's `surface` of the primitive `prim` (global id), composed by `select`."""
+        parts = []
+        for i, name in enumerate(self.present):
+            start = self.first_id(name)
+            end = self.first_id(self.present[i + 1]) if i + 1 < len(self.present) else jnp.iinfo(jnp.int32).max
+            parts.append(SHAPES[name].surface(scene, o, d, prim - start, t_search, time, (prim >= start) & (prim < end)))
+        return self.select(prim, parts)
+
+
+def kind_index(first_ids, ids) -> np.ndarray:
+    """Host: the kind (index into `SHAPES`) of each global id, from the kinds' first ids."""
+    return np.searchsorted(np.asarray(first_ids), np.asarray(ids), side="right") - 1

@@ -1,0 +1,93 @@
+"""Spheres: host packing, bounds and box overlap; on the device the ray-sphere intersection with
+the numerically robust quadratic (Haines et al., Ray Tracing Gems ch. 7) and the differentiable
+re-evaluation of a found hit as a surface (longitude / latitude as uv).
+
+Sphere rows are ``[cx, cy, cz, r]`` (the first 4 of a primitive row's 9 floats). Directions are
+unit length.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrt.geometry.ray import safe_sqrt
+from jaxrt.shapes.motion import pose_at
+
+
+def pack(spheres: np.ndarray) -> np.ndarray:
+    """Rows (N, 9) of spheres (N, 4) center and radius (the last 5 floats unused)."""
+    spheres = np.asarray(spheres).reshape(-1, 4)
+    rows = np.zeros((len(spheres), 9), spheres.dtype)
+    rows[:, :4] = spheres
+    return rows
+
+
+def bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 3) min and max of rows (N, 9)."""
+    r = rows[:, 3:4]
+    return rows[:, :3] - r, rows[:, :3] + r
+
+
+def box_overlap(rows: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Whether spheres (rows (M, 9), float64) touch boxes (M, 3) center / half size: (M,) bool
+    (the radius grown by 1e-6, so that a sphere touching a cell's face is listed there)."""
+    q = np.clip(rows[:, :3], center - half, center + half)
+    return np.sum((q - rows[:, :3]) ** 2, axis=1) <= (rows[:, 3] * (1 + 1e-6)) ** 2
+
+
+def _roots(o, d, c, r):
+    fx, fy, fz = o[0] - c[0], o[1] - c[1], o[2] - c[2]
+    b = fx * d[0] + fy * d[1] + fz * d[2]
+    cc = fx * fx + fy * fy + fz * fz - r * r
+    # Discriminant from the distance of the center to the ray line (no cancellation in b^2 - c).
+    lx, ly, lz = fx - b * d[0], fy - b * d[1], fz - b * d[2]
+    disc = r * r - (lx * lx + ly * ly + lz * lz)
+    ok = disc >= 0
+    q = -b - jnp.where(b >= 0, 1.0, -1.0) * safe_sqrt(disc)
+    q_safe = jnp.where(q == 0, 1.0, q)
+    t0 = jnp.where(q == 0, 0.0, cc / q_safe)
+    t1 = q
+    return ok, jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+
+
+def intersect_sphere(o, d, row, t_max):
+    """Nearest root in (0, t_max) of the sphere `row` (4,). Returns (hit, t)."""
+    ok, t_near, t_far = _roots(o, d, (row[0], row[1], row[2]), row[3])
+    use_near = t_near > 0
+    t = jnp.where(use_near, t_near, t_far)
+    hit = ok & (t > 0) & (t < t_max)
+    return hit, t
+
+
+def evaluate_sphere(o, d, center, radius, t_search):
+    """Differentiable re-evaluation of a known hit: (t, outward normal). Picks the root nearest `t_search`."""
+    ok, t_near, t_far = _roots(o, d, center, radius)
+    t = jnp.where(jnp.abs(t_near - t_search) <= jnp.abs(t_far - t_search), t_near, t_far)
+    p = o + t * d
+    n = (p - center) / radius
+    return t, n
+
+
+def intersect(rc, row, t_max):
+    """The search's test of one packed row: (hit, t, 0, 0) (no barycentrics)."""
+    hit, t = intersect_sphere(rc.o, rc.d, row, t_max)
+    return hit, t, jnp.zeros_like(t), jnp.zeros_like(t)
+
+
+def surface(scene, o, d, k, t_search, time, mine):
+    """Sphere `k` of `scene` (`SceneArrays`) re-evaluated at the root nearest `t_search`, at
+    `time`: (point, outward normal twice, material, extent, uv); uv only with textures. `mine`:
+    the lanes whose primitive is a sphere (the others are discarded by the caller)."""
+    feats = scene.features
+    k = jnp.clip(k, 0, scene.spheres.shape[0] - 1)
+    sph = pose_at(scene.spheres, scene.spheres_end, k, time, feats.has_motion)
+    _, n = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
+    p = sph[:3] + sph[3] * n  # on the surface exactly, not o + t d
+    uv = jnp.zeros(2, jnp.float32)
+    if feats.texture_kinds:  # longitude, latitude
+        # of the equator point on other lanes: arcsin's infinite slope at a clipped +-1 (and
+        # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
+        n_uv = jnp.where(mine & (jnp.abs(n[1]) < 1.0), n, jnp.array([1.0, 0.0, 0.0]))
+        uv = jnp.stack([0.5 + jnp.arctan2(n_uv[2], n_uv[0]) / (2 * jnp.pi), 0.5 + jnp.arcsin(n_uv[1]) / jnp.pi])
+    return p, n, n, scene.sphere_material[k], jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), uv
