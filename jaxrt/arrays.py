@@ -39,8 +39,18 @@ class Features:
         return bool(self.area_light_kinds)
 
 
+# The materials' numeric fields: name -> components (3: RGB, 0: a scalar), as the host packs them
+# from `scene.description.Material` and sweeps and fits address them ("materials.NAME.FIELD").
+MATERIAL_FIELDS = {"diffuse": 3, "specular": 3, "exponent": 0, "mirror": 3, "glossy": 3, "transmission": 3, "ior": 0,
+                   "emission": 3}
+# fields whose nonzero values need a code path that is compiled only when a material uses it
+MATERIAL_FEATURE = {"mirror": "has_mirror", "glossy": "has_glossy", "transmission": "has_dielectric",
+                    "emission": "has_emission"}
+
+
 class Materials(eqx.Module):
-    """Per-material arrays, indexed by material id. All are differentiable."""
+    """Per-material arrays, indexed by material id (the fields of `MATERIAL_FIELDS`, then the
+    texture index). All but the texture index are differentiable."""
 
     diffuse: jax.Array  # (M, 3)
     specular: jax.Array  # (M, 3)

@@ -21,6 +21,7 @@ parameters down, not the renderer's bias), the steps taken, and the fitted rende
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -105,83 +106,27 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     compiled_fit = dataclasses.replace(compiled, arrays=arrays, camera=cam)
     options = dataclasses.replace(options, tile_size=min(options.tile_size, max(camera.width, camera.height)))
 
-    to_y = lambda v: np.array([np.log(x) if pos else x for x, pos in zip(v, positive)], np.float32)
-    to_values = lambda y: [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), positive)]
     pooled = lambda im: _pool(im, pool)
     target_j = pooled(jnp.asarray(target))
     programs = _fit_programs(resolved, tuple(positive), options, pool, rtol, atol, max_steps)
-    args = (arrays, cam, key, target_j)
-
-    def jacobian(y):
-        jac, (r, image) = programs.jacobian(jnp.asarray(y), args)
-        return np.asarray(jac), np.asarray(r), np.asarray(image)
-
-    # 1. multi-start: the grid of starts as one sweep
+    problem = _Problem(resolved, positive, bounds, programs, (arrays, cam, key, target_j), int(target_j.size), verbose)
     start = [init[p.path] for p in resolved]
     if multistart > 1:
-        axes = [np.exp(np.linspace(np.log(lo), np.log(hi), multistart)) if pos else np.linspace(lo, hi, multistart)
-                for (lo, hi), pos in zip((bounds[p.path] for p in resolved), positive)]
-        grid = {p.path: a for p, a in zip(resolved, axes)}
-        swept = sweep(compiled_fit, grid, key, options, grid=True)
-        errors = np.array([float(jnp.mean((pooled(jnp.asarray(im)) - target_j) ** 2)) for im in swept.images])
-        best = int(np.argmin(errors))
-        start = [float(swept.values[p.path][best]) for p in resolved]
-        if verbose:
-            print(f"multi-start: {len(errors)} starts, best {_fmt(resolved, start)} (rmse {np.sqrt(errors[best]):.4g})")
-
-    history = []
-    n_res = int(target_j.size)
-
-    def record(step, loss, y):
-        values = to_values(y)
-        rmse = float(np.sqrt(2 * loss / n_res))
-        history.append((int(step), rmse, {p.path: v for p, v in zip(resolved, values)}))
-        if verbose:
-            print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(resolved, values)}", flush=True)
-
-    _STEP_RECORDERS.append(record)
+        start = _multistart(problem, compiled_fit, key, options, multistart, pooled, target_j)
+    token = _RECORDER.set(problem.record)
     try:
-        # 2. Levenberg-Marquardt with forward-mode Jacobians, where they say something at the start
-        y0 = jnp.asarray(to_y(start))
-        jac, r, image = jacobian(y0)
-        informative, converged = _informative(jac), False
-        y, method, steps = np.asarray(y0), "levenberg-marquardt", 0
-        if informative.all():
-            y, converged, steps = programs.least_squares(y0, args)
-            y, steps = np.asarray(y), int(steps)
-            jac, r, image = jacobian(y)
-            informative = _informative(jac)
-        if informative.all() and not bool(converged):
-            # once more from where it stopped (with fresh damping) before giving up on derivatives
-            if verbose:
-                print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
-            y, converged, more = programs.least_squares(jnp.asarray(y), args)
-            y, steps = np.asarray(y), steps + int(more)
-            jac, r, image = jacobian(y)
-            informative = _informative(jac)
-        if not informative.all() or not bool(converged):
-            # 3. no derivative information (or no convergence): Nelder-Mead on the same objective
+        y, jac, r, image, steps, converged = _solve(problem, start, max_steps)
+        informative = _informative(jac)
+        method = "levenberg-marquardt"
+        if not informative.all() or not converged:
             why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
                 if not informative.all() else "Levenberg-Marquardt did not converge"
-            if verbose:
-                print(f"derivative-free fallback (Nelder-Mead): {why}")
-            # within the search bounds: unbounded, Nelder-Mead was measured to run the focus distance
-            # off to 2.9e4 (bounds 0.87..7.8) on a noisy objective
-            box = (jnp.asarray(to_y([bounds[p.path][0] for p in resolved])),
-                   jnp.asarray(to_y([bounds[p.path][1] for p in resolved])))
-            inside = lambda y: np.clip(np.asarray(y), *map(np.asarray, box))
-            # from wherever is better: the start, or where Levenberg-Marquardt stopped (its
-            # residuals are those of the Jacobian program, already compiled)
-            y_nm = inside(y) if np.sum(r**2) < np.sum(jacobian(y0)[1] ** 2) else inside(y0)
-            y, _, steps = programs.nelder_mead(jnp.asarray(y_nm), (args, box))
-            y = inside(y)
-            jac, r, image = jacobian(y)
-            record(steps, 0.5 * float(np.sum(r.astype(np.float64) ** 2)), y)
-            method, steps = "nelder-mead", int(steps)
+            y, jac, r, image, steps = _fallback(problem, start, y, r, why)
+            method = "nelder-mead"
     finally:
-        _STEP_RECORDERS.pop()
+        _RECORDER.reset(token)
 
-    values = to_values(y)
+    values = problem.to_values(y)
     stderr, corr = _stderr(jac, r, y, positive)
     warnings = _diagnose([p.path for p in resolved], values, stderr, corr, [bounds[p.path] for p in resolved])
     if verbose:
@@ -189,17 +134,103 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
             print(f"warning: {w}")
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
-                     time.perf_counter() - t0, image, history, warnings)
+                     time.perf_counter() - t0, image, problem.history, warnings)
 
 
-# Where the solvers' per-step callback reports (the innermost running fit): the compiled programs
-# are shared between fits, so the callback cannot close over one fit's history.
-_STEP_RECORDERS: list = []
+@dataclass
+class _Problem:
+    """One fit: its parameters (fitted as y: logarithms of the positive ones), bounds, compiled
+    programs and their arguments, and the history of solver steps."""
+
+    resolved: list
+    positive: list
+    bounds: dict
+    programs: "_FitPrograms"
+    args: tuple  # (arrays, camera, key, pooled target)
+    n_residuals: int
+    verbose: bool
+    history: list = dataclasses.field(default_factory=list)
+
+    def to_y(self, values):
+        return np.array([np.log(x) if pos else x for x, pos in zip(values, self.positive)], np.float32)
+
+    def to_values(self, y):
+        return [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), self.positive)]
+
+    def jacobian(self, y):
+        """(J, residuals, image) at y: one program renders and differentiates."""
+        jac, (r, image) = self.programs.jacobian(jnp.asarray(y), self.args)
+        return np.asarray(jac), np.asarray(r), np.asarray(image)
+
+    def record(self, step, loss, y):
+        values = self.to_values(y)
+        rmse = float(np.sqrt(2 * loss / self.n_residuals))
+        self.history.append((int(step), rmse, {p.path: v for p, v in zip(self.resolved, values)}))
+        if self.verbose:
+            print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(self.resolved, values)}", flush=True)
+
+
+def _multistart(problem: _Problem, compiled_fit, key, options, n: int, pooled, target_j) -> list:
+    """The best of a grid of n starts per parameter (log-spaced for positive ones) within the
+    bounds, rendered as one sweep (one compiled program)."""
+    axes = [np.exp(np.linspace(np.log(lo), np.log(hi), n)) if pos else np.linspace(lo, hi, n)
+            for (lo, hi), pos in zip((problem.bounds[p.path] for p in problem.resolved), problem.positive)]
+    swept = sweep(compiled_fit, {p.path: a for p, a in zip(problem.resolved, axes)}, key, options, grid=True)
+    errors = np.array([float(jnp.mean((pooled(jnp.asarray(im)) - target_j) ** 2)) for im in swept.images])
+    best = int(np.argmin(errors))
+    start = [float(swept.values[p.path][best]) for p in problem.resolved]
+    if problem.verbose:
+        print(f"multi-start: {len(errors)} starts, best {_fmt(problem.resolved, start)} (rmse {np.sqrt(errors[best]):.4g})")
+    return start
+
+
+def _solve(problem: _Problem, start, max_steps: int):
+    """Levenberg-Marquardt with forward-mode Jacobians from `start`, where they say something
+    there; once more from where it stopped (with fresh damping) if it does not converge. Returns
+    (y, J, residuals, image, steps, converged)."""
+    y0 = jnp.asarray(problem.to_y(start))
+    jac, r, image = problem.jacobian(y0)
+    y, steps, converged = np.asarray(y0), 0, False
+    if _informative(jac).all():
+        y, converged, steps = problem.programs.least_squares(y0, problem.args)
+        y, steps = np.asarray(y), int(steps)
+        jac, r, image = problem.jacobian(y)
+    if _informative(jac).all() and not bool(converged):
+        if problem.verbose:
+            print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
+        y, converged, more = problem.programs.least_squares(jnp.asarray(y), problem.args)
+        y, steps = np.asarray(y), steps + int(more)
+        jac, r, image = problem.jacobian(y)
+    return y, jac, r, image, steps, bool(converged)
+
+
+def _fallback(problem: _Problem, start, y_lm, r_lm, why: str):
+    """Nelder-Mead on the same objective within the search bounds (unbounded, it was measured to
+    run the focus distance off to 2.9e4 with bounds 0.87..7.8 on a noisy objective), from the
+    start or where Levenberg-Marquardt stopped, whichever is better. Returns (y, J, residuals,
+    image, steps)."""
+    if problem.verbose:
+        print(f"derivative-free fallback (Nelder-Mead): {why}")
+    box = tuple(jnp.asarray(problem.to_y([problem.bounds[p.path][k] for p in problem.resolved])) for k in (0, 1))
+    inside = lambda y: np.clip(np.asarray(y), *map(np.asarray, box))
+    y0 = problem.to_y(start)
+    y_nm = inside(y_lm) if np.sum(r_lm**2) < np.sum(problem.jacobian(y0)[1] ** 2) else inside(y0)
+    y, _, steps = problem.programs.nelder_mead(jnp.asarray(y_nm), (problem.args, box))
+    y = inside(y)
+    jac, r, image = problem.jacobian(y)
+    problem.record(steps, 0.5 * float(np.sum(r.astype(np.float64) ** 2)), y)
+    return y, jac, r, image, int(steps)
+
+
+# Where the solver's per-step callback reports: the running fit's recorder, context-local (the
+# compiled solver programs are shared between fits, so the callback cannot close over one fit).
+_RECORDER: contextvars.ContextVar = contextvars.ContextVar("jaxrt_fit_recorder", default=None)
 
 
 def _record_step(step, loss, y):
-    if _STEP_RECORDERS:
-        _STEP_RECORDERS[-1](step, loss, y)
+    record = _RECORDER.get()
+    if record is not None:
+        record(step, loss, y)
 
 
 def _on_solver_step(**kw):

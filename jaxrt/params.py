@@ -25,16 +25,12 @@ import numpy as np
 
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError
+from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS
 from jaxrt.scene.compile import CompiledScene, SceneArrays
 from jaxrt.scene.description import PointLight
 from jaxrt.shading.lights import emitter_material_id
 
 CAMERA_FIELDS = {"position": 3, "look_at": 3, "up": 3, "fov": 0, "aperture": 0, "focus_distance": 0, "shutter": 2}
-MATERIAL_FIELDS = {"diffuse": 3, "specular": 3, "exponent": 0, "mirror": 3, "glossy": 3, "transmission": 3, "ior": 0,
-                   "emission": 3}
-# material fields whose nonzero values need a code path that is compiled only when used (`Features`)
-_MATERIAL_FEATURE = {"mirror": "has_mirror", "glossy": "has_glossy", "transmission": "has_dielectric",
-                     "emission": "has_emission"}
 _GEOMETRY = ("shapes", "meshes", "groups", "transform", "radius", "center", "corner", "edge_u", "edge_v", "normal", "size")
 
 
@@ -142,7 +138,7 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
         if field not in MATERIAL_FIELDS:
             raise fail(f"a material's sweepable fields are {', '.join(MATERIAL_FIELDS)}")
         row = list(scene.materials).index(name)
-        return _row_parameter(path, (f"materials.{field}",), row, MATERIAL_FIELDS[field], _MATERIAL_FEATURE.get(field))
+        return _row_parameter(path, (f"materials.{field}",), row, MATERIAL_FIELDS[field], MATERIAL_FEATURE.get(field))
     if any(part in path for part in _GEOMETRY):
         raise fail("geometry (shapes, their transforms and motion, light sizes) is built into the acceleration "
                    "structure on the host and cannot be swept in one program: compile one scene per value")

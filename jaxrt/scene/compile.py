@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_primitives, resolve_auto
-from jaxrt.arrays import Features, Materials, SceneArrays  # noqa: F401 (re-exported)
+from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS, Features, Materials, SceneArrays  # noqa: F401 (re-exported)
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.options import accel_spec
@@ -95,11 +95,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         raise JaxrtError(f"compile_scene: {e}") from None
     structure = build_accel(name, prims, **accel_params)
     mats = list(flat.materials)
-    arr = lambda attr, shape=(3,): jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *shape))
+    arr = lambda attr, width: jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *((width,) if width else ())))
     tex_names, tex_rows, images, image_size = pack_textures(scene.textures, scene.source)
     tex_index = np.array([tex_names.index(m.texture) if m.texture is not None else -1 for m in mats], np.int32)
-    materials = Materials(arr("diffuse"), arr("specular"), arr("exponent", ()), arr("mirror"), arr("glossy"),
-                          arr("transmission"), arr("ior", ()), arr("emission"), jnp.asarray(tex_index))
+    materials = Materials(**{f: arr(f, width) for f, width in MATERIAL_FIELDS.items()}, texture=jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
     area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
     used = set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
@@ -108,10 +107,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         has_triangles=len(flat.triangles) > 0,
         has_spheres=len(flat.spheres) > 0,
         has_point_lights=len(point_lights) > 0,
-        has_mirror=any(max(m.mirror) > 0 for m in used_mats),
-        has_dielectric=any(m.is_dielectric for m in used_mats),
-        has_emission=any(max(m.emission) > 0 for m in used_mats),
-        has_glossy=any(max(m.glossy) > 0 for m in used_mats),
+        **{flag: any(np.max(getattr(m, f)) > 0 for m in used_mats) for f, flag in MATERIAL_FEATURE.items()},
         has_motion=moving,
         area_light_kinds=tuple(k for i, k in enumerate(AREA_LIGHT_KINDS) if i in set(area_kinds.tolist())),
         texture_kinds=tuple(k for k in TEXTURE_KINDS if any(m.texture is not None and scene.textures[m.texture].type == k
