@@ -21,7 +21,6 @@ parameters down, not the renderer's bias), the steps taken, and the fitted rende
 
 from __future__ import annotations
 
-import contextvars
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -113,7 +112,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     start = [init[p.path] for p in resolved]
     if multistart > 1:
         start = _multistart(problem, compiled_fit, key, options, multistart, pooled, target_j)
-    token = _RECORDER.set(problem.record)
+    _STEP_RECORDERS.append(problem.record)
     try:
         y, jac, r, image, steps, converged = _solve(problem, start, max_steps)
         informative = _informative(jac)
@@ -124,7 +123,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
             y, jac, r, image, steps = _fallback(problem, start, y, r, why)
             method = "nelder-mead"
     finally:
-        _RECORDER.reset(token)
+        _STEP_RECORDERS.pop()
 
     values = problem.to_values(y)
     stderr, corr = _stderr(jac, r, y, positive)
@@ -222,15 +221,16 @@ def _fallback(problem: _Problem, start, y_lm, r_lm, why: str):
     return y, jac, r, image, int(steps)
 
 
-# Where the solver's per-step callback reports: the running fit's recorder, context-local (the
-# compiled solver programs are shared between fits, so the callback cannot close over one fit).
-_RECORDER: contextvars.ContextVar = contextvars.ContextVar("jaxrt_fit_recorder", default=None)
+# Where the solver's per-step callback reports: the innermost running fit's recorder. The compiled
+# solver programs are shared between fits, so the callback cannot close over one fit, and it runs
+# on XLA's callback thread, so a context variable would not reach it: a process-wide stack. (A
+# solver stepped from the host would need neither.)
+_STEP_RECORDERS: list = []
 
 
 def _record_step(step, loss, y):
-    record = _RECORDER.get()
-    if record is not None:
-        record(step, loss, y)
+    if _STEP_RECORDERS:
+        _STEP_RECORDERS[-1](step, loss, y)
 
 
 def _on_solver_step(**kw):

@@ -205,15 +205,38 @@ def program_options(options: RenderOptions) -> RenderOptions:
     return dataclasses.replace(options, tile_size=1)
 
 
-def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices: list):
-    """`pixel_moments` for one batch per device; a later render of a scene with the same structure,
-    array shapes and options reuses it (a sweep of parameter values compiles once)."""
+# Samples one host call computes at most: each call costs the host about 0.45 ms (dispatch, the
+# fold of its output; measured, experiments/profile.py), as long as some 1,000 samples of the
+# Cornell box take, so a call runs several batches (`default_batches_per_call`).
+CALL_SAMPLES = 1 << 15
+
+
+def default_batches_per_call(options: RenderOptions, n_batches: int) -> int:
+    """Batches each device computes per host call: a power of two, up to `CALL_SAMPLES` samples
+    and at most the `n_batches` a device has to do (a small image is not padded out to a big call)."""
+    most = max(1, CALL_SAMPLES // (options.batch * options.spp))
+    group = 1
+    while group * 2 <= min(most, n_batches):
+        group *= 2
+    return group
+
+
+def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices: list, group: int = 1):
+    """`pixel_moments` for `group` batches per device, one after another (`lax.map`, as `render`
+    runs its tiles: the same bits); a later render of a scene with the same structure, array
+    shapes and options reuses it (a sweep of parameter values compiles once)."""
     options = program_options(options)
-    n = options.batch * len(devices)
+    n = options.batch * group * len(devices)
     ids, first = jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.uint32)
-    fn = lambda s, c, k, i, f: pixel_moments(s, c, k, i, f, options.spp, options)
+    if group == 1:
+        fn = lambda s, c, k, i, f: pixel_moments(s, c, k, i, f, options.spp, options)
+    else:
+        def fn(s, c, k, i, f):
+            moments = lambda a: pixel_moments(s, c, k, a[0], a[1], options.spp, options)
+            total, total_sq = jax.lax.map(moments, (i.reshape(group, -1), f.reshape(group, -1)))
+            return total.reshape(-1, 3), total_sq.reshape(-1, 3)
     return compile_program("pixel_moments", fn, (scene, camera, key, ids, first),
-                           (False, False, False, True, True), devices, options)
+                           (False, False, False, True, True), devices, (options, group))
 
 
 def _dilate(mask):
@@ -226,7 +249,8 @@ def _dilate(mask):
 
 def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions(), *,
                  adaptive: AdaptiveOptions | None = None, progress: bool = False,
-                 on_tile: Callable[[int, int], None] | None = None, devices=None) -> RenderResult:
+                 on_tile: Callable[[int, int], None] | None = None, devices=None,
+                 batches_per_call: int | None = None) -> RenderResult:
     """Render tile by tile on the host: one compile, a progress bar, and Ctrl-C keeps finished work.
 
     Compile time is measured apart (ahead-of-time `lower().compile()`; 0 when a program compiled for
@@ -235,20 +259,25 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     `adaptive`, refinement rounds follow (see `AdaptiveOptions`); the same compiled program runs
     them on compacted tiles of the pixels that need more samples.
 
-    `devices` (None: the default device; "all"; a count; or a list) splits each call into one batch
-    per device (`shard_map`); the image is the same bits on any number of devices.
+    `devices` (None: the default device; "all"; a count; or a list) splits each call into batches
+    per device (`shard_map`); the image is the same bits on any number of devices. Each host call
+    runs `batches_per_call` batches per device (None: `default_batches_per_call`, enough to amortize
+    the host's cost per call), and `tiles_done`, `tiles_total` and `on_tile` count calls; the image
+    is the same bits for any number.
     """
     if adaptive is not None and options.sampler != "independent" and options.replicates < 2:
         raise ValueError(f"adaptive sampling needs a variance estimate: with the {options.sampler} sampler set "
                          f"RenderOptions.replicates >= 2 ({ADAPTIVE_REPLICATES} recommended), got {options.replicates}")
     devices = resolve_devices(devices)
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
-    # one call = one batch per device; the last call is padded with empty batches
-    per_call = len(devices)
+    # one call = `group` batches per device; the last call is padded with empty batches
+    group = (default_batches_per_call(options, -(-len(tiles) // len(devices))) if batches_per_call is None
+             else batches_per_call)
+    per_call = len(devices) * group
     tiles = np.concatenate([tiles, np.full((-len(tiles) % per_call, options.batch), -1, np.int32)])
     tiles = tiles.reshape(-1, per_call * options.batch)
     t0 = time.perf_counter()
-    compiled = _compiled_batch_program(scene, camera, key, options, devices)
+    compiled = _compiled_batch_program(scene, camera, key, options, devices, group)
     compile_seconds = time.perf_counter() - t0
     n_pix = camera.width * camera.height
     total = np.zeros((n_pix, 3), np.float64)

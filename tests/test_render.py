@@ -198,6 +198,10 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
     # batches of 64 (another compiled program) and the default 256: the same bits
     other_batch = jaxrt.render_tiles(c.arrays, c.camera, key, small_options(spp=2, tile_size=8, batch=64))
     assert opts.batch == 256 and np.array_equal(a.image, other_batch.image)
+    # one batch per host call, or several one after another in a call (the default here: 8 of its 15): the same bits
+    one_per_call = jaxrt.render_tiles(c.arrays, c.camera, key, small_options(spp=2, tile_size=8, batch=64),
+                                      batches_per_call=1)
+    assert other_batch.tiles_total < one_per_call.tiles_total and np.array_equal(a.image, one_per_call.image)
     pure = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, opts))
     assert np.array_equal(a.image, pure)
     other_key = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(99), opts)
@@ -207,14 +211,14 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
 
 def test_interrupt_keeps_finished_tiles(materials_scene, key):
     c = materials_scene
-    opts = small_options(spp=2, tile_size=8, batch=64)  # a batch is one 8 x 8 tile
+    opts = small_options(spp=2, tile_size=8, batch=64)  # a batch is one 8 x 8 tile, one per call
     full = jaxrt.render_tiles(c.arrays, c.camera, key, opts)
 
     def stop_after_two(done, total):
         if done == 2:
             raise KeyboardInterrupt
 
-    part = jaxrt.render_tiles(c.arrays, c.camera, key, opts, on_tile=stop_after_two)
+    part = jaxrt.render_tiles(c.arrays, c.camera, key, opts, on_tile=stop_after_two, batches_per_call=1)
     assert part.interrupted and part.tiles_done == 2 and not part.complete
     assert part.done.sum() == 2 * 64
     np.testing.assert_array_equal(part.image[part.done], full.image[part.done])
@@ -233,7 +237,7 @@ def test_cli_interrupt_writes_partial_exr(tmp_path, monkeypatch, capsys, devices
         def stop(done, total):
             if done == 1:
                 raise KeyboardInterrupt
-        return real(*args, **kw, on_tile=stop)
+        return real(*args, **kw, on_tile=stop, batches_per_call=1)  # (32 x 32 is one call by default)
 
     monkeypatch.setattr(jaxrt, "render_tiles", interrupted)
     out = tmp_path / "part.exr"
