@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import make_tree, two_child_layout
-from jaxrt.shapes import PrimitiveKinds
+from jaxrt.shapes import SHAPES, PrimitiveKinds, kind_index
 from jaxrt.accel.primitives import (ROW_WIDTH, AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, padded,
                                     primitive_counts, ray_constants, stack_capacity)
 from jaxrt.geometry.slab import safe_inverse
@@ -149,11 +149,14 @@ def _child_volumes(tree, prims: PrimitiveRows, volume: str) -> np.ndarray:
             start[node], end[node] = min(start[l], start[r]), max(end[l], end[r])
     rows = prims.rows.astype(np.float64)
     poses = rows.shape[1] // ROW_WIDTH
-    is_sphere = np.arange(prims.count) >= prims.n_triangles
-    # points and radii whose volume holds each primitive over the shutter: 3 vertices per pose, or the sphere's centre
-    pts = np.concatenate([rows[:, k * ROW_WIDTH:(k + 1) * ROW_WIDTH].reshape(-1, 3, 3) for k in range(poses)], axis=1)
-    rad = np.where(is_sphere[:, None], np.repeat(rows[:, 3::ROW_WIDTH], 3, axis=1), 0.0)
-    pts = np.where(is_sphere[:, None, None], np.repeat(pts[:, ::3], 3, axis=1), pts)  # spheres: centres only
+    # points and radii whose volume holds each primitive over the shutter: its kind's, per pose
+    kind = kind_index(prims.first_ids, np.arange(prims.count))
+    pts, rad = np.zeros((prims.count, 3 * poses, 3)), np.zeros((prims.count, 3 * poses))
+    for k in range(poses):
+        pose = rows[:, k * ROW_WIDTH:(k + 1) * ROW_WIDTH]
+        for i, shape in enumerate(SHAPES.values()):
+            mine = kind == i
+            pts[mine, 3 * k:3 * k + 3], rad[mine, 3 * k:3 * k + 3] = shape.volume_points(pose[mine])
 
     def fit(node):
         if end[node] <= start[node]:

@@ -2,7 +2,7 @@
 integrator call without knowing the kinds.
 
 Each kind's module has, on the host, `pack` (its geometry as packed rows of `motion.ROW_WIDTH`
-floats), `bounds` and `box_overlap` (for the builds); on the device, `intersect(rc, row, t_max)
+floats), `bounds`, `box_overlap` and `volume_points` (for the builds); on the device, `intersect(rc, row, t_max)
 -> (hit, t, b1, b2)` (the search's test) and `surface(scene, o, d, k, t_search, time, mine)` (the
 differentiable re-evaluation of a found hit). Global primitive ids run kind after kind in the
 order of `SHAPES` (triangles first, then spheres); `PrimitiveKinds` holds where each kind's ids

@@ -29,6 +29,12 @@ def bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, :3] - r, rows[:, :3] + r
 
 
+def volume_points(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3, 3) and radii (N, 3) whose balls a bounding volume must hold: the center (three
+    times, as a triangle has three vertices) and the radius."""
+    return np.repeat(rows[:, None, :3], 3, axis=1), np.repeat(rows[:, 3:4], 3, axis=1)
+
+
 def box_overlap(rows: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Whether spheres (rows (M, 9), float64) touch boxes (M, 3) center / half size: (M,) bool
     (the radius grown by 1e-6, so that a sphere touching a cell's face is listed there)."""

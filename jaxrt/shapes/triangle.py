@@ -28,6 +28,11 @@ def bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tri.min(axis=1), tri.max(axis=1)
 
 
+def volume_points(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3, 3) and radii (N, 3) whose balls a bounding volume must hold: the vertices."""
+    return rows.reshape(-1, 3, 3), np.zeros((len(rows), 3))
+
+
 def box_overlap(rows: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
     """SAT test of rows (M, 9) (float64) against boxes (M, 3) center / half size: (M,) bool."""
     v = rows.reshape(-1, 3, 3) - center[:, None, :]
