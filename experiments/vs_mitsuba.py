@@ -3,6 +3,7 @@ against a converged Mitsuba reference at 1-256 spp, and the time each needs to r
 (as a ratio; compile times apart).
 
     python experiments/vs_mitsuba.py [--max-spp 256] [--reference-spp 1024 --reference-runs 2] [--scenes cornell bunny thin_lens]
+    python experiments/vs_mitsuba.py --replot
 
 Scenes (direct light only: what both renderers model the same way): the Cornell box under its
 area light (scenes/cornell_area_light.toml, 256x256), the Stanford bunny (69k triangles, from
@@ -103,7 +104,14 @@ def main(argv=None) -> int:
     p.add_argument("--reference-spp", type=int, default=1024, help="per reference run (Mitsuba, independent sampler)")
     p.add_argument("--reference-runs", type=int, default=2)
     p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument("--replot", action="store_true", help="redraw the chart from the results file")
     args = p.parse_args(argv)
+    if args.replot:
+        import json
+
+        with open(os.path.join(RESULTS, "vs_mitsuba.json")) as f:
+            chart(json.load(f))
+        return 0
 
     from jaxrt.devices import configure_host
 

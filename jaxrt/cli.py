@@ -92,6 +92,7 @@ BENCH_STUDIES = {
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
     "profile": "where a sample's time goes in render: camera, hits, surface, direct light, ray tree, host loop (~4 min)",
     "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
+    "vs_mitsuba": "jaxrt and Mitsuba 3 side by side: RMSE against time, time to equal RMSE (~9 min; needs mitsuba)",
 }
 
 
