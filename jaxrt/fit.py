@@ -105,13 +105,12 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     compiled_fit = dataclasses.replace(compiled, arrays=arrays, camera=cam)
     options = dataclasses.replace(options, tile_size=min(options.tile_size, max(camera.width, camera.height)))
 
-    pooled = lambda im: _pool(im, pool)
-    target_j = pooled(jnp.asarray(target))
+    target_j = _pool(jnp.asarray(target), pool)
     programs = _fit_programs(resolved, tuple(positive), options, pool, rtol, atol, max_steps)
-    problem = _Problem(resolved, positive, bounds, programs, (arrays, cam, key, target_j), int(target_j.size), verbose)
+    problem = _Problem(resolved, positive, bounds, programs, (arrays, cam, key, target_j), pool, verbose)
     start = [init[p.path] for p in resolved]
     if multistart > 1:
-        start = _multistart(problem, compiled_fit, key, options, multistart, pooled, target_j)
+        start = _multistart(problem, compiled_fit, options, multistart)
     _STEP_RECORDERS.append(problem.record)
     try:
         y, jac, r, image, steps, converged = _solve(problem, start, max_steps)
@@ -146,7 +145,7 @@ class _Problem:
     bounds: dict
     programs: "_FitPrograms"
     args: tuple  # (arrays, camera, key, pooled target)
-    n_residuals: int
+    pool: int
     verbose: bool
     history: list = dataclasses.field(default_factory=list)
 
@@ -163,19 +162,20 @@ class _Problem:
 
     def record(self, step, loss, y):
         values = self.to_values(y)
-        rmse = float(np.sqrt(2 * loss / self.n_residuals))
+        rmse = float(np.sqrt(2 * loss / self.args[3].size))
         self.history.append((int(step), rmse, {p.path: v for p, v in zip(self.resolved, values)}))
         if self.verbose:
             print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(self.resolved, values)}", flush=True)
 
 
-def _multistart(problem: _Problem, compiled_fit, key, options, n: int, pooled, target_j) -> list:
+def _multistart(problem: _Problem, compiled_fit, options, n: int) -> list:
     """The best of a grid of n starts per parameter (log-spaced for positive ones) within the
     bounds, rendered as one sweep (one compiled program)."""
     axes = [np.exp(np.linspace(np.log(lo), np.log(hi), n)) if pos else np.linspace(lo, hi, n)
             for (lo, hi), pos in zip((problem.bounds[p.path] for p in problem.resolved), problem.positive)]
+    _, _, key, target = problem.args
     swept = sweep(compiled_fit, {p.path: a for p, a in zip(problem.resolved, axes)}, key, options, grid=True)
-    errors = np.array([float(jnp.mean((pooled(jnp.asarray(im)) - target_j) ** 2)) for im in swept.images])
+    errors = np.array([float(jnp.mean((_pool(jnp.asarray(im), problem.pool) - target) ** 2)) for im in swept.images])
     best = int(np.argmin(errors))
     start = [float(swept.values[p.path][best]) for p in problem.resolved]
     if problem.verbose:

@@ -236,7 +236,7 @@ def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices:
             total, total_sq = jax.lax.map(moments, (i.reshape(group, -1), f.reshape(group, -1)))
             return total.reshape(-1, 3), total_sq.reshape(-1, 3)
     return compile_program("pixel_moments", fn, (scene, camera, key, ids, first),
-                           (False, False, False, True, True), devices, (options, group))
+                           (False, False, False, True, True), devices, options)
 
 
 def _dilate(mask):

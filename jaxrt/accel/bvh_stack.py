@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel.bvh_build import make_tree, two_child_layout
-from jaxrt.shapes import SHAPES, PrimitiveKinds, kind_index
+from jaxrt.shapes import PrimitiveKinds, each_kind
 from jaxrt.accel.primitives import (ROW_WIDTH, AbstractAccel, Counters, Hit, PrimitiveRows, keep_closer, padded,
                                     primitive_counts, ray_constants, stack_capacity)
 from jaxrt.geometry.slab import safe_inverse
@@ -150,12 +150,11 @@ def _child_volumes(tree, prims: PrimitiveRows, volume: str) -> np.ndarray:
     rows = prims.rows.astype(np.float64)
     poses = rows.shape[1] // ROW_WIDTH
     # points and radii whose volume holds each primitive over the shutter: its kind's, per pose
-    kind = kind_index(prims.first_ids, np.arange(prims.count))
+    kinds = each_kind(prims.first_ids, np.arange(prims.count))
     pts, rad = np.zeros((prims.count, 3 * poses, 3)), np.zeros((prims.count, 3 * poses))
     for k in range(poses):
         pose = rows[:, k * ROW_WIDTH:(k + 1) * ROW_WIDTH]
-        for i, shape in enumerate(SHAPES.values()):
-            mine = kind == i
+        for shape, mine in kinds:
             pts[mine, 3 * k:3 * k + 3], rad[mine, 3 * k:3 * k + 3] = shape.volume_points(pose[mine])
 
     def fit(node):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxrt.shapes import SHAPES, kind_index
+from jaxrt.shapes import each_kind
 from jaxrt.geometry.bounds import group_bounds, round_outward
 
 
@@ -75,9 +75,8 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
         p = ids[j]
         keep = np.ones(len(p), bool)
         still = np.ones(len(p), bool) if moving is None else ~moving[p]
-        kind = kind_index(first_ids, p)
-        for i, shape in enumerate(SHAPES.values()):
-            mine = (kind == i) & still
+        for shape, mine in each_kind(first_ids, p):
+            mine &= still
             if mine.any():
                 keep[mine] = shape.box_overlap(rows[p[mine], :9].astype(np.float64), center[mine], half[mine])
         cells.append(ijk[keep, 0] + res[0] * (ijk[keep, 1] + res[1] * ijk[keep, 2]))

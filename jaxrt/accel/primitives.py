@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.geometry.bounds import round_outward
-from jaxrt.shapes import SHAPES, PrimitiveKinds
+from jaxrt.shapes import SHAPES, PrimitiveKinds, first_ids
 from jaxrt.shapes.motion import MOTION_ROW_WIDTH, ROW_WIDTH, row_at_time  # noqa: F401 (re-exported)
 from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
@@ -65,7 +65,7 @@ class PrimitiveRows(NamedTuple):
 
     @property
     def first_ids(self) -> np.ndarray:
-        return np.cumsum([0] + [self.counts[name] for name in SHAPES][:-1])
+        return first_ids(self.counts)
 
 
 def _static_rows(geometry: dict):

@@ -17,6 +17,7 @@ from jaxrt.accel import accel_parameters
 from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, implied_accel, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
 import jaxrt.validate as v
+from jaxrt.shading.lights import AREA_LIGHT_KINDS
 
 FOV_AXES = ("x", "y")
 
@@ -269,7 +270,8 @@ class SphereLight(_Validated):
 
 
 LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight}
-AREA_LIGHTS = (QuadLight, DiskLight, SphereLight)
+# the area lights: the kinds `jaxrt.shading.lights` packs and samples
+AREA_LIGHTS = tuple(LIGHT_TYPES[kind] for kind in AREA_LIGHT_KINDS)
 
 
 def light_kind(light) -> str:

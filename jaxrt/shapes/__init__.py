@@ -32,9 +32,8 @@ class PrimitiveKinds(eqx.Module):
     @staticmethod
     def of_counts(counts: dict) -> "PrimitiveKinds":
         """From {kind name: number of primitives} (host)."""
-        n = [int(counts.get(name, 0)) for name in SHAPE_NAMES]
-        return PrimitiveKinds(jnp.asarray(np.cumsum([0] + n[:-1]), jnp.int32),
-                              tuple(name for name, k in zip(SHAPE_NAMES, n) if k > 0))
+        return PrimitiveKinds(jnp.asarray(first_ids(counts), jnp.int32),
+                              tuple(name for name in SHAPE_NAMES if counts.get(name, 0) > 0))
 
     def first_id(self, name: str):
         return self.first_ids[SHAPE_NAMES.index(name)]
@@ -60,11 +59,20 @@ class PrimitiveKinds(eqx.Module):
         parts = []
         for i, name in enumerate(self.present):
             start = self.first_id(name)
-            end = self.first_id(self.present[i + 1]) if i + 1 < len(self.present) else jnp.iinfo(jnp.int32).max
-            parts.append(SHAPES[name].surface(scene, o, d, prim - start, t_search, time, (prim >= start) & (prim < end)))
+            mine = prim >= start
+            if i + 1 < len(self.present):
+                mine = mine & (prim < self.first_id(self.present[i + 1]))
+            parts.append(SHAPES[name].surface(scene, o, d, prim - start, t_search, time, mine))
         return self.select(prim, parts)
 
 
-def kind_index(first_ids, ids) -> np.ndarray:
-    """Host: the kind (index into `SHAPES`) of each global id, from the kinds' first ids."""
-    return np.searchsorted(np.asarray(first_ids), np.asarray(ids), side="right") - 1
+def first_ids(counts: dict) -> np.ndarray:
+    """Host: the first global id of each kind in `SHAPES` order, from {kind name: count}."""
+    n = [int(counts.get(name, 0)) for name in SHAPE_NAMES]
+    return np.cumsum([0] + n[:-1])
+
+
+def each_kind(first_ids, ids):
+    """Host: (kind module, mask over `ids`) for every kind in `SHAPES`, from the kinds' first ids."""
+    kind = np.searchsorted(np.asarray(first_ids), np.asarray(ids), side="right") - 1
+    return [(shape, kind == i) for i, shape in enumerate(SHAPES.values())]
