@@ -85,60 +85,122 @@ def evaluate_hit(scene: SceneArrays, o, d, prim, t_search, time=0.0) -> Surface:
     return Surface(hit, p, n_g * flip, n_s * flip, entering, mat, uv, extent)
 
 
-def _unblocked(scene, s: Surface, target, lit, time):
-    """Any-hit shadow ray from the offset hit point to the light point `target`, stopping just short
+class ShadowQuery(NamedTuple):
+    """One light sample of a hit: what it adds if the light is seen, and the any-hit ray that decides it.
+    Queries with `lit` False add nothing and get t_max < 0 (their search ends in one trip)."""
+
+    value: jnp.ndarray  # (3,) reflected radiance when unblocked
+    lit: jnp.ndarray  # the sample can light the point at all (above the surface, the lobe not zero)
+    origin: jnp.ndarray
+    direction: jnp.ndarray
+    t_max: jnp.ndarray
+
+
+def _shadow_query(s: Surface, target, lit, value) -> ShadowQuery:
+    """The any-hit ray from the offset hit point to the light point `target`, stopping just short
     of it. The ray is aimed from the offset origin: aimed from the hit point, the offset would carry
-    it into an area light's surface before its end (measured: blocked at grazing offsets).
-    Lanes that need no shadow ray get t_max < 0 and end in one trip."""
+    it into an area light's surface before its end (measured: blocked at grazing offsets)."""
     origin = offset_origin(s.p, s.n_geom, target - s.p, s.extent)
     w = target - origin
     dist = safe_sqrt(jnp.dot(w, w))
     direction = w / jnp.where(dist > 0, dist, 1.0)
     t_max = jnp.where(lit & (dist > 0), dist * (1.0 - SHADOW_SHORTEN), -1.0)
-    return ~scene.accel.any_hit(origin, direction, t_max, time)
+    return ShadowQuery(value, lit, origin, direction, t_max)
 
 
-def direct_light(scene: SceneArrays, s: Surface, wo, material, ctx: Context, node: Node, options: RenderOptions):
-    """Radiance reflected (diffuse + Phong highlight) from point lights and area lights."""
+def _lobes(scene: SceneArrays, s: Surface):
+    lobes = reflectance(scene, s.material, s.uv)
+    return lobes, s.hit & lobes.reflects
+
+
+def point_light_query(scene: SceneArrays, s: Surface, wo, pos, intensity) -> ShadowQuery:
+    """The light of the point light at `pos` reflected at hit `s` towards `wo`."""
+    (kd, ks, exponent), needs = _lobes(scene, s)
+    to_light = pos - s.p
+    dist2 = jnp.dot(to_light, to_light)
+    dist = safe_sqrt(dist2)
+    wi = to_light / jnp.where(dist > 0, dist, 1.0)
+    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
+    lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    return _shadow_query(s, pos, lit, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0))
+
+
+def area_light_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions,
+                     row, kind, radiance, index, j) -> ShadowQuery:
+    """Sample `j` of `options.light_samples` of area light `index` (its packed `row`, `kind`,
+    `radiance`), reflected at hit `s` towards `wo`."""
+    (kd, ks, exponent), needs = _lobes(scene, s)
+    n_samples = options.light_samples
+    seed = combine(node.dim, _AREA_LIGHT + index)
+    u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples, seed)
+    wi, dist, factor, ok = sample_area_light(scene.features.area_light_kinds, row, kind, s.p, u)
+    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
+    lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    return _shadow_query(s, s.p + dist * wi, lit, fcos * radiance * factor)
+
+
+def _area_lights(scene: SceneArrays):
+    """Each area light's (row, kind, radiance, index): the per-light arguments of `area_light_query`."""
+    return (scene.area_lights, scene.area_light_kind, scene.area_light_radiance,
+            jnp.arange(scene.area_lights.shape[0], dtype=jnp.uint32))
+
+
+def light_queries(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions):
+    """All light samples of hit `s` at once: (point-light queries stacked (L_point,), area-light
+    queries stacked (L_area, light_samples)); None for a kind the scene lacks (`jaxrt.wavefront`)."""
     feats = scene.features
-    kd, ks, exponent = lobes = reflectance(scene, material, s.uv)
-    needs = s.hit & lobes.reflects
+    point = area = None
+    if feats.has_point_lights:
+        point = jax.vmap(lambda pos, i: point_light_query(scene, s, wo, pos, i))(scene.light_position, scene.light_intensity)
+    if feats.has_area_lights:
+        samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
+        one = lambda *light: jax.vmap(lambda j: area_light_query(scene, s, wo, ctx, node, options, *light, j))(samples)
+        area = jax.vmap(one)(*_area_lights(scene))
+    return point, area
+
+
+def light_total(point: ShadowQuery | None, point_seen, area: ShadowQuery | None, area_seen):
+    """Direct light from `light_queries` and whether each one's light is seen: the point lights
+    one after another, then each area light's mean over its samples (the order `direct_light` adds them in)."""
+    total = jnp.zeros(3, jnp.float32)
+    running_sum = lambda start, values: jax.lax.scan(lambda acc, v: (acc + v, None), start, values)[0]
+    if point is not None:
+        total = running_sum(total, jnp.where(point_seen[:, None], point.value, 0.0))
+    if area is not None:
+        zero, n = jnp.zeros(3, jnp.float32), area.value.shape[1]
+        one_light = lambda acc, light: (acc + running_sum(zero, jnp.where(light[1][:, None], light[0], 0.0)) / n, None)
+        total = jax.lax.scan(one_light, total, (area.value, area_seen))[0]
+    return total
+
+
+def direct_light(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions):
+    """Radiance reflected (diffuse + Phong highlight) from point lights and area lights, light
+    after light and sample after sample, each shadow ray traced on its own (the per-sample
+    schedule; `jaxrt.wavefront` makes every query at once and traces them in one batch)."""
+    feats = scene.features
+    seen = lambda q: q.lit & ~scene.accel.any_hit(q.origin, q.direction, q.t_max, ctx.time)
+    add = lambda acc, q: acc + jnp.where(seen(q), q.value, 0.0)
     total = jnp.zeros(3, jnp.float32)
     if feats.has_point_lights:
-        def one_point_light(acc, light):
-            pos, intensity = light
-            to_light = pos - s.p
-            dist2 = jnp.dot(to_light, to_light)
-            dist = safe_sqrt(dist2)
-            wi = to_light / jnp.where(dist > 0, dist, 1.0)
-            fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-            lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-            seen = lit & _unblocked(scene, s, pos, lit, ctx.time)
-            return acc + jnp.where(seen, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0), 0.0), None
-
-        total, _ = jax.lax.scan(one_point_light, total, (scene.light_position, scene.light_intensity))
+        total, _ = jax.lax.scan(lambda acc, light: (add(acc, point_light_query(scene, s, wo, *light)), None), total,
+                                (scene.light_position, scene.light_intensity))
     if feats.has_area_lights:
-        n_samples = options.light_samples
-
         def one_area_light(acc, light):
-            row, kind, radiance, index = light
-            seed = combine(node.dim, _AREA_LIGHT + index)
+            one_sample = lambda acc_l, j: (add(acc_l, area_light_query(scene, s, wo, ctx, node, options, *light, j)), None)
+            samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
+            acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), samples)
+            return acc + acc_l / options.light_samples, None
 
-            def one_sample(acc_l, j):
-                u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples, seed)
-                wi, dist, factor, ok = sample_area_light(feats.area_light_kinds, row, kind, s.p, u)
-                fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-                lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-                seen = lit & _unblocked(scene, s, s.p + dist * wi, lit, ctx.time)
-                return acc_l + jnp.where(seen, fcos * radiance * factor, 0.0), None
-
-            acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), jnp.arange(n_samples, dtype=jnp.uint32))
-            return acc + acc_l / n_samples, None
-
-        lights = (scene.area_lights, scene.area_light_kind, scene.area_light_radiance,
-                  jnp.arange(scene.area_lights.shape[0], dtype=jnp.uint32))
-        total, _ = jax.lax.scan(one_area_light, total, lights)
+        total, _ = jax.lax.scan(one_area_light, total, _area_lights(scene))
     return total
+
+
+def emitted(scene: SceneArrays, s: Surface):
+    """What the ray sees without any light sample: the background on a miss, an emitter's front."""
+    radiance = jnp.where(s.hit, 0.0, scene.background)
+    if scene.features.has_emission:
+        radiance = radiance + jnp.where(s.hit & s.entering, scene.materials.emission[s.material], 0.0)
+    return radiance
 
 
 def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions, prim=None):
@@ -150,13 +212,9 @@ def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
     else:
         t_search = jnp.float32(0.0)
     s = evaluate_hit(scene, o, d, prim, t_search, ctx.time)
-    m = scene.materials
-    feats = scene.features
-    radiance = jnp.where(s.hit, 0.0, scene.background)
-    if feats.has_emission:
-        radiance = radiance + jnp.where(s.hit & s.entering, m.emission[s.material], 0.0)
-    if feats.has_point_lights or feats.has_area_lights:
-        radiance = radiance + direct_light(scene, s, -d, s.material, ctx, node, options)
+    radiance = emitted(scene, s)
+    if scene.features.has_point_lights or scene.features.has_area_lights:
+        radiance = radiance + direct_light(scene, s, -d, ctx, node, options)
     return radiance, s
 
 
@@ -203,9 +261,7 @@ def _push_children(scene, rays, nodes, size, capacity: int, d, s: Surface, node:
 def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions, prim=None):
     """Radiance along the camera ray (o, d): the ray tree as a loop over a ray stack. With `prim`,
     the camera ray's first hit is known to be that primitive (see `shade`)."""
-    feats = scene.features
-    branching = int(feats.has_mirror or feats.has_dielectric) + int(feats.has_dielectric)
-    branching += options.glossy_samples if feats.has_glossy else 0
+    branching = tree_branching(scene.features, options)
     if options.max_depth <= 1 or branching == 0:
         return shade(scene, o, d, ctx, node, options, prim)[0]
     capacity = options.max_depth * branching + 1  # depth first: each level leaves < branching rays
@@ -236,6 +292,12 @@ def trace(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
         idle = lambda st: st
         return jax.lax.fori_loop(0, trips, lambda _, st: jax.lax.cond(st.size > 0, body, idle, st), init).radiance
     return jax.lax.while_loop(lambda st: st.size > 0, body, init).radiance
+
+
+def tree_branching(features, options: RenderOptions) -> int:
+    """The most children a hit spawns (`_children`): mirror / Fresnel reflection, refraction, glossy rays."""
+    branching = int(features.has_mirror or features.has_dielectric) + int(features.has_dielectric)
+    return branching + (options.glossy_samples if features.has_glossy else 0)
 
 
 def tree_size(branching: int, max_depth: int) -> int:

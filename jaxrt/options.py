@@ -17,6 +17,7 @@ import jaxrt.validate as v
 
 SAMPLER_NAMES = ("independent", "stratified", "sobol")  # jaxrt.sampling.samplers implements them (tested equal)
 FILTERS = ("box", "tent", "gaussian")
+SCHEDULES = ("auto", "wavefront", "per_sample")
 ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")  # = jaxrt.accel.ACCEL_BUILDERS (tested)
 BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 MAX_LEAF_SIZE = 7  # the BVH's leaf count field has 3 bits (= jaxrt.accel.bvh_build.MAX_LEAF_SIZE, tested)
@@ -92,6 +93,10 @@ class RenderOptions:
     light_samples: int = setting(1, "shadow rays per area light per shading point (soft shadows)", minimum=1, maximum=1024)
     glossy_samples: int = setting(1, "rays drawn from the glossy lobe per glossy hit (each carries 1/N)", minimum=1, maximum=64)
     reverse_mode: bool = setting(False, "the ray tree as a fixed-trip loop, for jax.grad", flag=False)
+    schedule: str = setting("auto", "how a call's rays are scheduled: wavefront (all rays through one queue, "
+                            "jaxrt.wavefront), per_sample (each sample's ray tree on its own stack, pixels in lockstep), "
+                            "auto (wavefront where the structure is searched by the work queue, else per_sample)",
+                            choices=SCHEDULES)
     replicates: int = setting(1, "stratified / sobol: independently randomized point sets a pixel's samples are split "
                               "into, for an honest variance of its mean (1: one set, the smallest error, no variance "
                               "channels)", minimum=1, maximum=1024)

@@ -24,6 +24,7 @@ from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
 from jaxrt.arrays import SceneArrays
+from jaxrt.wavefront import camera_waves, trace_wave, uses_wavefront
 
 
 # Dimensions of the camera decisions; every later decision hangs off ROOT (see integrator.Node).
@@ -60,31 +61,43 @@ def camera_ray(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample, op
     return o, d, Context(seed, time), node
 
 
+def _accumulate(acc, value, k, size: int):
+    """Add sample `k`'s value to the running (sum, sum of squared replicate sums, open replicate)."""
+    total, total_sq, replicate = acc
+    replicate = replicate + value
+    closes = (k + 1) % size == 0
+    total_sq = total_sq + jnp.where(closes, replicate * replicate, 0.0)
+    return total + value, total_sq, jnp.where(closes, 0.0, replicate)
+
+
 def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, first_sample, n_samples: int,
                   options: RenderOptions):
     """Per pixel `(P, 3)`: the sum of samples ``first_sample .. first_sample + n_samples - 1`` and
     the sum of the squares of their replicate sums (replicates of `options.replicate_size`
     samples; `n_samples` and `first_sample` are multiples of it). Row-major ids, negative =
-    padding; `first_sample` is (P,) or a scalar. `replicate_variance` turns them into a variance."""
+    padding; `first_sample` is (P,) or a scalar. `replicate_variance` turns them into a variance.
+
+    The wavefront schedule (`wavefront.uses_wavefront`) traces all the samples' rays through one
+    queue (`jaxrt.wavefront`); the per-sample one runs each pixel's samples one after another,
+    each sample's ray tree on its own stack (`integrator.trace`, vmapped over the pixels)."""
     first_sample = jnp.broadcast_to(jnp.asarray(first_sample, jnp.uint32), pixel_ids.shape)
     size = options.replicate_size
+    zero = jnp.zeros((pixel_ids.shape[0], 3), jnp.float32)
+    pids = jnp.maximum(pixel_ids, 0)
+    ks = jnp.arange(n_samples, dtype=jnp.uint32)
+    if uses_wavefront(scene, options):
+        make_ray = lambda pid, k: camera_ray(scene, camera, pixel_seed(key, pid), pid, k, options)
+        o, d, ctx, node = camera_waves(make_ray, pids, first_sample, n_samples)
+        values = trace_wave(scene, o, d, ctx, node, options)[: pids.shape[0] * n_samples].reshape(-1, n_samples, 3)
+        step = lambda acc, k: (_accumulate(acc, values[:, k], k, size), None)
+        return jax.lax.scan(step, (zero, zero, zero), ks)[0][:2]
 
     def pixel(pid, first):
-        pid = jnp.maximum(pid, 0)
         seed = pixel_seed(key, pid)  # once per pixel, not per sample
+        one = lambda acc, k: (_accumulate(acc, camera_sample(scene, camera, seed, pid, first + k, options), k, size), None)
+        return jax.lax.scan(one, (zero[0], zero[0], zero[0]), ks)[0][:2]
 
-        def one(acc, k):
-            total, total_sq, replicate = acc
-            value = camera_sample(scene, camera, seed, pid, first + k, options)
-            replicate = replicate + value
-            closes = (k + 1) % size == 0
-            total_sq = total_sq + jnp.where(closes, replicate * replicate, 0.0)
-            return (total + value, total_sq, jnp.where(closes, 0.0, replicate)), None
-
-        zero = jnp.zeros(3, jnp.float32)
-        return jax.lax.scan(one, (zero, zero, zero), jnp.arange(n_samples, dtype=jnp.uint32))[0][:2]
-
-    return jax.vmap(pixel)(pixel_ids, first_sample)
+    return jax.vmap(pixel)(pids, first_sample)
 
 
 def render_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions):
@@ -115,7 +128,10 @@ def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptio
     >>> img = jax.jit(render, static_argnums=3)(compiled.arrays, compiled.camera, jax.random.key(0), RenderOptions())
     """
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
-    values = jax.lax.map(lambda ids: render_pixels(scene, camera, key, ids, options), jnp.asarray(tiles))
+    if uses_wavefront(scene, options):  # one queue for the whole image (split when it would not fit: `trace_wave`)
+        values = render_pixels(scene, camera, key, jnp.asarray(tiles.ravel()), options)
+    else:
+        values = jax.lax.map(lambda ids: render_pixels(scene, camera, key, ids, options), jnp.asarray(tiles))
     flat_ids = tiles.ravel()
     keep = np.nonzero(flat_ids >= 0)[0]
     image = jnp.zeros((camera.width * camera.height, 3), jnp.float32)
@@ -228,7 +244,7 @@ def _compiled_batch_program(scene, camera, key, options: RenderOptions, devices:
     options = program_options(options)
     n = options.batch * group * len(devices)
     ids, first = jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.uint32)
-    if group == 1:
+    if group == 1 or uses_wavefront(scene, options):  # the wavefront takes the whole call as one queue
         fn = lambda s, c, k, i, f: pixel_moments(s, c, k, i, f, options.spp, options)
     else:
         def fn(s, c, k, i, f):

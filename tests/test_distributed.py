@@ -377,11 +377,12 @@ def test_every_feature_is_bitwise_deterministic_across_tiles(key, sampler):
     c = jaxrt.compile_scene(all_features_scene())
     f = c.arrays.features
     assert f.has_motion and f.has_glossy and f.area_light_kinds == ("quad", "disk") and c.camera.thin_lens
+    # replicates: adaptive sampling below needs a variance; each schedule with one of the samplers
     opts = jaxrt.RenderOptions(spp=4, max_depth=3, sampler=sampler, filter="gaussian", light_samples=2, glossy_samples=2,
-                               replicates=2)  # replicates: adaptive sampling below needs a variance
+                               replicates=2, schedule="wavefront" if sampler == "stratified" else "per_sample")
     a = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, tile_size=8)).image
     # another tile size, and (sobol) another batch size, i.e. another compiled program
-    other = dict(tile_size=5, batch=128) if sampler == "sobol" else dict(tile_size=5)
+    other = dict(tile_size=5, batch=128)
     b = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, **other)).image
     assert np.array_equal(a, b)
     # (the pure function equals the host loop: test_render.test_same_key_same_bits_and_tiling_does_not_matter)

@@ -1,6 +1,7 @@
 """Renders against closed-form radiance, predicted image positions, analytic series, and themselves
 (determinism, tiling, interrupts, derivatives)."""
 
+import dataclasses
 import os
 
 import equinox as eqx
@@ -207,6 +208,30 @@ def test_same_key_same_bits_and_tiling_does_not_matter(materials_scene, key):
     other_key = jaxrt.render_tiles(c.arrays, c.camera, jax.random.key(99), opts)
     assert not np.array_equal(a.image, other_key.image)
     assert np.isfinite(a.image).all()
+
+
+def test_the_wavefront_traces_the_ray_trees_of_the_stack_path_and_a_split_queue_gives_its_bits(materials_scene, key,
+                                                                                               monkeypatch):
+    """`jaxrt.wavefront` against the per-sample stack path (`schedule="per_sample"`) on a
+    scene with mirror, glass and glossy rays to depth 5: the same rays, their radiance summed in
+    another order (breadth first, not depth first), so the images agree to float32 rounding
+    except where a 1-ulp change of a ray flips a hit at an edge, which refraction amplifies
+    (measured over keys 0-2: 4-10 of 960 pixels off by more than 0.1%, the image means 1.5e-6 to
+    5.8e-6 apart). A queue that lost a level of the trees (a bug met while writing it: the
+    grandchildren of a wave were skipped) moved 8% of the pixels by up to 1.8 and the mean by
+    4.6%; it fails both checks. A call split into several queues (`QUEUE_RAYS`) gives the same bits."""
+    c = materials_scene
+    opts = small_options(spp=2, max_depth=5, schedule="wavefront")
+    wave = jaxrt.render_tiles(c.arrays, c.camera, key, opts).image
+    stack = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(opts, schedule="per_sample")).image
+    relative = np.abs(wave - stack).max(axis=-1) / np.maximum(np.abs(stack).max(axis=-1), 1e-3)
+    assert (relative > 1e-3).mean() <= 0.02, (relative > 1e-3).mean()
+    assert abs(wave.mean() - stack.mean()) <= 2e-5 * stack.mean()
+    from jaxrt import wavefront
+
+    monkeypatch.setattr(wavefront, "QUEUE_RAYS", wavefront.WAVE_RAYS * 4)  # several queues per call
+    split = np.asarray(jax.jit(lambda s, cam, k: jaxrt.render(s, cam, k, opts))(c.arrays, c.camera, key))
+    assert np.array_equal(wave, split)
 
 
 def test_interrupt_keeps_finished_tiles(materials_scene, key):

@@ -122,7 +122,9 @@ def test_reverse_and_forward_mode_match_each_other_and_central_differences(tmp_p
     x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
     weights = jax.random.uniform(jax.random.key(5), (SIDE, SIDE, 3))
     key = jax.random.key(2)
-    options = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, max_depth=3, reverse_mode=True)
+    # the wavefront schedule (what scenes searched by the work queue run); the per-sample one is
+    # compared with it at the end
+    options = jaxrt.RenderOptions(spp=2, tile_size=8, batch=64, max_depth=3, reverse_mode=True, schedule="wavefront")
     plain = dataclasses.replace(options, reverse_mode=False)
 
     def render_at(xs, options):
@@ -175,6 +177,15 @@ def test_reverse_and_forward_mode_match_each_other_and_central_differences(tmp_p
         fd_masked = np.sum(np.asarray(weights) * smooth * fd1)
         assert abs(g_masked - fd_masked) <= 0.01 * abs(fd_masked), (name, g_masked, fd_masked)
 
+    # The per-sample schedule's reverse mode (its fixed-trip ray-tree loop) gives the same gradient:
+    # the same rays summed in another order (measured: within 1e-5 relative; a path that dropped
+    # a kind of ray, or the derivative of one parameter, would be off by percent).
+    per_sample = dataclasses.replace(options, schedule="per_sample")
+    other = jax.jit(jax.grad(lambda xs, w: jnp.sum(w * render_at(xs, per_sample))))(x0, weights)
+    for name, g, h in zip(PARAMS, reverse, other):
+        np.testing.assert_allclose(np.asarray(h), np.asarray(g), rtol=1e-3, atol=1e-5 * np.abs(np.asarray(g)).max(),
+                                   err_msg=name)
+
 
 def test_without_the_option_the_ray_trees_while_loop_refuses_reverse_mode():
     """A mirror is enough for the ray tree's while_loop (traced only: JAX refuses while
@@ -190,3 +201,7 @@ def test_without_the_option_the_ray_trees_while_loop_refuses_reverse_mode():
     with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
         jax.jit(jax.grad(lambda x: loss(x, options))).trace(jnp.float32(40.0))
     jax.jit(jax.grad(lambda x: loss(x, dataclasses.replace(options, reverse_mode=True)))).trace(jnp.float32(40.0))
+    wavefront = dataclasses.replace(options, schedule="wavefront")  # its queue is a while_loop too
+    with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
+        jax.jit(jax.grad(lambda x: loss(x, wavefront))).trace(jnp.float32(40.0))
+    jax.jit(jax.grad(lambda x: loss(x, dataclasses.replace(wavefront, reverse_mode=True)))).trace(jnp.float32(40.0))

@@ -1,0 +1,179 @@
+"""The render path built for throughput: a call's camera samples traced as one queue of rays.
+
+`integrator.trace` follows one sample's ray tree with its own stack, and `vmap` runs every lane
+of a batch until the batch's slowest tree (and, inside it, its slowest traversal) is done. Here
+every ray of every sample of a call waits in one first-in-first-out queue instead:
+
+1. the camera rays of all samples are made at once (flat array code) and fill the queue;
+2. a loop takes the next `WAVE_RAYS` rays from the queue and, for all of them together: finds
+   their closest hits in one batched search (`closest_hit_batch`: the work queue for the BVH and
+   the trees, one vectorized scan for brute force), re-evaluates the surfaces (loop-free), makes
+   every light sample's shadow ray and traces them in one batched any-hit search, adds what each
+   ray carries to its sample, and appends the children that are deep and bright enough to the
+   queue's end (compacted, so finished rays cost nothing later).
+
+A ray's arithmetic depends only on its own inputs (its sample's seed and its node of the ray
+tree, the same sampler dimensions as `integrator.trace`), and the queue keeps every sample's rays
+in the order of its own tree (breadth first, children in `_children` order), however the
+samples of the call interleave: a ray's children are appended when it is taken, so a sample's
+rays enter and leave the queue in that order, and they are added to its radiance in that order
+(a scatter-add, which runs in index order). So a sample's radiance is the same bits whatever
+else is in the call: the image does not depend on tiles, batches, calls or devices.
+
+It is not the same bits as `trace`, which adds a tree's rays depth first and traces shadow
+rays one light at a time (same arithmetic per ray, another order of the sum; programs also
+contract multiply-adds differently). `RenderOptions.schedule` chooses (`uses_wavefront`).
+
+The queue holds a call's whole trees at worst (`tree_size` rays per sample), so a call whose
+trees would not fit in `QUEUE_RAYS` is split into sub-calls of fewer samples (`lax.map`).
+Derivatives: searches are not differentiated (search, then evaluate); with
+`RenderOptions.reverse_mode` the loop has a fixed trip count (the queue's capacity in waves), so
+`jax.grad` works through it; forward mode needs nothing.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxrt.accel.queue import AbstractQueuedAccel
+from jaxrt.arrays import SceneArrays
+from jaxrt.geometry.ray import offset_origin
+from jaxrt.integrator import (Context, Node, _children, emitted, evaluate_hit, light_queries, light_total,
+                              tree_branching, tree_size)
+from jaxrt.options import RenderOptions
+
+# Rays taken from the queue per loop trip. Measured (experiments/profile.py): XLA:CPU amortizes a
+# trip's fixed cost over some thousands of rays; a larger wave only wastes lanes at a call's end.
+WAVE_RAYS = 8192
+# Most rays one queue holds (a call's samples times their full tree); larger calls are split.
+QUEUE_RAYS = 1 << 20
+
+
+class _Queue(NamedTuple):
+    origin: jax.Array  # (capacity + wave, 3)
+    direction: jax.Array
+    throughput: jax.Array
+    node: jax.Array  # (capacity + wave, 4) uint32: the ray's `Node`
+    sample: jax.Array  # (capacity + wave,) int32: the camera sample it belongs to
+    head: jax.Array  # next ray to take
+    tail: jax.Array  # one past the last ray
+    radiance: jax.Array  # (samples + 1, 3): per sample (the last row takes padding lanes)
+
+
+def uses_wavefront(scene: SceneArrays, options: RenderOptions) -> bool:
+    """The schedule `options.schedule` names; "auto": the wavefront where the structure is searched
+    by the work queue (the BVHs, grids and trees), whose lanes a big wave keeps busy: measured
+    1.8-3.2x faster there, and 0.7-0.97x with brute force, whose per-ray scan has nothing to
+    balance and runs best in the per-sample schedule's small cache-resident batches
+    (experiments/schedules.py)."""
+    if options.schedule == "auto":
+        return isinstance(scene.accel, AbstractQueuedAccel)
+    return options.schedule == "wavefront"
+
+
+def _stack_nodes(node: Node):
+    return jnp.stack([node.depth, node.point, node.count, node.dim], axis=-1)
+
+
+def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions, time):
+    """Direct light of a wave of hits: every light sample's shadow ray in one batched any-hit search."""
+    point, area = jax.vmap(lambda s_, wo_, c, n: light_queries(scene, s_, wo_, c, n, options))(s, wo, ctx, node)
+    queries = [q for q in (point, area) if q is not None]
+    shapes = [q.lit.shape for q in queries]
+    flat = lambda name: jnp.concatenate([getattr(q, name).reshape(-1, *getattr(q, name).shape[len(sh):])
+                                         for q, sh in zip(queries, shapes)])
+    times = jnp.concatenate([jnp.broadcast_to(time.reshape(-1, *[1] * (len(sh) - 1)), sh).reshape(-1) for sh in shapes])
+    blocked = scene.accel.any_hit_batch(flat("origin"), flat("direction"), flat("t_max"), times)
+    seen, start = [], 0
+    for q, sh in zip(queries, shapes):
+        n = q.lit.size
+        seen.append(q.lit & ~blocked[start:start + n].reshape(sh))
+        start += n
+    seen = iter(seen)
+    point_seen = next(seen) if point is not None else None
+    area_seen = next(seen) if area is not None else None
+    return jax.vmap(light_total)(point, point_seen, area, area_seen)
+
+
+def _take(q: _Queue, wave: int):
+    """The next `wave` rays of the queue (past its tail: padding, `valid` False)."""
+    take = lambda a: jax.lax.dynamic_slice_in_dim(a, q.head, wave)
+    valid = q.head + jnp.arange(wave, dtype=jnp.int32) < q.tail
+    return take(q.origin), take(q.direction), take(q.throughput), take(q.node), take(q.sample), valid
+
+
+def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, wave: int, branching: int) -> _Queue:
+    """Take a wave of rays, shade it, queue its children."""
+    o, d, thr, nodes, sample, valid = _take(q, wave)
+    n_samples = q.radiance.shape[0] - 1
+    sample_ctx = Context(ctx.seed[sample], ctx.time[sample])
+    node = Node(*(nodes[:, k] for k in range(4)))
+    hit = scene.accel.closest_hit_batch(o, d, jnp.where(valid, jnp.inf, -1.0), sample_ctx.time)
+    s = jax.vmap(lambda o_, d_, p, t, tm: evaluate_hit(scene, o_, d_, p, t, tm))(o, d, hit.prim, hit.t, sample_ctx.time)
+    value = jax.vmap(lambda s_: emitted(scene, s_))(s)
+    if scene.features.has_point_lights or scene.features.has_area_lights:
+        value = value + _direct(scene, s, -d, sample_ctx, node, options, sample_ctx.time)
+    radiance = q.radiance.at[jnp.where(valid, sample, n_samples)].add(thr * value)
+    if branching == 0 or options.max_depth <= 1:
+        return q._replace(head=jnp.minimum(q.head + wave, q.tail), radiance=radiance)
+
+    # children, ray after ray and in `_children` order within a ray, compacted onto the tail
+    kids = jax.vmap(lambda d_, s_, n_, c: _children(scene, d_, s_, n_, c, options))(d, s, node, sample_ctx)
+    dirs = jnp.stack([k[0] for k in kids], axis=1)  # (wave, branching, 3)
+    weights = jnp.stack([jnp.broadcast_to(k[1], thr.shape) for k in kids], axis=1)
+    child_nodes = jnp.stack([_stack_nodes(k[2]) for k in kids], axis=1)
+    child_thr = thr[:, None, :] * weights
+    push = (valid & s.hit)[:, None] & (child_nodes[..., 0] < options.max_depth) & (jnp.max(child_thr, axis=-1) > options.min_throughput)
+    origins = jax.vmap(lambda p, n, e, dd: jax.vmap(lambda x: offset_origin(p, n, x, e))(dd))(s.p, s.n_geom, s.extent, dirs)
+    push = push.reshape(-1)
+    slot = jnp.where(push, q.tail + jnp.cumsum(push.astype(jnp.int32)) - 1, q.origin.shape[0])  # out of range: dropped
+    put = lambda a, v: a.at[slot].set(v.reshape(-1, *a.shape[1:]), mode="drop")
+    return _Queue(put(q.origin, origins), put(q.direction, dirs), put(q.throughput, child_thr),
+                  put(q.node, child_nodes), put(q.sample, jnp.broadcast_to(sample[:, None], (wave, branching))),
+                  jnp.minimum(q.head + wave, q.tail), q.tail + jnp.sum(push.astype(jnp.int32)), radiance)
+
+
+def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
+    """Radiance `(N, 3)` along the camera rays `o`, `d` `(N, 3)`, each the root of its sample's ray
+    tree (`ctx`, `node`: per-sample fields of shape (N,)), as `integrator.trace` defines it; N is a
+    multiple of `WAVE_RAYS`. Every wave has that many lanes, whatever N: XLA:CPU was measured here
+    to round the same computation differently at other array sizes (1 ulp in camera rays, which
+    moved a few edge pixels by 1e-3), so no arithmetic runs at a shape that depends on the call."""
+    n, wave = o.shape[0], WAVE_RAYS
+    if n % wave:
+        raise ValueError(f"trace_wave takes a multiple of WAVE_RAYS = {wave} rays, got {n}")
+    branching = tree_branching(scene.features, options)
+    rays = tree_size(branching, options.max_depth) if branching else 1
+    per_queue = max(1, QUEUE_RAYS // (rays * wave)) * wave
+    if n > per_queue:  # several queues one after another: the same bits, bounded memory
+        pad = -n % per_queue
+        padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]), (o, d, ctx, node))
+        chunks = jax.tree.map(lambda x: x.reshape(-1, per_queue, *x.shape[1:]), padded)
+        return jax.lax.map(lambda a: trace_wave(scene, *a, options), chunks).reshape(-1, 3)[:n]
+    capacity = n * rays
+    pad = lambda x, fill=0: jnp.concatenate([x, jnp.full((capacity + wave - n, *x.shape[1:]), fill, x.dtype)])
+    q = _Queue(pad(o), pad(d), pad(jnp.ones_like(o)), pad(_stack_nodes(node)), pad(jnp.arange(n, dtype=jnp.int32), n),
+               jnp.int32(0), jnp.int32(n), jnp.zeros((n + 1, 3), jnp.float32))
+    step = lambda q_: _wave(scene, ctx, options, q_, wave, branching)
+    more = lambda q_: q_.head < q_.tail
+    if options.reverse_mode:  # a loop of fixed trip count has a reverse-mode derivative
+        trips = -(-capacity // wave)
+        q = jax.lax.fori_loop(0, trips, lambda _, q_: jax.lax.cond(more(q_), step, lambda x: x, q_), q)
+    else:
+        q = jax.lax.while_loop(more, step, q)
+    return q.radiance[:n]
+
+
+def camera_waves(make_ray, pixel_ids, first_sample, n_samples: int):
+    """Camera rays of samples ``first .. first + n_samples - 1`` of each pixel, in waves of
+    `WAVE_RAYS` (padded with copies of the first sample): `make_ray(pid, sample)` per sample."""
+    n = pixel_ids.shape[0] * n_samples
+    pid = jnp.repeat(pixel_ids, n_samples)
+    sample = (first_sample[:, None] + jnp.arange(n_samples, dtype=jnp.uint32)[None, :]).reshape(-1)
+    pad = -n % WAVE_RAYS
+    pid, sample = (jnp.concatenate([x, jnp.repeat(x[:1], pad)]).reshape(-1, WAVE_RAYS) for x in (pid, sample))
+    rays = jax.lax.map(lambda a: jax.vmap(make_ray)(*a), (pid, sample))
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), rays)
