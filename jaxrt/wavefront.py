@@ -45,8 +45,10 @@ from jaxrt.integrator import (Context, Node, _children, emitted, evaluate_hit, l
                               tree_branching, tree_size)
 from jaxrt.options import RenderOptions
 
-# Rays taken from the queue per loop trip. Measured (experiments/profile.py): XLA:CPU amortizes a
-# trip's fixed cost over some thousands of rays; a larger wave only wastes lanes at a call's end.
+# Rays taken from the queue per loop trip: XLA:CPU amortizes a trip's fixed cost (some hundreds
+# of small kernels) over the wave. Measured on the default scene (BVH, 160x120, 4 spp, one run of
+# each): waves of 1024, 2048, 4096 and 8192 rays ran 1.25x, 0.95x, 2.0x and 2.55x the per-sample
+# schedule's speed (a shared machine: differences under ~30% are noise).
 WAVE_RAYS = 8192
 # Most rays one queue holds (a call's samples times their full tree); larger calls are split.
 QUEUE_RAYS = 1 << 20
@@ -68,10 +70,17 @@ def uses_wavefront(scene: SceneArrays, options: RenderOptions) -> bool:
     by the work queue (the BVHs, grids and trees), whose lanes a big wave keeps busy: measured
     1.8-3.2x faster there, and 0.7-0.97x with brute force, whose per-ray scan has nothing to
     balance and runs best in the per-sample schedule's small cache-resident batches
-    (experiments/schedules.py)."""
+    (experiments/schedules.py). Not where one wave's full trees overflow `QUEUE_RAYS` (many
+    glossy rays per hit, deep): the per-sample stack holds such a tree in depth x branching rays."""
     if options.schedule == "auto":
-        return isinstance(scene.accel, AbstractQueuedAccel)
+        return isinstance(scene.accel, AbstractQueuedAccel) and WAVE_RAYS * _tree_rays(scene, options) <= QUEUE_RAYS
     return options.schedule == "wavefront"
+
+
+def _tree_rays(scene: SceneArrays, options: RenderOptions) -> int:
+    """The most rays one sample's tree holds (the queue's capacity per sample)."""
+    branching = tree_branching(scene.features, options)
+    return tree_size(branching, options.max_depth) if branching else 1
 
 
 def _stack_nodes(node: Node):
@@ -146,7 +155,7 @@ def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: Rend
     if n % wave:
         raise ValueError(f"trace_wave takes a multiple of WAVE_RAYS = {wave} rays, got {n}")
     branching = tree_branching(scene.features, options)
-    rays = tree_size(branching, options.max_depth) if branching else 1
+    rays = _tree_rays(scene, options)
     per_queue = max(1, QUEUE_RAYS // (rays * wave)) * wave
     if n > per_queue:  # several queues one after another: the same bits, bounded memory
         pad = -n % per_queue
