@@ -144,3 +144,26 @@ def test_bench_lists_every_study_script_and_refuses_an_unknown_one(capsys):
     assert main(["bench", "nonsense"]) == 2
     err = capsys.readouterr().err
     assert "unknown study nonsense" in err and "Traceback" not in err
+
+
+def test_auto_schedule_takes_the_wavefront_for_queued_structures_only():
+    """`schedule = "auto"`: the wavefront for the structures searched by the work queue, the
+    per-sample schedule for brute force and the stack BVH (vmapped per-ray searches) and where one
+    wave's full ray trees would overflow the queue; a named schedule is taken as named."""
+    import dataclasses
+
+    from jaxrt import wavefront
+
+    scene = jaxrt.default_scene()  # mirror and glass: a ray tree of 31 rays at depth 5
+    auto = jaxrt.RenderOptions()
+    for accel, expected in (("bvh", True), ("grid", True), ("kdtree", True), ("brute", False), ("bvh_stack", False)):
+        c = jaxrt.compile_scene(scene, width=8, height=8, accel=accel)
+        assert wavefront.uses_wavefront(c.arrays, auto) is expected, accel
+        assert wavefront.uses_wavefront(c.arrays, dataclasses.replace(auto, schedule="wavefront"))
+        assert not wavefront.uses_wavefront(c.arrays, dataclasses.replace(auto, schedule="per_sample"))
+    c = jaxrt.compile_scene(scene, width=8, height=8, accel="bvh")
+    rays = wavefront._tree_rays(c.arrays, auto)
+    assert rays == 31 and wavefront.WAVE_RAYS * rays <= wavefront.QUEUE_RAYS
+    deep = dataclasses.replace(auto, max_depth=9)  # 511 rays per tree: one wave's trees are 4M rays
+    assert wavefront.WAVE_RAYS * wavefront._tree_rays(c.arrays, deep) > wavefront.QUEUE_RAYS
+    assert not wavefront.uses_wavefront(c.arrays, deep)
