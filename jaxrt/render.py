@@ -87,8 +87,8 @@ def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, fi
     ks = jnp.arange(n_samples, dtype=jnp.uint32)
     if uses_wavefront(scene, options):
         make_ray = lambda pid, k: camera_ray(scene, camera, pixel_seed(key, pid), pid, k, options)
-        o, d, ctx, node = camera_waves(make_ray, pids, first_sample, n_samples)
-        values = trace_wave(scene, o, d, ctx, node, options)[: pids.shape[0] * n_samples].reshape(-1, n_samples, 3)
+        (o, d, ctx, node), live = camera_waves(make_ray, pixel_ids, first_sample, n_samples)
+        values = trace_wave(scene, o, d, ctx, node, options, live)[: pids.shape[0] * n_samples].reshape(-1, n_samples, 3)
         step = lambda acc, k: (_accumulate(acc, values[:, k], k, size), None)
         return jax.lax.scan(step, (zero, zero, zero), ks)[0][:2]
 

@@ -110,8 +110,9 @@ def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: Render
 def _take(q: _Queue, wave: int):
     """The next `wave` rays of the queue (past its tail: padding, `valid` False)."""
     take = lambda a: jax.lax.dynamic_slice_in_dim(a, q.head, wave)
-    valid = q.head + jnp.arange(wave, dtype=jnp.int32) < q.tail
-    return take(q.origin), take(q.direction), take(q.throughput), take(q.node), take(q.sample), valid
+    sample = take(q.sample)
+    valid = (q.head + jnp.arange(wave, dtype=jnp.int32) < q.tail) & (sample < q.radiance.shape[0] - 1)
+    return take(q.origin), take(q.direction), take(q.throughput), take(q.node), sample, valid
 
 
 def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, wave: int, branching: int) -> _Queue:
@@ -145,26 +146,31 @@ def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, w
                   jnp.minimum(q.head + wave, q.tail), q.tail + jnp.sum(push.astype(jnp.int32)), radiance)
 
 
-def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions):
+def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOptions, live=None):
     """Radiance `(N, 3)` along the camera rays `o`, `d` `(N, 3)`, each the root of its sample's ray
     tree (`ctx`, `node`: per-sample fields of shape (N,)), as `integrator.trace` defines it; N is a
-    multiple of `WAVE_RAYS`. Every wave has that many lanes, whatever N: XLA:CPU was measured here
-    to round the same computation differently at other array sizes (1 ulp in camera rays, which
-    moved a few edge pixels by 1e-3), so no arithmetic runs at a shape that depends on the call."""
+    multiple of `WAVE_RAYS`. Samples where `live` (N,) is False are padding: not traced, radiance 0.
+    Every wave has `WAVE_RAYS` lanes, whatever N: XLA:CPU was measured here to round the same
+    computation differently at other array sizes (1 ulp in camera rays, which moved a few edge
+    pixels by 1e-3), so no arithmetic runs at a shape that depends on the call."""
     n, wave = o.shape[0], WAVE_RAYS
     if n % wave:
         raise ValueError(f"trace_wave takes a multiple of WAVE_RAYS = {wave} rays, got {n}")
+    live = jnp.ones(n, bool) if live is None else live
     branching = tree_branching(scene.features, options)
     rays = _tree_rays(scene, options)
     per_queue = max(1, QUEUE_RAYS // (rays * wave)) * wave
     if n > per_queue:  # several queues one after another: the same bits, bounded memory
         pad = -n % per_queue
         padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]), (o, d, ctx, node))
+        padded += (jnp.concatenate([live, jnp.zeros(pad, bool)]),)
         chunks = jax.tree.map(lambda x: x.reshape(-1, per_queue, *x.shape[1:]), padded)
-        return jax.lax.map(lambda a: trace_wave(scene, *a, options), chunks).reshape(-1, 3)[:n]
+        return jax.lax.map(lambda a: trace_wave(scene, *a[:4], options, a[4]), chunks).reshape(-1, 3)[:n]
     capacity = n * rays
     pad = lambda x, fill=0: jnp.concatenate([x, jnp.full((capacity + wave - n, *x.shape[1:]), fill, x.dtype)])
-    q = _Queue(pad(o), pad(d), pad(jnp.ones_like(o)), pad(_stack_nodes(node)), pad(jnp.arange(n, dtype=jnp.int32), n),
+    # padding samples start as already-taken rays of the sample index n (a row that is dropped)
+    q = _Queue(pad(o), pad(d), pad(jnp.ones_like(o)), pad(_stack_nodes(node)),
+               pad(jnp.where(live, jnp.arange(n, dtype=jnp.int32), n), n),
                jnp.int32(0), jnp.int32(n), jnp.zeros((n + 1, 3), jnp.float32))
     step = lambda q_: _wave(scene, ctx, options, q_, wave, branching)
     more = lambda q_: q_.head < q_.tail
@@ -177,12 +183,14 @@ def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: Rend
 
 
 def camera_waves(make_ray, pixel_ids, first_sample, n_samples: int):
-    """Camera rays of samples ``first .. first + n_samples - 1`` of each pixel, in waves of
-    `WAVE_RAYS` (padded with copies of the first sample): `make_ray(pid, sample)` per sample."""
+    """Camera rays of samples ``first .. first + n_samples - 1`` of each pixel (negative ids:
+    padding), in waves of `WAVE_RAYS`: `make_ray(pid, sample)` per sample, and which are live
+    (not padding; the rest of the last wave is padding too)."""
     n = pixel_ids.shape[0] * n_samples
     pid = jnp.repeat(pixel_ids, n_samples)
     sample = (first_sample[:, None] + jnp.arange(n_samples, dtype=jnp.uint32)[None, :]).reshape(-1)
     pad = -n % WAVE_RAYS
-    pid, sample = (jnp.concatenate([x, jnp.repeat(x[:1], pad)]).reshape(-1, WAVE_RAYS) for x in (pid, sample))
+    live = jnp.concatenate([pid >= 0, jnp.zeros(pad, bool)])
+    pid, sample = (jnp.concatenate([x, jnp.repeat(x[:1], pad)]).reshape(-1, WAVE_RAYS) for x in (jnp.maximum(pid, 0), sample))
     rays = jax.lax.map(lambda a: jax.vmap(make_ray)(*a), (pid, sample))
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), rays)
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), rays), live
