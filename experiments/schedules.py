@@ -7,7 +7,7 @@ compile time apart; the images compared (the same rays, summed in another order)
 
     python experiments/schedules.py
 
-Writes experiments/results/schedules.json and schedules.png. `RenderOptions.schedule = "auto"`
+Writes experiments/results/schedules.json and schedules.png (`--replot` redraws the chart). `RenderOptions.schedule = "auto"`
 takes the wavefront where the structure is searched by the work queue: the choice this measures.
 """
 
@@ -19,14 +19,14 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import machine_record, save_figure, write_results  # noqa: E402
+from common import save_figure, study_main  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WIDTH, HEIGHT, SPP, ROUNDS = 160, 120, 4, 3
 SCHEDULES = ("per_sample", "wavefront")
 
 
-def main() -> int:
+def fill(record, args):
     from jaxrt.devices import configure_host
 
     configure_host(os.cpu_count() or 1)
@@ -36,7 +36,7 @@ def main() -> int:
     import jaxrt
     from jaxrt.wavefront import uses_wavefront
 
-    record = {**machine_record(), "width": WIDTH, "height": HEIGHT, "spp": SPP, "rounds": ROUNDS, "scenes": {}}
+    record.update(width=WIDTH, height=HEIGHT, spp=SPP, rounds=ROUNDS, scenes={})
     scenes = [("default scene", jaxrt.default_scene())]
     scenes += [(os.path.basename(p), jaxrt.load_scene(p)) for p in sorted(glob.glob(os.path.join(REPO, "scenes", "*.toml")))]
     for name, scene in scenes:
@@ -64,9 +64,6 @@ def main() -> int:
               f"{entry['ns_per_sample']['wavefront']:.0f}: {entry['speedup']:.2f}x; compile "
               f"{compile_s['per_sample']:.1f} s / {compile_s['wavefront']:.1f} s; {entry['pixels_off_by_1e-4']} px off "
               f"by > 1e-4, mean {entry['relative_mean_difference']:.1e}", flush=True)
-    print(f"wrote {write_results('schedules', record)}")
-    plot(record, os.path.join(REPO, "experiments", "results", "schedules.png"))
-    return 0
 
 
 def plot(record, path):
@@ -92,4 +89,4 @@ def plot(record, path):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    study_main("schedules", fill, plot)

@@ -91,6 +91,7 @@ BENCH_STUDIES = {
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
     "profile": "where a sample's time goes in render: camera, hits, surface, direct light, ray tree, host loop (~4 min)",
+    "schedules": "the wavefront against the per-sample schedule on every example scene, images compared (~10 min)",
     "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
     "vs_mitsuba": "jaxrt and Mitsuba 3 side by side: RMSE against time, time to equal RMSE (~9 min; needs mitsuba)",
 }
