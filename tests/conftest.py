@@ -135,6 +135,7 @@ SLOW = {
     "test_pins.py": [f"test_example_scene_renders_its_pinned_bits[{os.path.basename(p)}]"
                      for p in glob.glob(os.path.join(REPO, "scenes", "*.toml"))],
     "test_render.py": [
+        "test_the_wavefront_traces_the_ray_trees_of_the_stack_path_and_a_split_queue_gives_its_bits",
         "test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing",
         "test_diffuse_quad_under_point_light_matches_closed_form",
         "test_every_structure_renders_the_brute_force_image",
