@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.arrays import SceneArrays
@@ -87,23 +88,21 @@ def _stack_nodes(node: Node):
     return jnp.stack([node.depth, node.point, node.count, node.dim], axis=-1)
 
 
-def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions, time):
+def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions):
     """Direct light of a wave of hits: every light sample's shadow ray in one batched any-hit search."""
     point, area = jax.vmap(lambda s_, wo_, c, n: light_queries(scene, s_, wo_, c, n, options))(s, wo, ctx, node)
     queries = [q for q in (point, area) if q is not None]
-    shapes = [q.lit.shape for q in queries]
-    flat = lambda name: jnp.concatenate([getattr(q, name).reshape(-1, *getattr(q, name).shape[len(sh):])
-                                         for q, sh in zip(queries, shapes)])
-    times = jnp.concatenate([jnp.broadcast_to(time.reshape(-1, *[1] * (len(sh) - 1)), sh).reshape(-1) for sh in shapes])
-    blocked = scene.accel.any_hit_batch(flat("origin"), flat("direction"), flat("t_max"), times)
-    seen, start = [], 0
-    for q, sh in zip(queries, shapes):
+
+    def rays(q):  # a kind's queries (wave, ...) as flat rays, each at its sample's time
         n = q.lit.size
-        seen.append(q.lit & ~blocked[start:start + n].reshape(sh))
-        start += n
-    seen = iter(seen)
-    point_seen = next(seen) if point is not None else None
-    area_seen = next(seen) if area is not None else None
+        time = jnp.broadcast_to(ctx.time.reshape(-1, *[1] * (q.lit.ndim - 1)), q.lit.shape)
+        return q.origin.reshape(n, 3), q.direction.reshape(n, 3), q.t_max.reshape(n), time.reshape(n)
+
+    blocked = scene.accel.any_hit_batch(*(jnp.concatenate(x) for x in zip(*map(rays, queries))))
+    ends = np.cumsum([q.lit.size for q in queries])[:-1]
+    seen = [q.lit & ~b.reshape(q.lit.shape) for q, b in zip(queries, jnp.split(blocked, ends))]
+    point_seen = seen.pop(0) if point is not None else None
+    area_seen = seen.pop(0) if area is not None else None
     return jax.vmap(light_total)(point, point_seen, area, area_seen)
 
 
@@ -125,7 +124,7 @@ def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, w
     s = jax.vmap(lambda o_, d_, p, t, tm: evaluate_hit(scene, o_, d_, p, t, tm))(o, d, hit.prim, hit.t, sample_ctx.time)
     value = jax.vmap(lambda s_: emitted(scene, s_))(s)
     if scene.features.has_point_lights or scene.features.has_area_lights:
-        value = value + _direct(scene, s, -d, sample_ctx, node, options, sample_ctx.time)
+        value = value + _direct(scene, s, -d, sample_ctx, node, options)
     radiance = q.radiance.at[jnp.where(valid, sample, n_samples)].add(thr * value)
     if branching == 0 or options.max_depth <= 1:
         return q._replace(head=jnp.minimum(q.head + wave, q.tail), radiance=radiance)
@@ -157,8 +156,7 @@ def trace_wave(scene: SceneArrays, o, d, ctx: Context, node: Node, options: Rend
     if n % wave:
         raise ValueError(f"trace_wave takes a multiple of WAVE_RAYS = {wave} rays, got {n}")
     live = jnp.ones(n, bool) if live is None else live
-    branching = tree_branching(scene.features, options)
-    rays = _tree_rays(scene, options)
+    branching, rays = tree_branching(scene.features, options), _tree_rays(scene, options)
     per_queue = max(1, QUEUE_RAYS // (rays * wave)) * wave
     if n > per_queue:  # several queues one after another: the same bits, bounded memory
         pad = -n % per_queue

@@ -6,13 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel.primitives import (AbstractAccel, Counters, Hit, PrimitiveRows, _batch_args, intersect_row, primitive_counts,
-                                   ray_constants)
-
-# Rays a batched search tests at once: every ray meets every row, so a batch makes (rays x rows)
-# intermediates; in slices of this many rays they stay in cache (measured on the Cornell box: a
-# wave of 4096 rays at once was 1.5x slower than the same rays in slices).
-RAY_SLICE = 256
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, intersect_row, primitive_counts, ray_constants
 from jaxrt.shapes import PrimitiveKinds
 
 
@@ -63,23 +57,6 @@ class BruteForce(AbstractAccel, strict=True):
             return i + 1, t < t_max
 
         return jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.asarray(False)))[1]
-
-
-    def _sliced(self, search, o, d, t_max, time):
-        """`vmap(search)` over the rays, `RAY_SLICE` at a time (`lax.map`)."""
-        o, d, t_max, time = _batch_args(o, d, t_max, time)
-        n = o.shape[0]
-        if n <= RAY_SLICE or n % RAY_SLICE:
-            return jax.vmap(search)(o, d, t_max, time)
-        slices = jax.lax.map(lambda a: jax.vmap(search)(*a), jax.tree.map(lambda x: x.reshape(-1, RAY_SLICE, *x.shape[1:]),
-                                                                         (o, d, t_max, time)))
-        return jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), slices)
-
-    def closest_hit_batch(self, o, d, t_max, time=0.0):
-        return self._sliced(self.closest_hit, o, d, t_max, time)
-
-    def any_hit_batch(self, o, d, t_max, time=0.0):
-        return self._sliced(self.any_hit, o, d, t_max, time)
 
 
 def brute_length(n: int) -> int:
