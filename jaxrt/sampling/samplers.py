@@ -41,6 +41,10 @@ def sample_2d(sampler: str, key, pixel, point, n_points, dimension):
 
 def sample_2d_seeded(sampler: str, seed, point, n_points, dimension):
     """`sample_2d` from the pixel's seed (`keys.pixel_seed`), computed once per pixel."""
+    return jax.lax.optimization_barrier(_sample_2d_seeded(sampler, seed, point, n_points, dimension))
+
+
+def _sample_2d_seeded(sampler: str, seed, point, n_points, dimension):
     if sampler == "independent":
         bits = point_bits(seed, point, dimension)
         return jnp.stack([h.to_unit(h.mix(bits)), h.to_unit(h.mix(bits ^ jnp.uint32(0x9E3779B9)))])
