@@ -31,40 +31,6 @@ def pytest_unconfigure(config):
     if _OWN_CACHE and not os.environ.get("PYTEST_XDIST_WORKER"):  # the process that made it removes it
         shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)
 
-# JAXRT_TEST_PROFILE=DIR: each worker writes DIR/<worker>.json with the seconds every test spent
-# tracing, lowering and compiling (JAX's monitoring events), to tell compile-bound tests from
-# run-bound ones (the test durations alone do not).
-_PROFILE_DIR = os.environ.get("JAXRT_TEST_PROFILE")
-_profile: dict = {}
-_current = ["(collection)"]
-if _PROFILE_DIR:
-    import json
-    import jax.monitoring
-
-    _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
-               "/jax/core/compile/backend_compile_duration": "compile"}
-
-    def _listen(event, duration, **_):
-        if event in _EVENTS:
-            row = _profile.setdefault(_current[0], {"trace": 0.0, "lower": 0.0, "compile": 0.0, "programs": 0})
-            row[_EVENTS[event]] += duration
-            row["programs"] += event.endswith("backend_compile_duration")
-
-    jax.monitoring.register_event_duration_secs_listener(_listen)
-
-    @pytest.hookimpl(hookwrapper=True)
-    def pytest_runtest_protocol(item, nextitem):
-        _current[0] = item.nodeid
-        yield
-        _current[0] = "(between tests)"
-
-    def pytest_sessionfinish(session):
-        os.makedirs(_PROFILE_DIR, exist_ok=True)
-        name = os.environ.get("PYTEST_XDIST_WORKER", "main")
-        with open(os.path.join(_PROFILE_DIR, f"{name}.json"), "w") as f:
-            json.dump(_profile, f, indent=1)
-
-
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED_MESHES = os.path.join(os.path.dirname(REPO), "shared", "meshes")
 
