@@ -171,6 +171,15 @@ def test_sobol_matches_its_generator_matrices():
         x = sum(d / 2 ** (j + 1) for j, d in enumerate(digits))
         y = sum((sum(comb(j, r) * digits[j] for j in range(bits)) % 2) / 2 ** (r + 1) for r in range(bits))
         assert (gx[i], gy[i]) == (x, y), i
+    # every bit of the index: random 32-bit indices against the whole 32 x 32 matrix (column b has
+    # bit 31 - r set where binomial(b, r) is odd), XORed column by column
+    columns = [sum((comb(b, r) % 2) << (31 - r) for r in range(32)) for b in range(32)]
+    index = np.random.default_rng(1).integers(0, 2**32, 4096, dtype=np.uint64)
+    expect = np.zeros(len(index), np.uint64)
+    for b in range(32):
+        expect ^= np.where((index >> np.uint64(b)) & np.uint64(1), np.uint64(columns[b]), np.uint64(0))
+    got = jax.jit(jax.vmap(hashing.sobol_2d))(jnp.asarray(index.astype(np.uint32)))[1]
+    np.testing.assert_array_equal(np.asarray(got), expect.astype(np.uint32))
 
 
 def _rmse_slope(sampler, key, f, exact, counts=(16, 64, 256), pixels=64):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 _u32 = lambda x: jnp.asarray(x, jnp.uint32)
 _C = lambda c: jnp.uint32(c)
@@ -95,21 +94,21 @@ def owen_scramble(x, seed):
     return reverse_bits(laine_karras(reverse_bits(x), seed))
 
 
-def _sobol_dim1_matrix() -> np.ndarray:
-    v = [1 << 31]
-    for _ in range(31):
-        v.append(v[-1] ^ (v[-1] >> 1))
-    return np.array(v, np.uint32)
-
-
-_SOBOL1 = _sobol_dim1_matrix()
-
-
 def sobol_2d(index):
-    """The first two Sobol dimensions of `index` as 32-bit fixed-point values."""
+    """The first two Sobol dimensions of `index` as 32-bit fixed-point values.
+
+    The second dimension's generator matrix is Pascal's triangle mod 2: column b (the direction
+    number v_b = v_(b-1) ^ (v_(b-1) >> 1), v_0 = 2^31) has bit 31 - j set iff C(b, j) is odd, that
+    is iff the bits of j are a subset of the bits of b (Lucas). So with x = reverse_bits(index),
+    bit p of y is the XOR of the bits q of x with q a subset of p: a subset-sum transform over the
+    five bits of a bit position, five shift-and-XOR steps instead of a select per bit of the index.
+    The same bits as XORing the columns (tests/test_sampling.py checks all 32 bits against the
+    matrix built from binomials); the program is smaller (the reverse test scene's optimized render
+    held 950 instructions of the per-bit form)."""
     index = _u32(index)
     x = reverse_bits(index)
-    y = _C(0)
-    for b in range(32):
-        y = y ^ jnp.where((index >> b) & _C(1), _C(int(_SOBOL1[b])), _C(0))
+    y = x
+    for k, mask in enumerate((0xAAAAAAAA, 0xCCCCCCCC, 0xF0F0F0F0, 0xFF00FF00, 0xFFFF0000)):
+        y = y ^ ((y << (1 << k)) & _C(mask))
     return x, y
+
