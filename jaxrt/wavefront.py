@@ -71,8 +71,9 @@ def uses_wavefront(scene: SceneArrays, options: RenderOptions) -> bool:
     by the work queue (the BVHs, grids and trees), whose lanes a big wave keeps busy: measured
     1.3-3.2x faster on meshes (the bunny, instancing), 0.7-2.5x between runs on the others, and
     0.3-1.0x with brute force, whose per-ray scan has nothing to balance and runs best in the
-    per-sample schedule's small cache-resident batches (experiments/schedules.py). Not where one wave's full trees overflow `QUEUE_RAYS` (many
-    glossy rays per hit, deep): the per-sample stack holds such a tree in depth x branching rays."""
+    per-sample schedule's small cache-resident batches (experiments/schedules.py). Not where one
+    wave's full trees overflow `QUEUE_RAYS` (many glossy rays per hit, deep): the per-sample
+    stack holds such a tree in depth x branching rays."""
     if options.schedule == "auto":
         return isinstance(scene.accel, AbstractQueuedAccel) and WAVE_RAYS * _tree_rays(scene, options) <= QUEUE_RAYS
     return options.schedule == "wavefront"

@@ -111,4 +111,3 @@ def sobol_2d(index):
     for k, mask in enumerate((0xAAAAAAAA, 0xCCCCCCCC, 0xF0F0F0F0, 0xFF00FF00, 0xFFFF0000)):
         y = y ^ ((y << (1 << k)) & _C(mask))
     return x, y
-
