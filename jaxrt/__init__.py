@@ -5,6 +5,11 @@
 >>> image = jaxrt.render(compiled.arrays, compiled.camera, jax.random.key(0), jaxrt.RenderOptions(spp=1))
 """
 
+from jaxrt import signals as _signals
+
+if _signals.started_as_cli():  # before JAX is imported: a signal in the first seconds is handled too
+    _signals.install()
+
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.io.image import read_exr, read_linear_image, write_exr, write_png
 from jaxrt.camera import ThinLensCamera

@@ -1,13 +1,15 @@
 """Command line: ``jaxrt render [SCENE] -o OUT.exr --spp N --seed S --width W --height H``.
 
 Errors in the input are printed as one line naming the file and key, with exit status 2 and no
-output written. Ctrl-C during a render writes the finished batches as an EXR marked partial
-(header attribute ``jaxrt_partial = 1``) and exits with status 130.
+output written. Ctrl-C (SIGINT) or SIGTERM during a render writes the finished batches as an EXR
+marked partial (header attribute ``jaxrt_partial = 1``) with its PNG and manifest, and exits with
+status 130 or 143; before the first batch it writes nothing and exits at once (`jaxrt.signals`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 
@@ -15,7 +17,6 @@ from jaxrt.compile_cache import describe_counts
 from jaxrt.options import ACCEL_NAMES  # noqa: F401 (the structures' names, tested equal to jaxrt.accel.ACCEL_BUILDERS)
 
 EXIT_INPUT_ERROR = 2
-EXIT_INTERRUPTED = 130
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -133,6 +134,8 @@ def _add_host_options(p) -> None:
                    "the same scene and options compiles nothing (default: $JAXRT_COMPILE_CACHE, else "
                    "~/.cache/jaxrt/xla)")
     p.add_argument("--no-compile-cache", action="store_true", help="compile every program afresh, store nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no stage lines (what is being built "
+                   "and compiled); errors, warnings and the summary line are still printed")
 
 
 def _positive(name, value):
@@ -244,6 +247,8 @@ def _render(args) -> int:
         raise JaxrtError("--beam-option: only with --beams")
     result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress,
                                 devices=args.devices or "all")
+    if result.interrupted and result.tiles_done == 0:
+        return _interrupted(0, result.tiles_total, None)
     attributes = {
         "jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
         "jaxrt_spp": options.spp, "jaxrt_sampler": options.sampler, "jaxrt_replicate_size": options.replicate_size,
@@ -288,10 +293,12 @@ def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attr
     return out + (f", {png}" if png else "") + f" and {manifest_path}"
 
 
-def _interrupted(done: int, total: int, written: str) -> int:
-    print(f"jaxrt: interrupted after {done}/{total} batches; wrote the finished batches to {written} (marked partial)",
-          file=sys.stderr)
-    return EXIT_INTERRUPTED
+def _interrupted(done: int, total: int, written: str | None) -> int:
+    from jaxrt import signals
+
+    kept = f"wrote the finished batches to {written} (marked partial)" if written else "nothing written"
+    print(f"jaxrt: interrupted after {done}/{total} batches; {kept}", file=sys.stderr)
+    return signals.exit_code()
 
 
 def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> int:
@@ -308,6 +315,8 @@ def _render_beams(args, scene, compiled, options, adaptive, key, out, png) -> in
     beam = beam_options_from_args(args.beam_option)
     cam = compiled.camera
     result = render_beams_host(compiled.arrays, cam, key, options, beam, progress=not args.no_progress)
+    if result.interrupted and result.batches_done == 0:
+        return _interrupted(0, result.batches_total, None)
     attributes = {"jaxrt_version": jaxrt.__version__, "jaxrt_scene": args.scene or "<default>", "jaxrt_seed": args.seed,
                   "jaxrt_primary": "beams", "jaxrt_partial": int(not result.complete),
                   "jaxrt_batches_done": f"{result.batches_done}/{result.batches_total}"}
@@ -431,7 +440,9 @@ def _sweep(args) -> int:
     if result.interrupted:
         print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "
               f"{manifest_path} to {out}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        from jaxrt import signals
+
+        return signals.exit_code()
     print(f"{k_total} variants {compiled.camera.width}x{compiled.camera.height}, {options.spp} spp on "
           f"{result.devices} device(s): compile {result.compile_seconds:.2f} s{describe_counts()}, render {result.render_seconds:.2f} s "
           f"-> {out}/variant_*.exr, contact_sheet.png, sweep.json")
@@ -551,7 +562,41 @@ def _configure_host(args) -> None:
 
 
 def main(argv=None) -> int:
+    from jaxrt import signals
+
+    with signals.cli_signals():
+        return _main(argv)
+
+
+@contextlib.contextmanager
+def _stage_lines(quiet: bool):
+    """The library's log records (`logging.getLogger("jaxrt")`: what is being built and compiled) as
+    "jaxrt: ..." lines on stderr for the duration of a command; warnings only with --quiet."""
+    import logging
+
+    logger, handler = logging.getLogger("jaxrt"), logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("jaxrt: %(message)s"))
+    old_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+
+
+def _main(argv) -> int:
     args = _parser().parse_args(argv)
+    quiet = getattr(args, "quiet", False)
+    if quiet and hasattr(args, "no_progress"):
+        args.no_progress = True
+    with _stage_lines(quiet):
+        return _run(args)
+
+
+def _run(args) -> int:
+    from jaxrt import signals
     from jaxrt.errors import JaxrtError
 
     try:
@@ -570,7 +615,7 @@ def main(argv=None) -> int:
         return EXIT_INPUT_ERROR
     except KeyboardInterrupt:
         print("jaxrt: interrupted before rendering began; nothing written", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return signals.exit_code()
     return 0
 
 

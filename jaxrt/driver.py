@@ -2,8 +2,8 @@
 
 A compiled program is called batch after batch; the host folds each batch's output into its
 arrays while the next batch runs (`pipelined`: one call in flight; measured 1.6x at 4 spp over
-waiting for each), a progress bar counts the batches, and Ctrl-C stops the loop keeping every
-batch already folded in (`HostLoop.interrupted`). What a batch computes, and how its output is
+waiting for each), a progress bar counts the batches, and Ctrl-C (or, under the CLI, SIGTERM:
+`jaxrt.signals`) stops the loop keeping every batch already folded in (`HostLoop.interrupted`). What a batch computes, and how its output is
 kept, are the caller's.
 """
 
@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import time
 from typing import Callable, Iterable
+
+from jaxrt.signals import keep_finished_work, raise_if_pending
 
 
 class HostLoop:
@@ -45,6 +47,7 @@ class HostLoop:
             self.bar.set_description(desc)
 
     def __enter__(self) -> HostLoop:
+        keep_finished_work()  # under the CLI, a signal now stops at the next batch (jaxrt.signals)
         self._start = time.perf_counter()
         return self
 
@@ -52,7 +55,7 @@ class HostLoop:
         self.seconds = time.perf_counter() - self._start
         if self.bar is not None:
             self.bar.close()
-        if kind is KeyboardInterrupt:
+        if kind is not None and issubclass(kind, KeyboardInterrupt):  # Ctrl-C, or a signal the CLI noted
             self.interrupted = True
             return True  # the finished batches are kept; the one in flight is dropped
         return False
@@ -61,9 +64,11 @@ class HostLoop:
 def pipelined(items: Iterable, dispatch: Callable, fold: Callable, on_folded: Callable[[], None] | None = None) -> None:
     """For each item: `dispatch(item)` starts its batch (JAX dispatches asynchronously); then the
     previous item's `fold(item, output)` runs on the host while this one computes. `on_folded()`
-    follows each fold (progress, callbacks)."""
+    follows each fold (progress, callbacks). A signal the CLI noted (`jaxrt.signals`) stops the
+    loop before the next dispatch, the batch in flight dropped."""
     pending = None
     for item in items:
+        raise_if_pending()
         out = dispatch(item)
         if pending is not None:
             fold(*pending)

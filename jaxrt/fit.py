@@ -36,6 +36,7 @@ from jaxrt.options import RenderOptions
 from jaxrt.params import apply, parameter, prepare
 from jaxrt.render import render
 from jaxrt.scene.compile import CompiledScene
+from jaxrt.signals import nothing_to_keep
 from jaxrt.sweep import sweep
 
 POSITIVE = ("camera.focus_distance", "camera.aperture", "camera.fov")
@@ -175,6 +176,7 @@ def _multistart(problem: _Problem, compiled_fit, options, n: int) -> list:
             for (lo, hi), pos in zip((problem.bounds[p.path] for p in problem.resolved), problem.positive)]
     _, _, key, target = problem.args
     swept = sweep(compiled_fit, {p.path: a for p, a in zip(problem.resolved, axes)}, key, options, grid=True)
+    nothing_to_keep()  # under the CLI, a signal now ends the fit at once (jaxrt.signals): it writes only at the end
     errors = np.array([float(jnp.mean((_pool(jnp.asarray(im), problem.pool) - target) ** 2)) for im in swept.images])
     best = int(np.argmin(errors))
     start = [float(swept.values[p.path][best]) for p in problem.resolved]

@@ -7,6 +7,7 @@ adds samples where a pixel's own variance says its mean is not yet good enough.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -192,6 +193,7 @@ def _relative_error(total, total_sq, count, replicate_size, floor):
     return np.max(np.sqrt(var_of_mean) / (np.abs(mean) + floor), axis=1)
 
 
+_log = logging.getLogger(__name__)
 _PROGRAMS: dict = {}  # compiled programs by function, argument structure, shapes and options (most recent few)
 
 
@@ -210,7 +212,10 @@ def compile_program(name, fn, args, sharded: tuple, devices: list, extra_key=())
             mesh = Mesh(np.array(devices), ("shard",))
             specs = tuple(PartitionSpec("shard") if s else PartitionSpec() for s in sharded)
             fn = jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("shard"), check_vma=False)
+        _log.info("compiling the %s program for %d device(s)", name, len(devices))
+        start = time.perf_counter()
         _PROGRAMS[signature] = jax.jit(fn).lower(*args).compile()
+        _log.info("compiled %s in %.1f s", name, time.perf_counter() - start)
         while len(_PROGRAMS) > 8:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
     return _PROGRAMS[signature]
@@ -315,6 +320,8 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
         np.add.at(count, ids[keep], options.spp)
 
     rounds, n_done = 0, None  # n_done: the first pass's tiles (the rounds count their own batches)
+    _log.info("rendering %dx%d at %d spp: %d calls on %d device(s)", camera.width, camera.height, options.spp,
+              len(tiles), len(devices))
     with HostLoop(progress, len(tiles), "tile", "render", on_step=on_tile) as loop:
         pipelined(((ids, np.zeros(ids.shape, np.uint32)) for ids in tiles), dispatch, fold, loop.step)
         n_done = loop.done

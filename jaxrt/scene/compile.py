@@ -8,6 +8,7 @@ without motion, no area-light loop without area lights, no glossy rays without g
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 
@@ -25,6 +26,8 @@ from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.io.image import read_linear_image
 from jaxrt.shading.lights import AREA_LIGHT_KINDS, ROW as LIGHT_ROW, area_light_rows
 from jaxrt.shading.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
+
+_log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CompiledScene:
@@ -93,6 +96,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         name, accel_params = resolve_auto(name, prims, accel_params)
     except ValueError as e:
         raise JaxrtError(f"compile_scene: {e}") from None
+    _log.info("building %s over %d primitives", name, prims.count)
     structure = build_accel(name, prims, **accel_params)
     mats = list(flat.materials)
     arr = lambda attr, width: jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *((width,) if width else ())))
