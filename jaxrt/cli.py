@@ -107,7 +107,7 @@ def _add_scene_options(p) -> None:
     ones are made from their definitions (`jaxrt.options.RENDER_TABLE`): same names, defaults, limits."""
     from jaxrt.options import RENDER_TABLE, table_setting
 
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0); one seed gives one image bit for bit")
+    p.add_argument("--seed", type=int, help="PRNG seed in [0, 2**32) (default 0); one seed gives one image bit for bit")
     p.add_argument("--width", type=int, help="image width in pixels (default: the scene's camera)")
     p.add_argument("--height", type=int, help="image height in pixels (default: the scene's camera)")
     for key in RENDER_TABLE:
@@ -215,10 +215,8 @@ def _render(args) -> int:
     out = args.output
     if not out.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {out!r}")
-    folder = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(folder):
-        raise JaxrtError(f"-o/--output: the folder {folder} does not exist")
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
+    _output_paths(out, png)
 
     if args.manifest:
         from jaxrt.manifest import read_manifest, scene_from_manifest, version_mismatch
@@ -237,8 +235,12 @@ def _render(args) -> int:
     else:
         scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
     scene = _with_overrides(scene, args)
+    from jaxrt.driver import check_host_memory
+
+    check_host_memory(args.width or scene.camera.width, args.height or scene.camera.height,
+                      "--width/--height" if args.width or args.height else f"{args.scene or 'the default scene'}: [camera] width, height")
+    options, adaptive = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
-    options, adaptive = jaxrt.options_from_settings(scene.render)
     cam = compiled.camera
     key = jax.random.key(args.seed)
     if args.beams:
@@ -274,22 +276,50 @@ def _render(args) -> int:
     return 0
 
 
-def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attributes: dict, extra: dict) -> str:
-    """The EXR (with `channels`), the PNG preview and the manifest of a render; returns what was
-    written, for the summary line."""
-    import jaxrt
-    from jaxrt.manifest import make_manifest, write_manifest
+def _scene_flags_given(args) -> list[str]:
+    """The scene-changing flags given on the command line (those `_with_overrides` applies)."""
+    from jaxrt.options import RENDER_TABLE
 
-    jaxrt.write_exr(out, result.image, extra_channels=channels, attributes=attributes)
-    if png:
-        jaxrt.write_png(png, result.image, args.exposure)
+    keys = ["seed", "width", "height", "aperture", "focus_distance", *RENDER_TABLE]
+    return [_flag(k) for k in keys if getattr(args, k, None) not in (None, [])]
+
+
+def _render_where(args) -> str:
+    """Where a scene's render settings come from, for errors about them."""
+    return f"{args.scene or 'the default scene'}: render (with the command line's settings)"
+
+
+def _output_paths(out: str, png: str | None) -> dict:
+    """A render's outputs by what they are (the manifest beside the EXR), each checked writable
+    before any work starts (`files.check_output_path`)."""
+    from jaxrt.io.files import check_output_path
+
+    paths = {"-o/--output": out, "the PNG preview beside -o (--no-png writes none)": png,
+             "the manifest beside -o": os.path.splitext(out)[0] + ".json"}
+    for what, path in paths.items():
+        if path:
+            check_output_path(path, what)
+    return paths
+
+
+def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attributes: dict, extra: dict) -> str:
+    """The EXR (with `channels`), the PNG preview and the manifest of a render, all three or none
+    (`files.write_together`); returns what was written, for the summary line."""
+    from jaxrt.io.files import write_together
+    from jaxrt.io.image import exr_writer, png_writer
+    from jaxrt.manifest import make_manifest, manifest_writer
+
     manifest_path = os.path.splitext(out)[0] + ".json"
     cam = compiled.camera
-    write_manifest(manifest_path, make_manifest(
+    manifest = make_manifest(
         scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
-               "render_seconds": result.render_seconds}, extra=extra))
+               "render_seconds": result.render_seconds}, extra=extra)
+    files = [(out, exr_writer(result.image, extra_channels=channels, attributes=attributes, where=out))]
+    if png:
+        files.append((png, png_writer(result.image, args.exposure)))
+    write_together(files + [(manifest_path, manifest_writer(manifest))])
     return out + (f", {png}" if png else "") + f" and {manifest_path}"
 
 
@@ -387,7 +417,7 @@ def _sweep(args) -> int:
 
     import jaxrt
     from jaxrt.errors import JaxrtError
-    from jaxrt.io.image import _atomic_write
+    from jaxrt.io.files import atomic_write, check_output_path
     from jaxrt.manifest import make_manifest, write_manifest
 
     for name in ("width", "height", "chunk"):
@@ -401,13 +431,21 @@ def _sweep(args) -> int:
         if not sep or not path:
             raise JaxrtError(f"--param: expected PATH=VALUES, got {item!r}")
         params[path.strip()] = parse_values(text, f"--param {path.strip()}")
+    out = args.output
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise JaxrtError(f"-o/--output: {out} is a file; a sweep writes a folder of variants")
+    # before any work: the folder can be written in (or made, in a folder that can be written in)
+    check_output_path(os.path.join(out if os.path.isdir(out) else os.path.dirname(os.path.abspath(out)), "sweep.json"),
+                      "-o/--output")
     scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
     scene = _with_overrides(scene, args)
+    options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
-    options, _ = jaxrt.options_from_settings(scene.render)
     resolved, values = jaxrt.sweep_values(compiled, params, args.grid)  # errors before any folder is made
-    out = args.output
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise JaxrtError(f"-o/--output: cannot make the folder {out} ({e.strerror or e})") from None
     k_total = len(values[0])
     digits = max(3, len(str(k_total - 1)))
     name = lambda k: os.path.join(out, f"variant_{k:0{digits}d}.exr")
@@ -426,7 +464,7 @@ def _sweep(args) -> int:
     sheet_path = os.path.join(out, "contact_sheet.png")
     if done:
         sheet = contact_sheet(np.stack([kept[k] for k in done]), [label(k) for k in done], args.exposure)
-        _atomic_write(sheet_path, lambda tmp: Image.fromarray(sheet, "RGB").save(tmp, format="PNG"))
+        atomic_write(sheet_path, lambda tmp: Image.fromarray(sheet, "RGB").save(tmp, format="PNG"))
     manifest_path = os.path.join(out, "sweep.json")
     write_manifest(manifest_path, make_manifest(
         scene, args.scene, seed=args.seed, width=compiled.camera.width, height=compiled.camera.height,
@@ -457,16 +495,20 @@ def _fit(args) -> int:
 
     import jaxrt
     from jaxrt.errors import JaxrtError
-    from jaxrt.io.image import _atomic_write, read_linear_image
+    from jaxrt.io.files import check_output_path, write_together
+    from jaxrt.io.image import exr_writer, read_linear_image
 
     for name in ("multistart", "max_steps", "pool"):
         _positive(name.replace("_", "-"), getattr(args, name))
     if not args.output.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {args.output!r}")
+    record_path = os.path.splitext(args.output)[0] + ".json"
+    check_output_path(args.output, "-o/--output")
+    check_output_path(record_path, "the fit's record")
     target = read_linear_image(args.target, "target")
     scene = _with_overrides(jaxrt.load_scene(args.scene), args)
+    options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
-    options, _ = jaxrt.options_from_settings(scene.render)
     params = [p.strip() for p in args.params.split(",") if p.strip()]
 
     def pairs(items, flag, parse):
@@ -486,14 +528,15 @@ def _fit(args) -> int:
     result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
                              options=options, multistart=args.multistart, max_steps=args.max_steps,
                              pool=args.pool)
-    jaxrt.write_exr(args.output, result.image, attributes={"jaxrt_fit": json.dumps(result.values)})
     record = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target), "seed": args.seed,
               "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,
               "warnings": result.warnings,
               "method": result.method, "steps": result.steps, "seconds": result.seconds,
               "history": [{"step": s, "rmse": r, "values": v} for s, r, v in result.history]}
-    path = os.path.splitext(args.output)[0] + ".json"
-    _atomic_write(path, lambda tmp: open(tmp, "w").write(json.dumps(record, indent=2)))
+    path = record_path
+    write_together([(args.output, exr_writer(result.image, attributes={"jaxrt_fit": json.dumps(result.values)},
+                                             where=args.output)),
+                    (path, lambda tmp: open(tmp, "w").write(json.dumps(record, indent=2)))])
     print(f"fit ({result.method}, {result.steps} steps, {result.seconds:.1f} s, rmse {result.rmse:.3g}):")
     for p in params:
         se = result.stderr[p]
@@ -540,12 +583,38 @@ def _bench(args) -> int:
     return 0
 
 
+SEED_LIMIT = 2**32  # a jax.random.key of a larger int keeps only its low 32 bits (2**32 + 5 renders as 5)
+
+
+def _check_host_arguments(args) -> None:
+    """The flags every command shares, checked before JAX starts (one line and exit 2, not a
+    traceback from deep inside it)."""
+    import math
+
+    from jaxrt.errors import JaxrtError
+
+    _positive("devices", args.devices)
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed < SEED_LIMIT:
+        raise JaxrtError(f"--seed: expected an integer in [0, 2**32), got {seed} (larger seeds would repeat "
+                         "the images of smaller ones)")
+    exposure = getattr(args, "exposure", None)
+    if exposure is not None and not math.isfinite(exposure):
+        raise JaxrtError(f"--exposure: expected a finite number of stops, got {exposure}")
+
+
 def _configure_host(args) -> None:
     """Device count and FMA mode must be set before JAX starts; from Python (tests) it may have.
     Then the compile cache (a folder already in use in this process stays)."""
     from jaxrt.compile_cache import default_cache_dir, use_compile_cache
     from jaxrt.devices import configure_host
+    from jaxrt.errors import JaxrtError
 
+    _check_host_arguments(args)
+    given = _scene_flags_given(args) if getattr(args, "manifest", None) else []
+    if given:
+        raise JaxrtError(f"--manifest re-renders exactly what it records, so it takes no {', '.join(given)}; "
+                         "render the scene file it names with the settings you want instead")
     fma = args.fma
     if getattr(args, "manifest", None):
         from jaxrt.manifest import read_manifest
@@ -598,6 +667,9 @@ def _main(argv) -> int:
 def _run(args) -> int:
     from jaxrt import signals
     from jaxrt.errors import JaxrtError
+
+    if getattr(args, "manifest", None) is None and getattr(args, "seed", 0) is None:
+        args.seed = 0  # (a manifest brings its own; giving one with it is refused)
 
     try:
         if args.command != "bench":

@@ -9,6 +9,7 @@ kept, are the caller's.
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Callable, Iterable
 
@@ -79,3 +80,42 @@ def pipelined(items: Iterable, dispatch: Callable, fold: Callable, on_folded: Ca
         fold(*pending)
         if on_folded is not None:
             on_folded()
+
+
+# Host memory of a tiled render per pixel: float64 sums and squared sums, the float32 last pass,
+# counts, the image, variance and sample-count outputs and the EXR's channel copies. Measured
+# 2026-12-20 as the growth of peak RSS from a 1024x1024 to a 2048x2048 render (1 spp,
+# scenes/quad_point_light.toml): 191 B per pixel.
+HOST_BYTES_PER_PIXEL = 200
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo (Linux), else the physical memory, else None (unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_host_memory(width: int, height: int, what: str, available: int | None = None) -> None:
+    """Refuse, before any work, an image whose host arrays alone would not fit in memory: one line
+    with the estimate and the limit (a 100000 x 100000 render used to fail with a MemoryError
+    after minutes of work)."""
+    from jaxrt.errors import JaxrtError
+
+    need = width * height * HOST_BYTES_PER_PIXEL
+    available = available_memory_bytes() if available is None else available
+    if available is not None and need > available:
+        raise JaxrtError(f"{what}: a {width}x{height} image needs about {_gb(need)} of host memory "
+                         f"({HOST_BYTES_PER_PIXEL} B per pixel); {_gb(available)} is available")
+
+
+def _gb(n: int) -> str:
+    return f"{n / 1e9:,.1f} GB"

@@ -98,6 +98,10 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         raise JaxrtError("fit_focus fits scalar parameters (focus distance, aperture, field of view)")
     init = {p.path: float((init or {}).get(p.path, p.get(compiled.arrays, compiled.camera))) for p in resolved}
     bounds = {p.path: _bounds(p.path, init[p.path], (bounds or {}).get(p.path)) for p in resolved}
+    for p in resolved:  # the scene file's rules hold for every value the fit may visit
+        p.check(init[p.path], f"fit init {p.path} ({init[p.path]:.6g})")
+        for end, value in zip(("lower", "upper"), bounds[p.path]):
+            p.check(value, f"fit bounds {p.path}: the {end} bound ({value:.6g})")
     positive = [p.path in POSITIVE for p in resolved]
 
     # a lens (and whatever else the values need) is compiled whatever value the fit visits

@@ -17,7 +17,7 @@ import platform
 
 from jaxrt.devices import bitwise_mode
 from jaxrt.errors import JaxrtError
-from jaxrt.io.image import _atomic_write
+from jaxrt.io.files import Writer, atomic_write
 
 MANIFEST_VERSION = 1
 
@@ -63,8 +63,17 @@ def make_manifest(scene, scene_path: str | None, *, seed: int, width: int, heigh
 
 
 def write_manifest(path: str, manifest: dict) -> None:
-    text = json.dumps(manifest, indent=2, default=list)
-    _atomic_write(path, lambda tmp: open(tmp, "w").write(text + "\n"))
+    atomic_write(path, manifest_writer(manifest))
+
+
+def manifest_writer(manifest: dict) -> Writer:
+    text = json.dumps(manifest, indent=2, default=list) + "\n"
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    return write
 
 
 def read_manifest(path: str) -> dict:

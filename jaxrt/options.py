@@ -204,8 +204,19 @@ def table_setting(key: str) -> dict:
     return {**f.metadata, "default": default, **override}
 
 
-def options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | None]:
-    """A scene's [render] settings (`jaxrt.RenderSettings`) as (RenderOptions, AdaptiveOptions or None)."""
+def options_from_settings(settings, where: str = "render settings") -> tuple[RenderOptions, AdaptiveOptions | None]:
+    """A scene's [render] settings (`jaxrt.RenderSettings`) as (RenderOptions, AdaptiveOptions or
+    None). Settings valid one by one but not together (too many sample indices for the sampler)
+    raise a JaxrtError that names `where`."""
+    try:
+        return _options_from_settings(settings)
+    except ValueError as e:
+        from jaxrt.errors import JaxrtError
+
+        raise JaxrtError(f"{where}: {e}") from None
+
+
+def _options_from_settings(settings) -> tuple[RenderOptions, AdaptiveOptions | None]:
     values = {key: getattr(settings, key) for key in RENDER_TABLE}
     of = lambda cls: {name: values[key] for key, (c, name, _) in RENDER_TABLE.items() if c is cls}
     adaptive = values["adaptive_error"] > 0

@@ -24,10 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.camera import ThinLensCamera
-from jaxrt.errors import JaxrtError
+from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS
 from jaxrt.scene.compile import CompiledScene, SceneArrays
 from jaxrt.scene.description import PointLight
+import jaxrt.validate as validate
 from jaxrt.shading.lights import emitter_material_id
 
 CAMERA_FIELDS = {"position": 3, "look_at": 3, "up": 3, "fov": 0, "aperture": 0, "focus_distance": 0, "shutter": 2}
@@ -45,6 +46,8 @@ class Parameter:
     # static settings a value needs so that its effect is compiled: v -> (scene features, camera fields)
     needs: Callable[[np.ndarray], tuple] = lambda v: ({}, {})
     ident: tuple = ()  # what `set` writes (fields and rows): equal idents, equal programs
+    # the scene file's rules for one value (a SceneError when the file would refuse it); see `_scene_rules`
+    rules: Callable[[object], None] = lambda value: None
 
     def values(self, raw, where: str) -> np.ndarray:
         """Values as float32 `(K, *shape)`; a scalar per value broadcasts over a vector's channels."""
@@ -57,15 +60,38 @@ class Parameter:
                              f"shape {v.shape} (expected (count,{' ' + str(size) if self.shape else ''}))")
         if not np.all(np.isfinite(v)):
             raise JaxrtError(f"{where}: {self.path}: values must be finite")
+        for k, value in enumerate(v):
+            self.check(value, f"{where} value {k} ({_fmt_value(value)})")
         return v.astype(np.float32)
 
+    def check(self, value, where: str) -> None:
+        """Refuse a value the scene file would refuse for this field, naming `where`."""
+        value = np.asarray(value, np.float64)
+        try:
+            self.rules(tuple(value.tolist()) if value.ndim else float(value))
+        except SceneError as e:
+            raise JaxrtError(f"{where}: {e.message}") from None
 
-def _camera_parameter(field: str) -> Parameter:
+
+def _fmt_value(value) -> str:
+    return ",".join(f"{x:.6g}" for x in np.atleast_1d(value))
+
+
+def _scene_rules(obj, field: str, **also) -> Callable[[object], None]:
+    """The rules a scene file applies to `obj.field`: the dataclass rebuilt with the value (and
+    `also`), so its validators and cross-field checks run (a material's energy bound, a
+    camera's positive fov)."""
+    return lambda value: dataclasses.replace(obj, **{field: value}, **also)
+
+
+def _camera_parameter(field: str, camera) -> Parameter:
     n = CAMERA_FIELDS[field]
     extra = {"needs": lambda v: ({}, {"thin_lens": True} if np.any(v > 0) else {})} if field == "aperture" else {}
+    # an aperture replaces the scene's f-number and focal length, as --aperture does
+    also = dict(f_number=None, focal_length=None) if field == "aperture" else {}
     return Parameter(f"camera.{field}", (n,) if n else (), lambda s, c: getattr(c, field),
                      lambda s, c, v: (s, eqx.tree_at(lambda k: getattr(k, field), c, jnp.asarray(v, jnp.float32))),
-                     ident=("camera", field), **extra)
+                     ident=("camera", field), rules=_scene_rules(camera, field, **also), **extra)
 
 
 def _row_parameter(path: str, fields: tuple, row: int, n: int, feature: str | None = None) -> Parameter:
@@ -104,11 +130,11 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
     if m:
         if m.group(1) not in CAMERA_FIELDS:
             raise fail(f"the camera's sweepable fields are {', '.join(CAMERA_FIELDS)}")
-        return _camera_parameter(m.group(1))
+        return _camera_parameter(m.group(1), scene.camera)
     if path == "background":
         return Parameter("background", (3,), lambda s, c: s.background,
                          lambda s, c, v: (eqx.tree_at(lambda x: x.background, s, jnp.asarray(v, jnp.float32)), c),
-                         ident=("background",))
+                         ident=("background",), rules=lambda value: validate.color(value, "background"))
     m = re.fullmatch(r"lights\[(\d+)\]\.(\w+)", path)
     if m:
         i, field = int(m.group(1)), m.group(2)
@@ -120,7 +146,8 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
             row = sum(isinstance(l, PointLight) for l in before)
             if field not in ("position", "intensity"):
                 raise fail("a point light's sweepable fields are position, intensity")
-            return _row_parameter(path, (f"light_{field}",), row, 3)
+            return dataclasses.replace(_row_parameter(path, (f"light_{field}",), row, 3),
+                                       rules=_scene_rules(light, field))
         if field != "radiance":
             raise fail(f"an area light's sweepable field is radiance (its size and pose are geometry, built into "
                        f"the acceleration structure: compile one scene per value)")
@@ -129,7 +156,7 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
         radiance = _row_parameter(path, ("area_light_radiance",), row, 3)
         emission = _row_parameter(path, ("materials.emission",), emitter, 3)
         return dataclasses.replace(radiance, set=lambda s, c, v: emission.set(*radiance.set(s, c, v), v),
-                                   ident=(radiance.ident, emission.ident))
+                                   ident=(radiance.ident, emission.ident), rules=_scene_rules(light, "radiance"))
     m = re.fullmatch(r"materials\.([^.]+)\.(\w+)", path)
     if m:
         name, field = m.groups()
@@ -138,7 +165,9 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
         if field not in MATERIAL_FIELDS:
             raise fail(f"a material's sweepable fields are {', '.join(MATERIAL_FIELDS)}")
         row = list(scene.materials).index(name)
-        return _row_parameter(path, (f"materials.{field}",), row, MATERIAL_FIELDS[field], MATERIAL_FEATURE.get(field))
+        return dataclasses.replace(
+            _row_parameter(path, (f"materials.{field}",), row, MATERIAL_FIELDS[field], MATERIAL_FEATURE.get(field)),
+            rules=_scene_rules(scene.materials[name], field))
     if any(part in path for part in _GEOMETRY):
         raise fail("geometry (shapes, their transforms and motion, light sizes) is built into the acceleration "
                    "structure on the host and cannot be swept in one program: compile one scene per value")

@@ -19,6 +19,7 @@ import numpy as np
 from jaxrt.camera import ThinLensCamera
 from jaxrt.devices import resolve_devices
 from jaxrt.driver import HostLoop, pipelined
+from jaxrt.errors import JaxrtError
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, AdaptiveOptions, RenderOptions
 from jaxrt.sampling.keys import pixel_seed
@@ -197,6 +198,24 @@ _log = logging.getLogger(__name__)
 _PROGRAMS: dict = {}  # compiled programs by function, argument structure, shapes and options (most recent few)
 
 
+def check_program_memory(program, name: str, available: int | None = None) -> None:
+    """Refuse, before it runs, a compiled program whose arrays (XLA's own count: arguments, outputs
+    and temporaries of one call) exceed the memory available: the wavefront holds every sample of
+    a call at once, and 5,000,000 spp asked XLA for 78 GB and died with RESOURCE_EXHAUSTED."""
+    from jaxrt.driver import available_memory_bytes
+
+    try:
+        stats = program.memory_analysis()
+        need = stats.temp_size_in_bytes + stats.output_size_in_bytes + stats.argument_size_in_bytes
+    except (AttributeError, NotImplementedError, RuntimeError):  # a backend without the analysis
+        return
+    available = available_memory_bytes() if available is None else available
+    if available is not None and need > available:
+        raise JaxrtError(f"the {name} program needs {need / 1e9:,.1f} GB for one call (its samples' arrays); "
+                         f"{available / 1e9:,.1f} GB is available: lower spp (or the batch, or use adaptive "
+                         "sampling, which spends samples where they are needed)")
+
+
 def compile_program(name, fn, args, sharded: tuple, devices: list, extra_key=()):
     """`fn(*args)` compiled ahead of time, cached by (name, argument structure and shapes, extra_key).
 
@@ -214,8 +233,10 @@ def compile_program(name, fn, args, sharded: tuple, devices: list, extra_key=())
             fn = jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("shard"), check_vma=False)
         _log.info("compiling the %s program for %d device(s)", name, len(devices))
         start = time.perf_counter()
-        _PROGRAMS[signature] = jax.jit(fn).lower(*args).compile()
+        program = jax.jit(fn).lower(*args).compile()
         _log.info("compiled %s in %.1f s", name, time.perf_counter() - start)
+        check_program_memory(program, name)
+        _PROGRAMS[signature] = program
         while len(_PROGRAMS) > 8:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
     return _PROGRAMS[signature]

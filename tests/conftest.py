@@ -162,6 +162,13 @@ SLOW = {
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[nested_grid]",
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[octree]",
     ],
+    "test_signals.py": [  # fresh processes; the import-window SIGTERM (no compile) stays in the quick subset
+        "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGINT]",
+        "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGTERM]",
+        "test_a_signal_during_the_render_writes_the_finished_batches[SIGINT]",
+        "test_a_signal_during_the_render_writes_the_finished_batches[SIGTERM]",
+        "test_a_signal_while_python_imports_jax_exits_with_its_status[SIGINT]",
+    ],
     "test_stability.py": [
         "test_degenerate_triangles_are_never_hit_and_needles_are_hit_where_float64_says",
         "test_grazing_rays_over_a_tessellated_floor_find_the_brute_force_hits",

@@ -72,8 +72,7 @@ def _outputs(folder):
     return sorted(n for n in os.listdir(folder) if not n.startswith("."))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing(tmp_path, signum):
     # no compile cache: the compile really runs when the signal comes
     env = {**os.environ, "JAXRT_COMPILE_CACHE": "off"}
@@ -88,8 +87,7 @@ def test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing(tm
     assert _outputs(tmp_path) == []
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_while_python_imports_jax_exits_with_its_status(tmp_path, signum):
     p = Process(["render", SCENE, "-o", tmp_path / "out.exr", "--width", 16, "--height", 16], tmp_path)
     time.sleep(0.5)  # importing jaxrt (and JAX) takes 2-3 s here; jaxrt's handlers come first
@@ -101,8 +99,7 @@ def test_a_signal_while_python_imports_jax_exits_with_its_status(tmp_path, signu
     assert _outputs(tmp_path) == []
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_during_the_render_writes_the_finished_batches(tmp_path, signum):
     # 16 calls of about 0.3 s (a call: 1,024 of the 128 x 128 pixels over two devices, 64 spp): the signal
     # comes once the first call is folded in, so at least one and not all are done

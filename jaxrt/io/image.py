@@ -3,40 +3,26 @@
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
 from jaxrt.errors import JaxrtError, SceneError
-
-
-def _atomic_write(path: str, write) -> None:
-    """Write through a temporary file in the same folder, then rename: readers never see half a file."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise JaxrtError(f"{path}: the output folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+from jaxrt.io.files import Writer, atomic_write
 
 
 def write_exr(path: str, image: np.ndarray, *, extra_channels: dict | None = None, attributes: dict | None = None) -> None:
     """Write `(H, W, 3)` linear radiance as float32 R, G, B (+ `extra_channels` of shape (H, W))."""
+    atomic_write(path, exr_writer(image, extra_channels=extra_channels, attributes=attributes, where=path))
+
+
+def exr_writer(image: np.ndarray, *, extra_channels: dict | None = None, attributes: dict | None = None,
+               where: str = "EXR") -> Writer:
+    """What `write_exr` writes, as a function of the path to write it to (`files.write_together`)."""
     import OpenEXR
 
     img = np.asarray(image, np.float32)
     if img.ndim != 3 or img.shape[2] != 3:
-        raise JaxrtError(f"{path}: expected an image of shape (H, W, 3), got {img.shape}")
+        raise JaxrtError(f"{where}: expected an image of shape (H, W, 3), got {img.shape}")
     channels = {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate("RGB")}
     for name, ch in (extra_channels or {}).items():
         channels[name] = np.ascontiguousarray(np.asarray(ch, np.float32))
@@ -47,7 +33,7 @@ def write_exr(path: str, image: np.ndarray, *, extra_channels: dict | None = Non
         with OpenEXR.File(header, channels) as f:
             f.write(tmp)
 
-    _atomic_write(path, write)
+    return write
 
 
 def read_exr(path: str) -> tuple[np.ndarray, dict]:
@@ -77,10 +63,15 @@ def tonemap_srgb(image: np.ndarray, exposure: float = 0.0) -> np.ndarray:
 
 
 def write_png(path: str, image: np.ndarray, exposure: float = 0.0) -> None:
+    atomic_write(path, png_writer(image, exposure))
+
+
+def png_writer(image: np.ndarray, exposure: float = 0.0) -> Writer:
+    """What `write_png` writes (the tone-mapped sRGB preview), as a function of the path."""
     from PIL import Image
 
     rgb = tonemap_srgb(image, exposure)
-    _atomic_write(path, lambda tmp: Image.fromarray(rgb, "RGB").save(tmp, format="PNG"))
+    return lambda tmp: Image.fromarray(rgb, "RGB").save(tmp, format="PNG")
 
 
 def read_linear_image(path: str, where: str) -> np.ndarray:

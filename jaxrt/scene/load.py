@@ -9,6 +9,22 @@ from jaxrt.errors import SceneError
 from jaxrt.scene.description import Scene
 
 TOP_LEVEL_KEYS = ("camera", "render", "background", "materials", "meshes", "textures", "lights", "shapes")
+# Tables and arrays nested deeper than this are refused with one line: validation and flattening
+# recurse per level (a group is a table in an array: two levels), and 300 nested groups ended in
+# a RecursionError traceback. 128 levels is about 60 groups, far more than a modelling hierarchy needs.
+MAX_NESTING = 128
+
+
+def nesting_depth(data) -> int:
+    """How deeply tables and arrays nest in `data` (a scalar: 0), without recursing."""
+    deepest, stack = 0, [(data, 0)]
+    while stack:
+        value, depth = stack.pop()
+        children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else None
+        if children is not None:
+            deepest = max(deepest, depth + 1)
+            stack.extend((c, depth + 1) for c in children)
+    return deepest
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -25,6 +41,12 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise SceneError(path, f"invalid TOML: {e}") from None
     except UnicodeDecodeError as e:
         raise SceneError(path, f"not a text file: {e}") from None
+    except RecursionError:  # inside the TOML reader: inline tables or arrays nested hundreds deep
+        raise SceneError(path, f"tables or arrays nested too deeply to read (at most {MAX_NESTING} levels)") from None
+    depth = nesting_depth(data)
+    if depth > MAX_NESTING:
+        raise SceneError(path, f"tables and arrays nested {depth} levels deep; at most {MAX_NESTING} "
+                         "(about 60 nested groups)")
     return scene_from_dict(data, path)
 
 
