@@ -1,14 +1,16 @@
 """An independent reference: render a jaxrt scene with Mitsuba 3 (pip `mitsuba`, the `direct`
 integrator, box filter) and store the image with the variance of each pixel's mean.
 
-    python experiments/mitsuba_reference.py [SCENE.toml] [--spp 1024] [--runs 8] [--width 64 --height 64]
+    python experiments/mitsuba_reference.py [SCENE.toml] [--spp 1024] [--runs 8] [--width 64 --height 64] [-o OUT.exr]
 
 The scene's flattened world-space triangles are exported per material as OBJ meshes (diffuse BSDFs,
 two-sided like jaxrt's); area lights become area emitters on their triangles, point lights Mitsuba
 point emitters. Only what both renderers model is allowed: diffuse materials, area/point lights,
 the pinhole camera and direct lighting (jaxrt max_depth = 1). The variance comes from `runs`
-independent seeds. Output: scenes/reference/<scene>_mitsuba.exr (R, G, B, variance.R/G/B) and a
-JSON record (command, versions, CPU, time) beside it.
+independent seeds. Output: experiments/results/<scene>_mitsuba.exr (R, G, B, variance.R/G/B) and
+a JSON record (command, versions, CPU, time) beside it. The committed reference the tests use
+(scenes/reference/cornell_area_light_mitsuba.exr, 32768 spp) is replaced only when `-o` names it,
+so a quick run never overwrites it with a noisier image.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=8, help="independent runs (seeds), for the variance")
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--height", type=int, default=64)
+    p.add_argument("-o", "--output", help="EXR to write (default: experiments/results/<scene>_mitsuba.exr; the "
+                   "tests' reference in scenes/reference/ only when named here)")
     args = p.parse_args(argv)
 
     import mitsuba as mi
@@ -103,7 +107,7 @@ def main(argv=None) -> int:
     mean = stack.mean(axis=0)
     variance = stack.var(axis=0, ddof=1) / args.runs  # of the mean over runs
     name = os.path.splitext(os.path.basename(args.scene))[0]
-    out = os.path.join(REPO, "scenes", "reference", f"{name}_mitsuba.exr")
+    out = args.output or os.path.join(REPO, "experiments", "results", f"{name}_mitsuba.exr")
     record = {**machine_record(), "mitsuba": mi.__version__, "scene": os.path.relpath(args.scene, REPO),
               "spp_total": args.spp * args.runs, "runs": args.runs, "width": args.width, "height": args.height,
               "seconds": seconds}

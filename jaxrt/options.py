@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import jax
+
 import jaxrt.validate as v
 
 SAMPLER_NAMES = ("independent", "stratified", "sobol")  # jaxrt.sampling.samplers implements them (tested equal)
@@ -55,6 +57,7 @@ def _check_fields(obj) -> None:
         checker(f.metadata)(getattr(obj, f.name), f"{type(obj).__name__}.{f.name}")
 
 
+@jax.tree_util.register_static  # a pytree of no leaves: jax.jit(render) needs no static_argnums
 @dataclass(frozen=True)
 class RenderOptions:
     """How a pixel is computed (static: change one, and the program recompiles).

@@ -127,7 +127,7 @@ def tile_layout(width: int, height: int, tile_size: int, batch: int) -> np.ndarr
 def render(scene: SceneArrays, camera: ThinLensCamera, key, options: RenderOptions = RenderOptions()) -> jax.Array:
     """Linear radiance image `(height, width, 3)` float32: a pure function of its inputs, jittable.
 
-    >>> img = jax.jit(render, static_argnums=3)(compiled.arrays, compiled.camera, jax.random.key(0), RenderOptions())
+    >>> img = jax.jit(render)(compiled.arrays, compiled.camera, jax.random.key(0), RenderOptions())
     """
     tiles = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
     if uses_wavefront(scene, options):  # one queue for the whole image (split when it would not fit: `trace_wave`)

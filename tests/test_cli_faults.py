@@ -207,3 +207,11 @@ def test_a_manifest_takes_no_scene_settings(tmp_path, capsys):
     manifest.write_text("{}")
     _refused(run_cli(["render", "--manifest", manifest, "--width", 64, "--spp", 8, "-o", tmp_path / "o.exr"],
                      tmp_path, capsys), "--manifest", "--width, --spp")
+
+
+@pytest.mark.parametrize("name,text,kind", [("scene.xml", '<?xml version="1.0"?>\n<scene version="3.0.0"/>\n', "Mitsuba XML"),
+                                            ("scene.pbrt", 'LookAt 0 0 5  0 0 0  0 1 0\nWorldBegin\n', "pbrt")])
+def test_another_renderers_scene_is_named_as_such(tmp_path, capsys, name, text, kind):
+    (tmp_path / name).write_text(text)
+    _refused(run_cli(["render", tmp_path / name, "-o", tmp_path / "o.exr"], tmp_path, capsys),
+             name, "invalid TOML", f"looks like a {kind} scene")

@@ -65,7 +65,9 @@ def test_diffuse_quad_under_point_light_matches_closed_form(key):
     scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "quad_point_light.toml"))
     c = jaxrt.compile_scene(scene)
     spp = 16
-    img = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, small_options(spp=spp)))
+    # RenderOptions is static pytree data: jit needs no static_argnums, and gives the same bits
+    img = np.asarray(jax.jit(jaxrt.render)(c.arrays, c.camera, key, small_options(spp=spp)))
+    np.testing.assert_array_equal(img, jax.jit(jaxrt.render, static_argnums=3)(c.arrays, c.camera, key, small_options(spp=spp)))
     cam, light = scene.camera, scene.lights[0]
     albedo, intensity = 0.5, light.intensity[0]
     lp = np.asarray(light.position)

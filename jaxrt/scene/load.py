@@ -38,7 +38,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
     except IsADirectoryError:
         raise SceneError(path, "is a directory, expected a scene file (.toml)") from None
     except tomllib.TOMLDecodeError as e:
-        raise SceneError(path, f"invalid TOML: {e}") from None
+        raise SceneError(path, f"invalid TOML: {e}{_foreign_format_hint(path)}") from None
     except UnicodeDecodeError as e:
         raise SceneError(path, f"not a text file: {e}") from None
     except RecursionError:  # inside the TOML reader: inline tables or arrays nested hundreds deep
@@ -48,6 +48,23 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise SceneError(path, f"tables and arrays nested {depth} levels deep; at most {MAX_NESTING} "
                          "(about 60 nested groups)")
     return scene_from_dict(data, path)
+
+
+def _foreign_format_hint(path: str) -> str:
+    """A hint when the file is another renderer's scene (jaxrt reads only its own TOML)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096).lstrip()
+    except OSError:
+        return ""
+    name = path.lower()
+    if name.endswith(".xml") or head.startswith((b"<?xml", b"<scene")):
+        kind = "a Mitsuba XML scene"
+    elif name.endswith(".pbrt") or any(w in head for w in (b"WorldBegin", b"LookAt", b"Camera \"")):
+        kind = "a pbrt scene"
+    else:
+        return ""
+    return f" (this looks like {kind}; jaxrt reads its own TOML scene format, docs/scene-format.md)"
 
 
 def scene_from_dict(data: dict, source: str) -> Scene:
