@@ -22,6 +22,7 @@ parameters down, not the renderer's bias), the steps taken, and the fitted rende
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -38,6 +39,8 @@ from jaxrt.render import render
 from jaxrt.scene.compile import CompiledScene
 from jaxrt.signals import nothing_to_keep
 from jaxrt.sweep import sweep
+
+_log = logging.getLogger(__name__)
 
 POSITIVE = ("camera.focus_distance", "camera.aperture", "camera.fov")
 NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the summed squared residual
@@ -84,7 +87,11 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     ``atol + rtol * |y|`` and every residual by less than ``atol + rtol * |r|`` (radiance units).
     Against a target with other noise, the objective ripples at the noise scale near its minimum;
     an `atol` of 1e-4 stops there (measured: after 19-24 steps from starts off by 2x, where 1e-6
-    dithered on to 28-31 steps without moving the result by more than 0.01%)."""
+    dithered on to 28-31 steps without moving the result by more than 0.01%).
+
+    Progress (the multi-start's best, each step's RMSE and values) is logged at INFO and the
+    result's warnings at WARNING on the `jaxrt.fit` logger (the CLI shows them; `verbose=False`
+    logs neither); nothing is printed."""
     if not isinstance(pool, int) or pool < 1:
         raise JaxrtError(f"fit pool: expected an integer >= 1, got {pool!r}")
     t0 = time.perf_counter()
@@ -134,7 +141,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     warnings = _diagnose([p.path for p in resolved], values, stderr, corr, [bounds[p.path] for p in resolved])
     if verbose:
         for w in warnings:
-            print(f"warning: {w}")
+            _log.warning("fit: %s", w)
     return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
                      {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
                      time.perf_counter() - t0, image, problem.history, warnings)
@@ -170,7 +177,7 @@ class _Problem:
         rmse = float(np.sqrt(2 * loss / self.args[3].size))
         self.history.append((int(step), rmse, {p.path: v for p, v in zip(self.resolved, values)}))
         if self.verbose:
-            print(f"step {int(step):3d}  rmse {rmse:.5g}  {_fmt(self.resolved, values)}", flush=True)
+            _log.info("fit step %3d  rmse %.5g  %s", int(step), rmse, _fmt(self.resolved, values))
 
 
 def _multistart(problem: _Problem, compiled_fit, options, n: int) -> list:
@@ -185,7 +192,8 @@ def _multistart(problem: _Problem, compiled_fit, options, n: int) -> list:
     best = int(np.argmin(errors))
     start = [float(swept.values[p.path][best]) for p in problem.resolved]
     if problem.verbose:
-        print(f"multi-start: {len(errors)} starts, best {_fmt(problem.resolved, start)} (rmse {np.sqrt(errors[best]):.4g})")
+        _log.info("fit multi-start: %d starts, best %s (rmse %.4g)", len(errors), _fmt(problem.resolved, start),
+                  np.sqrt(errors[best]))
     return start
 
 
@@ -202,7 +210,7 @@ def _solve(problem: _Problem, start, max_steps: int):
         jac, r, image = problem.jacobian(y)
     if _informative(jac).all() and not bool(converged):
         if problem.verbose:
-            print(f"Levenberg-Marquardt did not converge in {max_steps} steps: continuing from its last point")
+            _log.info("fit: Levenberg-Marquardt did not converge in %d steps: continuing from its last point", max_steps)
         y, converged, more = problem.programs.least_squares(jnp.asarray(y), problem.args)
         y, steps = np.asarray(y), steps + int(more)
         jac, r, image = problem.jacobian(y)
@@ -215,7 +223,7 @@ def _fallback(problem: _Problem, start, y_lm, r_lm, why: str):
     start or where Levenberg-Marquardt stopped, whichever is better. Returns (y, J, residuals,
     image, steps)."""
     if problem.verbose:
-        print(f"derivative-free fallback (Nelder-Mead): {why}")
+        _log.info("fit: derivative-free fallback (Nelder-Mead): %s", why)
     box = tuple(jnp.asarray(problem.to_y([problem.bounds[p.path][k] for p in problem.resolved])) for k in (0, 1))
     inside = lambda y: np.clip(np.asarray(y), *map(np.asarray, box))
     y0 = problem.to_y(start)
