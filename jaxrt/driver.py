@@ -82,11 +82,12 @@ def pipelined(items: Iterable, dispatch: Callable, fold: Callable, on_folded: Ca
             on_folded()
 
 
-# Host memory of a tiled render per pixel: float64 sums and squared sums, the float32 last pass,
-# counts, the image, variance and sample-count outputs and the EXR's channel copies. Measured
-# 2026-12-20 as the growth of peak RSS from a 1024x1024 to a 2048x2048 render (1 spp,
-# scenes/quad_point_light.toml): 191 B per pixel.
-HOST_BYTES_PER_PIXEL = 200
+# Host memory of a tiled render per pixel: float64 sums and squared sums, the float32 last pass and
+# counts (68 B), the image, variance and sample-count outputs, and the EXR's channel copies.
+# Measured 2026-12-20 as the growth of peak RSS from a 1024x1024 to a 2048x2048 render (1 spp,
+# scenes/quad_point_light.toml, `jaxrt render`): 98 B per pixel once the final statistics were
+# computed a block at a time (191 B before; an 8K image, 33 Mpx, now needs about 3.3 GB).
+HOST_BYTES_PER_PIXEL = 120
 
 
 def available_memory_bytes() -> int | None:

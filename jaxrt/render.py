@@ -174,6 +174,9 @@ class RenderResult:
         return out
 
 
+STATISTICS_BLOCK = 1 << 18  # pixels per block of the final mean and variance
+
+
 def replicate_variance(total, total_sq, count, replicate_size: int):
     """Per-pixel mean and variance of the mean (host, float64) from `pixel_moments`' running sums
     over ``count / replicate_size`` i.i.d. replicates: the unbiased sample variance of the
@@ -371,9 +374,12 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit
-    m64, variance = replicate_variance(total, total_sq, count, options.replicate_size)
-    mean = np.where(one_pass[:, None], last / np.float32(options.spp), m64.astype(np.float32)).astype(np.float32)
+    mean, variance = np.empty((n_pix, 3), np.float32), np.empty((n_pix, 3), np.float32)
+    for start in range(0, n_pix, STATISTICS_BLOCK):  # float64 temporaries a block at a time (host memory)
+        part = slice(start, start + STATISTICS_BLOCK)
+        m64, var = replicate_variance(total[part], total_sq[part], count[part], options.replicate_size)
+        mean[part] = np.where(one_pass[part, None], last[part] / np.float32(options.spp), m64.astype(np.float32))
+        variance[part] = var
     mean[~done] = 0.0
-    variance = variance.astype(np.float32)
     return RenderResult(mean.reshape(h, w, 3), done.reshape(h, w), compile_seconds, render_seconds, n_done, len(tiles),
                         interrupted, count.reshape(h, w), variance.reshape(h, w, 3), rounds)

@@ -4,6 +4,7 @@ before any work (no stage line "jaxrt: building ..." and nothing written), never
 
 import errno
 import os
+import re
 
 import numpy as np
 import pytest
@@ -109,7 +110,9 @@ def test_host_memory_estimate_refuses_what_does_not_fit():
     from jaxrt.driver import HOST_BYTES_PER_PIXEL, check_host_memory
 
     check_host_memory(1000, 1000, "w/h", available=HOST_BYTES_PER_PIXEL * 10**6)  # exactly fits
-    with pytest.raises(JaxrtError, match=r"w/h: a 1000x1001 image needs about 0\.2 GB .* 0\.2 GB is available"):
+    gb = lambda n: re.escape(f"{n / 1e9:,.1f} GB")
+    with pytest.raises(JaxrtError, match=rf"w/h: a 1000x1001 image needs about {gb(1001e3 * HOST_BYTES_PER_PIXEL)} "
+                                         rf".* {gb(1e6 * HOST_BYTES_PER_PIXEL)} is available"):
         check_host_memory(1000, 1001, "w/h", available=HOST_BYTES_PER_PIXEL * 10**6)
 
 

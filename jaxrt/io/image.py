@@ -51,8 +51,17 @@ def read_exr(path: str) -> tuple[np.ndarray, dict]:
 def tonemap_srgb(image: np.ndarray, exposure: float = 0.0) -> np.ndarray:
     """Linear radiance -> 8-bit sRGB: exposure scale, clamp to [0, 1], sRGB transfer curve.
 
-    Non-finite values show as magenta so they cannot hide in a preview.
-    """
+    Non-finite values show as magenta so they cannot hide in a preview. Computed in float64 a
+    block of rows at a time, so its temporaries stay small beside a large image's own arrays."""
+    image = np.asarray(image)
+    out = np.empty(image.shape, np.uint8)
+    rows = max(1, (1 << 20) // max(1, int(np.prod(image.shape[1:]))))  # about a million values per block
+    for start in range(0, image.shape[0], rows):
+        out[start:start + rows] = _tonemap_block(image[start:start + rows], exposure)
+    return out
+
+
+def _tonemap_block(image: np.ndarray, exposure: float) -> np.ndarray:
     x = np.asarray(image, np.float64) * (2.0 ** exposure)
     bad = ~np.isfinite(x).all(axis=-1)
     x = np.clip(np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
