@@ -218,3 +218,25 @@ def test_another_renderers_scene_is_named_as_such(tmp_path, capsys, name, text, 
     (tmp_path / name).write_text(text)
     _refused(run_cli(["render", tmp_path / name, "-o", tmp_path / "o.exr"], tmp_path, capsys),
              name, "invalid TOML", f"looks like a {kind} scene")
+
+
+def test_a_scene_too_large_to_flatten_is_refused_before_it_is_built(tmp_path, capsys, monkeypatch):
+    """The triangles the instances will make are counted first (each mesh loaded once): 2
+    instances of spot.obj are 11,712 triangles, refused with the estimate when 10 MB is all the
+    memory there is, before a triangle is flattened or a structure built."""
+    import jaxrt.driver
+    from jaxrt.scene.flatten import HOST_BYTES_PER_TRIANGLE, check_build_memory
+
+    from conftest import BUILTIN_SPOT
+
+    scene = tmp_path / "two.toml"
+    scene.write_text(f'[materials.m]\n[meshes.spot]\nfile = "{BUILTIN_SPOT}"\n' + "".join(
+        f'[[shapes]]\ntype = "mesh"\nmesh = "spot"\nmaterial = "m"\ntransform = [{{ translate = [{x}, 0, 0] }}]\n'
+        for x in (0, 2)))
+    monkeypatch.setattr(jaxrt.driver, "available_memory_bytes", lambda: 10_000_000)
+    _refused(run_cli(["render", scene, "-o", tmp_path / "o.exr", *SMALL], tmp_path, capsys),
+             "two.toml: shapes", "11,712 triangles", "0.0 GB is available")
+    assert _files(tmp_path) == ["two.toml"]
+    check_build_memory(11_712, "w", available=11_712 * HOST_BYTES_PER_TRIANGLE)  # exactly fits
+    with pytest.raises(JaxrtError, match="11,713 triangles"):
+        check_build_memory(11_713, "w", available=11_712 * HOST_BYTES_PER_TRIANGLE)

@@ -56,6 +56,27 @@ def local_matrix(steps) -> np.ndarray:
     return tf.compose([step_matrix(s) for s in steps])
 
 
+# Host memory of flattening and building per world-space triangle: float64 vertices, normals and
+# uvs at both shutter ends, their concatenation, the packed rows and the structure's build.
+# Measured 2026-12-20 as the growth of peak RSS from 20 to 60 instances of spot.obj (5,856
+# triangles each; `jaxrt render`, auto: the BVH): 3.37 KB per triangle. Instances are copied when
+# flattened, so 30 instances of a 269k-triangle mesh need about 28 GB (it used to end in a
+# MemoryError after 140 s).
+HOST_BYTES_PER_TRIANGLE = 3500
+
+
+def check_build_memory(n_triangles: int, where: str, available: int | None = None) -> None:
+    """Refuse, before anything is flattened, a scene whose triangles would not fit in memory."""
+    from jaxrt.driver import available_memory_bytes
+
+    need = n_triangles * HOST_BYTES_PER_TRIANGLE
+    available = available_memory_bytes() if available is None else available
+    if available is not None and need > available:
+        raise SceneError(where, f"the scene flattens to {n_triangles:,} triangles, about {need / 1e9:,.1f} GB of host "
+                         f"memory to build ({HOST_BYTES_PER_TRIANGLE} B per triangle); {available / 1e9:,.1f} GB is "
+                         "available (mesh instances are copied when flattened: use fewer or smaller meshes)")
+
+
 def flatten(scene: Scene) -> FlatScene:
     names = tuple(scene.materials)
     index = {n: i for i, n in enumerate(names)}
@@ -135,6 +156,11 @@ def flatten(scene: Scene) -> FlatScene:
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
         return nodes
 
+    def count_triangles(shapes) -> int:  # what `walk` will make (meshes loaded once, into the cache)
+        return sum(count_triangles(s.children) if isinstance(s, Group) else 2 if isinstance(s, Quad)
+                   else len(mesh_data(s.mesh, "")[1]) if isinstance(s, MeshInstance) else 0 for s in shapes)
+
+    check_build_memory(count_triangles(scene.shapes), f"{scene.source}: shapes")
     tree = walk(scene.shapes, "shapes", np.eye(4), np.eye(4), None)
     # Area lights: emissive, non-reflecting geometry, one material each (static, world space),
     # the shape each kind's `emitter` gives
