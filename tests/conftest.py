@@ -167,6 +167,7 @@ SLOW = {
         "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGTERM]",
         "test_a_signal_during_the_render_writes_the_finished_batches[SIGINT]",
         "test_a_signal_during_the_render_writes_the_finished_batches[SIGTERM]",
+        "test_a_second_signal_quits_at_once_writing_nothing_more",
         "test_a_signal_while_python_imports_jax_exits_with_its_status[SIGINT]",
     ],
     "test_stability.py": [

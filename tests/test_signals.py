@@ -120,3 +120,20 @@ def test_a_signal_during_the_render_writes_the_finished_batches(tmp_path, signum
     manifest = json.loads((tmp_path / "part.json").read_text())
     assert manifest["complete"] is False and manifest["batches_done"] == f"{done}/16"
     assert (tmp_path / "part.png").exists()
+
+
+def test_a_second_signal_quits_at_once_writing_nothing_more(tmp_path):
+    """Two signals sent back to back during the render: the child's Python handlers run in signal
+    number order once its main thread returns to Python (SIGINT, then SIGTERM), so the first is
+    noted and the second ends the process before any output is written."""
+    out = tmp_path / "part.exr"
+    p = Process(["render", SCENE, "-o", out, "--width", 128, "--height", 128, "--tile-size", 16, "--spp", 64,
+                 "--devices", 2], tmp_path)
+    p.wait_for(r"render:.*\b1/16\b")
+    os.kill(p.proc.pid, signal.SIGTERM)
+    os.kill(p.proc.pid, signal.SIGINT)
+    code = p.finish()
+    _assert_clean_end(p, code, signal.SIGTERM)
+    assert "SIGINT received" in p.text() and "SIGTERM again; quitting now, nothing more written" in p.text()
+    assert "wrote the finished batches" not in p.text()
+    assert _outputs(tmp_path) == []
