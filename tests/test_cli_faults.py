@@ -19,14 +19,16 @@ SMALL = ["--width", 16, "--height", 16, "--spp", 1, "--no-progress"]
 
 
 def _refused(r, *fragments):
-    """Exit 2 with exactly one line on stderr, naming every fragment, and no work begun. (In this
-    process JAX has started before the CLI runs, which it warns about; a fresh process would not.)"""
+    """Exit 2 with exactly one error line on stderr, naming every fragment, and no work begun:
+    no structure built or program compiled (a stage line saying the scene is being flattened may
+    come first; in this process JAX has started before the CLI runs, which it warns about)."""
     lines = [line for line in r.stderr.strip().splitlines() if "JAX has already started" not in line]
+    errors = [line for line in lines if line.startswith("jaxrt: error: ")]
     assert r.returncode == 2, (r.returncode, r.stderr)
-    assert len(lines) == 1 and lines[0].startswith("jaxrt: error: "), r.stderr
+    assert len(errors) == 1 and all(line in errors or line.startswith("jaxrt: flattening ") for line in lines), r.stderr
     for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-    assert "Traceback" not in r.stderr and "jaxrt: building" not in r.stderr
+        assert fragment in errors[0], (fragment, errors[0])
+    assert "Traceback" not in r.stderr and "jaxrt: building" not in r.stderr and "jaxrt: compiling" not in r.stderr
 
 
 def _files(folder):

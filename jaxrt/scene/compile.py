@@ -81,6 +81,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     The structure is the scene's ([render] accel and its parameters) unless `accel` names
     another; keyword `accel_params` are parameters of its build, over the scene's."""
     start = time.perf_counter()
+    _log.info("flattening %s (meshes loaded, instances placed in world space)",
+              "the scene" if not scene.source or scene.source.startswith("<") else scene.source)
     flat: FlatScene = flatten(scene)
     spec = accel_spec(scene.render)
     name = accel or spec.accel
@@ -97,7 +99,9 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     except ValueError as e:
         raise JaxrtError(f"compile_scene: {e}") from None
     _log.info("building %s over %d primitives", name, prims.count)
+    built_at = time.perf_counter()
     structure = build_accel(name, prims, **accel_params)
+    _log.info("built %s in %.1f s", name, time.perf_counter() - built_at)
     mats = list(flat.materials)
     arr = lambda attr, width: jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *((width,) if width else ())))
     tex_names, tex_rows, images, image_size = pack_textures(scene.textures, scene.source)
