@@ -216,7 +216,7 @@ def _render(args) -> int:
     if not out.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {out!r}")
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
-    _output_paths(out, png)
+    _check_render_outputs(out, png)
 
     if args.manifest:
         from jaxrt.manifest import read_manifest, scene_from_manifest, version_mismatch
@@ -289,8 +289,8 @@ def _render_where(args) -> str:
     return f"{args.scene or 'the default scene'}: render (with the command line's settings)"
 
 
-def _output_paths(out: str, png: str | None) -> dict:
-    """A render's outputs by what they are (the manifest beside the EXR), each checked writable
+def _check_render_outputs(out: str, png: str | None) -> None:
+    """A render's outputs (the EXR, its PNG preview and manifest beside it), each checked writable
     before any work starts (`files.check_output_path`)."""
     from jaxrt.io.files import check_output_path
 
@@ -299,7 +299,6 @@ def _output_paths(out: str, png: str | None) -> dict:
     for what, path in paths.items():
         if path:
             check_output_path(path, what)
-    return paths
 
 
 def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attributes: dict, extra: dict) -> str:
