@@ -494,7 +494,7 @@ def _fit(args) -> int:
 
     import jaxrt
     from jaxrt.errors import JaxrtError
-    from jaxrt.io.files import check_output_path, write_together
+    from jaxrt.io.files import check_output_path, text_writer, write_together
     from jaxrt.io.image import exr_writer, read_linear_image
 
     for name in ("multistart", "max_steps", "pool"):
@@ -532,16 +532,15 @@ def _fit(args) -> int:
               "warnings": result.warnings,
               "method": result.method, "steps": result.steps, "seconds": result.seconds,
               "history": [{"step": s, "rmse": r, "values": v} for s, r, v in result.history]}
-    path = record_path
     write_together([(args.output, exr_writer(result.image, attributes={"jaxrt_fit": json.dumps(result.values)},
                                              where=args.output)),
-                    (path, lambda tmp: open(tmp, "w").write(json.dumps(record, indent=2)))])
+                    (record_path, text_writer(json.dumps(record, indent=2)))])
     print(f"fit ({result.method}, {result.steps} steps, {result.seconds:.1f} s, rmse {result.rmse:.3g}):")
     for p in params:
         se = result.stderr[p]
         print(f"  {p} = {result.values[p]:.6g} +- {se:.2g}" if np.isfinite(se) else
               f"  {p} = {result.values[p]:.6g} (not determined by the image)")
-    print(f"-> {args.output} and {path}")
+    print(f"-> {args.output} and {record_path}")
     return 0
 
 

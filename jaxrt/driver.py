@@ -3,8 +3,8 @@
 A compiled program is called batch after batch; the host folds each batch's output into its
 arrays while the next batch runs (`pipelined`: one call in flight; measured 1.6x at 4 spp over
 waiting for each), a progress bar counts the batches, and Ctrl-C (or, under the CLI, SIGTERM:
-`jaxrt.signals`) stops the loop keeping every batch already folded in (`HostLoop.interrupted`). What a batch computes, and how its output is
-kept, are the caller's.
+`jaxrt.signals`) stops the loop keeping every batch already folded in (`HostLoop.interrupted`).
+What a batch computes, and how its output is kept, are the caller's.
 """
 
 from __future__ import annotations
@@ -105,6 +105,18 @@ def available_memory_bytes() -> int | None:
         return None
 
 
+def memory_shortfall(need: int, available: int | None = None) -> int | None:
+    """The memory available (`available`, else `available_memory_bytes()`) when `need` bytes
+    exceed it; None when they fit or the memory is unknown. The host, image, program and build
+    estimates all refuse through this."""
+    available = available_memory_bytes() if available is None else available
+    return available if available is not None and need > available else None
+
+
+def gb(n: float) -> str:
+    return f"{n / 1e9:,.1f} GB"
+
+
 def check_host_memory(width: int, height: int, what: str, available: int | None = None) -> None:
     """Refuse, before any work, an image whose host arrays alone would not fit in memory: one line
     with the estimate and the limit (a 100000 x 100000 render used to fail with a MemoryError
@@ -112,11 +124,7 @@ def check_host_memory(width: int, height: int, what: str, available: int | None 
     from jaxrt.errors import JaxrtError
 
     need = width * height * HOST_BYTES_PER_PIXEL
-    available = available_memory_bytes() if available is None else available
-    if available is not None and need > available:
-        raise JaxrtError(f"{what}: a {width}x{height} image needs about {_gb(need)} of host memory "
-                         f"({HOST_BYTES_PER_PIXEL} B per pixel); {_gb(available)} is available")
-
-
-def _gb(n: int) -> str:
-    return f"{n / 1e9:,.1f} GB"
+    available = memory_shortfall(need, available)
+    if available is not None:
+        raise JaxrtError(f"{what}: a {width}x{height} image needs about {gb(need)} of host memory "
+                         f"({HOST_BYTES_PER_PIXEL} B per pixel); {gb(available)} is available")

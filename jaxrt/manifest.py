@@ -17,7 +17,7 @@ import platform
 
 from jaxrt.devices import bitwise_mode
 from jaxrt.errors import JaxrtError
-from jaxrt.io.files import Writer, atomic_write
+from jaxrt.io.files import Writer, atomic_write, text_writer
 
 MANIFEST_VERSION = 1
 
@@ -67,13 +67,7 @@ def write_manifest(path: str, manifest: dict) -> None:
 
 
 def manifest_writer(manifest: dict) -> Writer:
-    text = json.dumps(manifest, indent=2, default=list) + "\n"
-
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    return write
+    return text_writer(json.dumps(manifest, indent=2, default=list) + "\n")
 
 
 def read_manifest(path: str) -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 
 from jaxrt.camera import ThinLensCamera
 from jaxrt.devices import resolve_devices
-from jaxrt.driver import HostLoop, pipelined
+from jaxrt.driver import HostLoop, gb, memory_shortfall, pipelined
 from jaxrt.errors import JaxrtError
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
 from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, AdaptiveOptions, RenderOptions
@@ -27,6 +27,8 @@ from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
 from jaxrt.arrays import SceneArrays
 from jaxrt.wavefront import camera_waves, trace_wave, uses_wavefront
+
+_log = logging.getLogger(__name__)
 
 
 # Dimensions of the camera decisions; every later decision hangs off ROOT (see integrator.Node).
@@ -197,7 +199,6 @@ def _relative_error(total, total_sq, count, replicate_size, floor):
     return np.max(np.sqrt(var_of_mean) / (np.abs(mean) + floor), axis=1)
 
 
-_log = logging.getLogger(__name__)
 _PROGRAMS: dict = {}  # compiled programs by function, argument structure, shapes and options (most recent few)
 
 
@@ -205,17 +206,15 @@ def check_program_memory(program, name: str, available: int | None = None) -> No
     """Refuse, before it runs, a compiled program whose arrays (XLA's own count: arguments, outputs
     and temporaries of one call) exceed the memory available: the wavefront holds every sample of
     a call at once, and 5,000,000 spp asked XLA for 78 GB and died with RESOURCE_EXHAUSTED."""
-    from jaxrt.driver import available_memory_bytes
-
     try:
         stats = program.memory_analysis()
         need = stats.temp_size_in_bytes + stats.output_size_in_bytes + stats.argument_size_in_bytes
     except (AttributeError, NotImplementedError, RuntimeError):  # a backend without the analysis
         return
-    available = available_memory_bytes() if available is None else available
-    if available is not None and need > available:
-        raise JaxrtError(f"the {name} program needs {need / 1e9:,.1f} GB for one call (its samples' arrays); "
-                         f"{available / 1e9:,.1f} GB is available: lower spp (or the batch, or use adaptive "
+    available = memory_shortfall(need, available)
+    if available is not None:
+        raise JaxrtError(f"the {name} program needs {gb(need)} for one call (its samples' arrays); "
+                         f"{gb(available)} is available: lower spp (or the batch, or use adaptive "
                          "sampling, which spends samples where they are needed)")
 
 

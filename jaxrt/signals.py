@@ -35,12 +35,11 @@ _state = {"mode": None, "pending": None}  # mode: None (not installed), "exit" (
 
 
 class Interrupted(KeyboardInterrupt):
-    """A noted SIGINT or SIGTERM, raised at a safe point; `exit_code` is 128 + the signal."""
+    """A noted SIGINT or SIGTERM, raised at a safe point (the exit status: `exit_code()`)."""
 
     def __init__(self, signum: int):
         super().__init__(signal_name(signum))
         self.signum = signum
-        self.exit_code = 128 + signum
 
 
 def signal_name(signum: int) -> str:
@@ -110,11 +109,6 @@ def nothing_to_keep() -> None:
 def exit_code() -> int:
     """128 + the signal noted, or 130 (SIGINT) for a KeyboardInterrupt raised any other way."""
     return 128 + (_state["pending"] or signal.SIGINT)
-
-
-def pending() -> int | None:
-    """The signal noted (and not yet acted on) under the CLI's handlers, or None."""
-    return _state["pending"]
 
 
 def raise_if_pending() -> None:

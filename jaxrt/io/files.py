@@ -71,6 +71,15 @@ def write_together(files: Iterable[tuple[str, Writer]]) -> None:
                 os.unlink(tmp)
 
 
+def text_writer(text: str) -> Writer:
+    """A writer of `text` (UTF-8) for `write_together` / `atomic_write`."""
+    def write(path):
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    return write
+
+
 def atomic_write(path: str, write: Writer) -> None:
     """One file through a temporary file in the same folder and a rename."""
     write_together([(path, write)])

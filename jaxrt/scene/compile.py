@@ -29,6 +29,7 @@ from jaxrt.shading.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
 
 _log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class CompiledScene:
     arrays: SceneArrays

@@ -67,13 +67,13 @@ HOST_BYTES_PER_TRIANGLE = 3500
 
 def check_build_memory(n_triangles: int, where: str, available: int | None = None) -> None:
     """Refuse, before anything is flattened, a scene whose triangles would not fit in memory."""
-    from jaxrt.driver import available_memory_bytes
+    from jaxrt.driver import gb, memory_shortfall
 
     need = n_triangles * HOST_BYTES_PER_TRIANGLE
-    available = available_memory_bytes() if available is None else available
-    if available is not None and need > available:
-        raise SceneError(where, f"the scene flattens to {n_triangles:,} triangles, about {need / 1e9:,.1f} GB of host "
-                         f"memory to build ({HOST_BYTES_PER_TRIANGLE} B per triangle); {available / 1e9:,.1f} GB is "
+    available = memory_shortfall(need, available)
+    if available is not None:
+        raise SceneError(where, f"the scene flattens to {n_triangles:,} triangles, about {gb(need)} of host "
+                         f"memory to build ({HOST_BYTES_PER_TRIANGLE} B per triangle); {gb(available)} is "
                          "available (mesh instances are copied when flattened: use fewer or smaller meshes)")
 
 
