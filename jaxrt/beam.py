@@ -593,6 +593,9 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
     if camera.thin_lens:
         raise JaxrtError("beam tracing renders through a pinhole: set the camera's aperture to 0 "
                          "(depth of field needs lens samples; render with rays instead)")
+    if hasattr(scene.accel, "instance_mesh"):
+        raise JaxrtError("beam tracing reads the scene's flattened triangles: this scene shares its mesh instances "
+                         "(set [render] instancing = \"flatten\", or --instancing flatten)")
     if scene.features.has_motion:
         raise JaxrtError("beam tracing renders static scenes: this scene has moving primitives "
                          "(motion blur needs time samples; render with rays instead)")

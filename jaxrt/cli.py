@@ -93,6 +93,7 @@ BENCH_STUDIES = {
     "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
     "profile": "where a sample's time goes in render: camera, hits, surface, direct light, ray tree, host loop (~4 min)",
     "schedules": "the wavefront against the per-sample schedule on every example scene, images compared (~10 min)",
+    "instancing": "herds of 10-900 placements of a mesh, flattened against shared: build memory and time, render (~5 min)",
     "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
     "vs_mitsuba": "jaxrt and Mitsuba 3 side by side: RMSE against time, time to equal RMSE (~9 min; needs mitsuba)",
 }
@@ -268,12 +269,20 @@ def _render(args) -> int:
     spp = f"{options.spp} spp" if adaptive is None else f"adaptive {samples / result.done.size:.1f} spp mean"
     from jaxrt.accel.auto import label
 
-    built = label(compiled.accel_name, compiled.accel_params)
+    built = label(compiled.accel_name, compiled.accel_params) + _instances_note(compiled)
     print(f"{cam.width}x{cam.height}, {spp}, accel {built}{' (auto)' if scene.render.accel == 'auto' else ''}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s{describe_counts()}, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
           + ("" if finite else "  WARNING: the image has non-finite pixels"))
     return 0
+
+
+def _instances_note(compiled) -> str:
+    accel = compiled.arrays.accel
+    if not hasattr(accel, "instance_mesh"):
+        return ""
+    over = "" if accel.rest is not None else " (nothing else)"
+    return f" under {accel.instance_mesh.shape[0]} shared instances of {accel.mesh_first.shape[0]} meshes{over}"
 
 
 def _scene_flags_given(args) -> list[str]:

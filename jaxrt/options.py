@@ -22,6 +22,7 @@ FILTERS = ("box", "tent", "gaussian")
 SCHEDULES = ("auto", "wavefront", "per_sample")
 ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")  # = jaxrt.accel.ACCEL_BUILDERS (tested)
 BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
+INSTANCING = ("auto", "share", "flatten")  # how mesh placements are stored (`jaxrt.scene.flatten.flatten`)
 MAX_LEAF_SIZE = 7  # the BVH's leaf count field has 3 bits (= jaxrt.accel.bvh_build.MAX_LEAF_SIZE, tested)
 GAUSSIAN_SIGMA, GAUSSIAN_RADIUS = 0.5, 1.5  # pixels
 TENT_RADIUS = 1.0  # pixels
@@ -155,6 +156,10 @@ class AccelSpec:
     bvh_leaf_size: int = setting(2, "most primitives per BVH leaf", minimum=1, maximum=MAX_LEAF_SIZE)
     grid_density: float = setting(2.0, "uniform grid: cells per primitive", positive=True)
     accel_params: dict = setting({}, "parameters of the structure's build, e.g. intersection_cost = 40 (kdtree)")
+    instancing: str = setting("auto", "mesh placements: share (each mesh stored once, traced through a two-level "
+                              "structure under the accel of everything else), flatten (copied into world space), "
+                              "auto (share when flattening would make more than 250,000 triangles)",
+                              choices=INSTANCING)
 
     def params_for(self, name: str) -> dict:
         """Build parameters for structure `name`: the shorthands that apply to it, then

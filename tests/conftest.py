@@ -162,6 +162,12 @@ SLOW = {
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[nested_grid]",
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[octree]",
     ],
+    "test_instancing.py": [
+        "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",
+        "test_shared_instances_render_the_flattened_image",
+        "test_reverse_mode_gradients_through_shared_instances_are_the_flattened_ones",
+        "test_five_million_instanced_triangles_render_within_a_gigabyte",  # a fresh process
+    ],
     "test_signals.py": [  # fresh processes; the import-window SIGTERM (no compile) stays in the quick subset
         "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGINT]",
         "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGTERM]",

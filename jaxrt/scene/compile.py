@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_primitives, resolve_auto
+from jaxrt.accel.instances import build_two_level
+from jaxrt.shapes import PrimitiveKinds
 from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS, Features, Materials, SceneArrays  # noqa: F401 (re-exported)
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
@@ -84,8 +86,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     start = time.perf_counter()
     _log.info("flattening %s (meshes loaded, instances placed in world space)",
               "the scene" if not scene.source or scene.source.startswith("<") else scene.source)
-    flat: FlatScene = flatten(scene)
     spec = accel_spec(scene.render)
+    flat: FlatScene = flatten(scene, spec.instancing)
     name = accel or spec.accel
     if accel is not None and accel not in ACCEL_BUILDERS:
         raise SceneError("compile_scene: accel", f"expected one of {', '.join(map(repr, ACCEL_BUILDERS))}, got {accel!r}")
@@ -101,7 +103,15 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         raise JaxrtError(f"compile_scene: {e}") from None
     _log.info("building %s over %d primitives", name, prims.count)
     built_at = time.perf_counter()
-    structure = build_accel(name, prims, **accel_params)
+    if flat.instances and not prims.count:  # nothing but shared instances: no structure under them
+        structure, name, accel_params = None, "none", {}
+    else:
+        structure = build_accel(name, prims, **accel_params)
+    if flat.instances:  # the shared instances' two levels, over the structure of everything else
+        _log.info("building %d instances of %d meshes (%d triangles placed, %d stored)", len(flat.instances),
+                  len(flat.instance_meshes), flat.instanced_triangles, sum(len(m.triangles) for m in flat.instance_meshes))
+        structure = build_two_level(structure, PrimitiveKinds.of_counts(prims.counts), prims.count,
+                                    list(flat.instance_meshes), list(flat.instances))
     _log.info("built %s in %.1f s", name, time.perf_counter() - built_at)
     mats = list(flat.materials)
     arr = lambda attr, width: jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *((width,) if width else ())))
@@ -110,7 +120,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     materials = Materials(**{f: arr(f, width) for f, width in MATERIAL_FIELDS.items()}, texture=jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
     area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
-    used = set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
+    used = (set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
+            | {i.material for i in flat.instances})
     used_mats = [mats[i] for i in sorted(used)]
     features = Features(
         has_triangles=len(flat.triangles) > 0,

@@ -16,6 +16,7 @@ from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
 from jaxrt.io.mesh import load_mesh, load_mesh_uvs, vertex_normals
 from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, Sphere, area_lights
+from jaxrt.accel.instances import Instance, Mesh
 from jaxrt.shading.lights import AREA_LIGHTS
 
 
@@ -33,10 +34,20 @@ class FlatScene:
     triangle_normals_end: np.ndarray
     spheres_end: np.ndarray  # (S, 4)
     triangle_uv: np.ndarray = None  # (T, 3, 2) texture coordinates at the corners (0 where a mesh has none)
+    # shared instances (`instancing`): the distinct meshes in object space and their placements
+    # (`jaxrt.accel.instances.Mesh` / `Instance`); their triangles are in none of the arrays above
+    instance_meshes: tuple = ()
+    instances: tuple = ()
 
     @property
     def moving(self) -> bool:
-        return bool(np.any(self.triangles_end != self.triangles) or np.any(self.spheres_end != self.spheres))
+        return bool(np.any(self.triangles_end != self.triangles) or np.any(self.spheres_end != self.spheres)
+                    or any(np.any(i.start != i.end) for i in self.instances))
+
+    @property
+    def instanced_triangles(self) -> int:
+        """Triangles of the shared instances, as many as flattening them would make."""
+        return sum(len(self.instance_meshes[i.mesh].triangles) for i in self.instances)
 
 
 def step_matrix(step: dict) -> np.ndarray:
@@ -56,12 +67,19 @@ def local_matrix(steps) -> np.ndarray:
     return tf.compose([step_matrix(s) for s in steps])
 
 
+# instancing "auto" shares a scene's mesh placements when flattening them would make more than
+# this many triangles (and at least twice the distinct meshes' own). Measured side by side
+# (experiments/instancing.py, herds of spot, 128x96 at 4 spp): shared, a sample cost 1.53x the
+# flattened one at 59k placed triangles, 1.11x at 234k and 0.61x at 937k, where the flattened BVH
+# (740 MB) no longer fits in cache; the shared build took 0.5 s against 11.7 and 45.9 s.
+SHARE_ABOVE = 250_000
+
 # Host memory of flattening and building per world-space triangle: float64 vertices, normals and
 # uvs at both shutter ends, their concatenation, the packed rows and the structure's build.
 # Measured 2026-12-20 as the growth of peak RSS from 20 to 60 instances of spot.obj (5,856
 # triangles each; `jaxrt render`, auto: the BVH): 3.37 KB per triangle. Instances are copied when
 # flattened, so 30 instances of a 269k-triangle mesh need about 28 GB (it used to end in a
-# MemoryError after 140 s).
+# MemoryError after 140 s); shared (`instancing`), a mesh is stored once however often it is placed.
 HOST_BYTES_PER_TRIANGLE = 3500
 
 
@@ -74,10 +92,16 @@ def check_build_memory(n_triangles: int, where: str, available: int | None = Non
     if available is not None:
         raise SceneError(where, f"the scene flattens to {n_triangles:,} triangles, about {gb(need)} of host "
                          f"memory to build ({HOST_BYTES_PER_TRIANGLE} B per triangle); {gb(available)} is "
-                         "available (mesh instances are copied when flattened: use fewer or smaller meshes)")
+                         "available (use fewer or smaller meshes; a mesh placed many times is stored once with "
+                         "instancing = \"share\")")
 
 
-def flatten(scene: Scene) -> FlatScene:
+def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
+    """`instancing`: "flatten" copies every mesh placement into world space; "share" keeps each
+    distinct mesh once, in object space, with its placements (`FlatScene.instances`, traced by
+    `jaxrt.accel.instances`); "auto" shares when flattening would make more than `SHARE_ABOVE`
+    triangles. A placement whose transform is singular is flattened either way (it has no inverse
+    to carry rays into its object space; its triangles are degenerate)."""
     names = tuple(scene.materials)
     index = {n: i for i, n in enumerate(names)}
     materials = [scene.materials[n] for n in names]
@@ -85,6 +109,7 @@ def flatten(scene: Scene) -> FlatScene:
     tris_end, tri_n_end, sph_end = [], [], []
     tri_uv = []
     cache = {}
+    shared_meshes, shared_index, placed = [], {}, []
 
     def mesh_data(name, where):
         if name not in cache:
@@ -151,16 +176,49 @@ def flatten(scene: Scene) -> FlatScene:
                 if uv is None and scene.materials[mat].texture is not None:
                     raise SceneError(f"{scene.source}: {p}.mesh", f"material {mat!r} has a texture but mesh {s.mesh!r} "
                                      "has no texture coordinates (OBJ `vt`, or `uvs` inline)")
-                nodes.append(add_triangles(v, f, vn, m, m_end, index[mat], uv))
+                if share and all(abs(np.linalg.det(x[:3, :3])) > 0 for x in (m, m_end)):
+                    nodes.append(("instance", len(placed)))
+                    placed.append(Instance(shared_mesh(s.mesh, v, f, vn, uv), m, m_end, index[mat]))
+                else:
+                    nodes.append(add_triangles(v, f, vn, m, m_end, index[mat], uv))
             else:  # pragma: no cover - the description only makes the four types
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
         return nodes
 
-    def count_triangles(shapes) -> int:  # what `walk` will make (meshes loaded once, into the cache)
-        return sum(count_triangles(s.children) if isinstance(s, Group) else 2 if isinstance(s, Quad)
-                   else len(mesh_data(s.mesh, "")[1]) if isinstance(s, MeshInstance) else 0 for s in shapes)
+    def shared_mesh(name, v, f, vn, uv) -> int:
+        if name not in shared_index:
+            tri = v[f]
+            if vn is None:  # flat: the face normal at every corner (object space)
+                fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+                length = np.linalg.norm(fn, axis=1, keepdims=True)
+                normals = np.repeat((fn / np.where(length > 0, length, 1))[:, None, :], 3, axis=1)
+            else:
+                normals = vn[f]
+            shared_index[name] = len(shared_meshes)
+            shared_meshes.append(Mesh(tri, normals, np.zeros((len(f), 3, 2)) if uv is None else uv[f]))
+        return shared_index[name]
 
-    check_build_memory(count_triangles(scene.shapes), f"{scene.source}: shapes")
+    def count_triangles(shapes) -> tuple[int, dict]:
+        """What `walk` will make apart from mesh placements, and the placements of each mesh
+        (meshes loaded once, into the cache)."""
+        others, placements = 0, {}
+        for s in shapes:
+            if isinstance(s, Group):
+                n, inner = count_triangles(s.children)
+                others += n
+                for name, k in inner.items():
+                    placements[name] = placements.get(name, 0) + k
+            elif isinstance(s, Quad):
+                others += 2
+            elif isinstance(s, MeshInstance):
+                placements[s.mesh] = placements.get(s.mesh, 0) + 1
+        return others, placements
+
+    others, placements = count_triangles(scene.shapes)
+    sizes = {name: len(mesh_data(name, "")[1]) for name in placements}
+    copies, distinct = sum(k * sizes[n] for n, k in placements.items()), sum(sizes.values())
+    share = instancing == "share" or (instancing == "auto" and copies > SHARE_ABOVE and copies >= 2 * distinct)
+    check_build_memory(others + (distinct if share else copies), f"{scene.source}: shapes")
     tree = walk(scene.shapes, "shapes", np.eye(4), np.eye(4), None)
     # Area lights: emissive, non-reflecting geometry, one material each (static, world space),
     # the shape each kind's `emitter` gives
@@ -176,9 +234,11 @@ def flatten(scene: Scene) -> FlatScene:
         else:
             tree.append(add_triangles(emitter[1], emitter[2], None, np.eye(4), np.eye(4), mat_id))
 
-    def ids(node):  # global primitive ids: triangles first, then spheres
+    def ids(node):  # global primitive ids: triangles first, then spheres (shared instances have none here)
         if isinstance(node, list):
-            return [ids(c) for c in node]
+            return [i for i in map(ids, node) if i is not None]
+        if node[0] == "instance":
+            return None
         if node[0] == "tri":
             return np.arange(node[1], node[2])
         return np.array([n_tris[0] + node[1]])
@@ -196,6 +256,8 @@ def flatten(scene: Scene) -> FlatScene:
         triangle_normals_end=cat(tri_n_end, (0, 3, 3), np.float64),
         spheres_end=np.asarray(sph_end, np.float64).reshape(-1, 4),
         triangle_uv=cat(tri_uv, (0, 3, 2), np.float64),
+        instance_meshes=tuple(shared_meshes),
+        instances=tuple(placed),
     )
     for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres),
                       ("triangle vertices at transform_end", flat.triangles_end), ("spheres at transform_end", flat.spheres_end)):

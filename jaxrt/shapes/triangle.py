@@ -170,6 +170,15 @@ def surface(scene, o, d, k, t_search, time, mine):
     k = jnp.clip(k, 0, scene.triangles.shape[0] - 1)
     v = pose_at(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
     vn = pose_at(scene.triangle_normals, scene.triangle_normals_end, k, time, feats.has_motion).reshape(3, 3)
+    uv_corners = scene.triangle_uv[k] if feats.texture_kinds else None
+    p, n_g, n_s, extent, uv = triangle_surface(o, d, v, vn, uv_corners)
+    return p, n_g, n_s, scene.triangle_material[k], extent, uv
+
+
+def triangle_surface(o, d, v, vn, uv_corners=None):
+    """Where the ray (o, d) meets the triangle of world-space vertices `v` (3, 3) with corner
+    shading normals `vn` (3, 3): (point, unit geometric normal, unit shading normal on its side,
+    extent, uv interpolated from `uv_corners` (6,), or zeros without them)."""
     _, b1, b2, n = evaluate_triangle(o, d, v[0], v[1], v[2])
     b0 = 1.0 - b1 - b2
     p = b0 * v[0] + b1 * v[1] + b2 * v[2]
@@ -177,7 +186,7 @@ def surface(scene, o, d, k, t_search, time, mine):
     n_s = normalize(b0 * vn[0] + b1 * vn[1] + b2 * vn[2])
     n_s = jnp.where(jnp.dot(n_s, n_g) < 0, -n_s, n_s)
     uv = jnp.zeros(2, jnp.float32)
-    if feats.texture_kinds:
-        c = scene.triangle_uv[k].reshape(3, 2)
+    if uv_corners is not None:
+        c = uv_corners.reshape(3, 2)
         uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
-    return p, n_g, n_s, scene.triangle_material[k], jnp.max(jnp.abs(v)), uv
+    return p, n_g, n_s, jnp.max(jnp.abs(v)), uv
