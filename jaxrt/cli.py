@@ -28,6 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", default="render.exr", help="output EXR path (default: render.exr); "
                    "a PNG preview is written beside it")
     _add_scene_options(r)
+    _add_group_options(r)
     _add_host_options(r)
     r.add_argument("--exposure", type=float, default=0.0, help="PNG preview exposure in stops (default 0)")
     r.add_argument("--no-png", action="store_true", help="write only the EXR")
@@ -49,6 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--chunk", type=int, default=4, help="variants per device per call (default 4): device memory "
                    "grows with it, not with the sweep")
     _add_scene_options(w)
+    _add_group_options(w)
     _add_host_options(w)
     w.add_argument("--exposure", type=float, default=0.0, help="contact sheet exposure in stops (default 0)")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -101,6 +103,25 @@ BENCH_STUDIES = {
 
 def _flag(key: str) -> str:
     return "--" + {"accel_params": "accel-param"}.get(key, key.replace("_", "-"))
+
+
+def _add_group_options(p) -> None:
+    """Several processes, on one machine or many (`jaxrt.processes`); each flag also reads an environment variable."""
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="render in a group of processes: the address process 0 "
+                   "listens on (or JAXRT_COORDINATOR); every process takes a share of the calls, process 0 writes")
+    p.add_argument("--num-processes", type=int, help="processes in the group (or JAXRT_NUM_PROCESSES, SLURM_NTASKS)")
+    p.add_argument("--process-id", type=int, help="this process's index in [0, N) (or JAXRT_PROCESS_ID, SLURM_PROCID)")
+    p.add_argument("--join-timeout", type=int, default=60, metavar="SECONDS",
+                   help="how long to wait for the whole group to join (default 60)")
+
+
+def _group(args):
+    """The process group the command line or environment names (None: this process runs alone)."""
+    from jaxrt.processes import group_from
+
+    if not hasattr(args, "coordinator"):
+        return None
+    return group_from(args.coordinator, args.num_processes, args.process_id)
 
 
 def _add_scene_options(p) -> None:
@@ -217,7 +238,9 @@ def _render(args) -> int:
     if not out.lower().endswith(".exr"):
         raise JaxrtError(f"-o/--output: expected a path ending in .exr, got {out!r}")
     png = None if args.no_png else os.path.splitext(out)[0] + ".png"
-    _check_render_outputs(out, png)
+    group = _group(args)
+    if group is None or group.is_main:  # process 0 writes (the others may run where its paths are not)
+        _check_render_outputs(out, png)
 
     if args.manifest:
         from jaxrt.manifest import read_manifest, scene_from_manifest, version_mismatch
@@ -250,6 +273,8 @@ def _render(args) -> int:
         raise JaxrtError("--beam-option: only with --beams")
     result = jaxrt.render_tiles(compiled.arrays, cam, key, options, adaptive=adaptive, progress=not args.no_progress,
                                 devices=args.devices or "all")
+    if group is not None and not group.is_main:
+        return _group_member_done(group, result.interrupted)
     if result.interrupted and result.tiles_done == 0:
         return _interrupted(0, result.tiles_total, None)
     attributes = {
@@ -260,7 +285,8 @@ def _render(args) -> int:
     }
     written = _write_outputs(args, scene, compiled, out, png, result, result.exr_channels(), attributes, {
         "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
-        "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum())})
+        "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum()),
+        "processes": 1 if group is None else group.count})
     samples = int(result.sample_count.sum())
     rate = samples / max(result.render_seconds, 1e-9) / 1e6
     if result.interrupted:
@@ -270,6 +296,8 @@ def _render(args) -> int:
     from jaxrt.accel.auto import label
 
     built = label(compiled.accel_name, compiled.accel_params) + _instances_note(compiled)
+    if group is not None:
+        spp += f", {group.count} processes"
     print(f"{cam.width}x{cam.height}, {spp}, accel {built}{' (auto)' if scene.render.accel == 'auto' else ''}: "
           f"build {compiled.build_seconds:.2f} s, compile {result.compile_seconds:.2f} s{describe_counts()}, "
           f"render {result.render_seconds:.2f} s ({rate:.2f} Msamples/s) -> {written}"
@@ -440,18 +468,22 @@ def _sweep(args) -> int:
             raise JaxrtError(f"--param: expected PATH=VALUES, got {item!r}")
         params[path.strip()] = parse_values(text, f"--param {path.strip()}")
     out = args.output
-    if os.path.exists(out) and not os.path.isdir(out):
+    group = _group(args)
+    writes = group is None or group.is_main  # process 0 writes
+    if writes and os.path.exists(out) and not os.path.isdir(out):
         raise JaxrtError(f"-o/--output: {out} is a file; a sweep writes a folder of variants")
     # before any work: the folder can be written in (or made, in a folder that can be written in)
-    check_output_path(os.path.join(out if os.path.isdir(out) else os.path.dirname(os.path.abspath(out)), "sweep.json"),
-                      "-o/--output")
+    if writes:
+        check_output_path(os.path.join(out if os.path.isdir(out) else os.path.dirname(os.path.abspath(out)),
+                                       "sweep.json"), "-o/--output")
     scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
     scene = _with_overrides(scene, args)
     options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
     resolved, values = jaxrt.sweep_values(compiled, params, args.grid)  # errors before any folder is made
     try:
-        os.makedirs(out, exist_ok=True)
+        if writes:
+            os.makedirs(out, exist_ok=True)
     except OSError as e:
         raise JaxrtError(f"-o/--output: cannot make the folder {out} ({e.strerror or e})") from None
     k_total = len(values[0])
@@ -468,6 +500,8 @@ def _sweep(args) -> int:
     kept = {}
     result = jaxrt.sweep(compiled, params, jax.random.key(args.seed), options, grid=args.grid, chunk=args.chunk,
                          devices=args.devices or "all", progress=not args.no_progress, keep_images=False, on_variant=write)
+    if not writes:
+        return _group_member_done(group, result.interrupted)
     done = sorted(kept)
     sheet_path = os.path.join(out, "contact_sheet.png")
     if done:
@@ -482,7 +516,8 @@ def _sweep(args) -> int:
         extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
                          "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
                "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
-               "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices}))
+               "variants_done": f"{len(done)}/{k_total}", "devices_used": result.devices,
+               "processes": 1 if group is None else group.count}))
     if result.interrupted:
         print(f"jaxrt: interrupted after {len(done)}/{k_total} variants; wrote them, the contact sheet and "
               f"{manifest_path} to {out}", file=sys.stderr)
@@ -490,9 +525,63 @@ def _sweep(args) -> int:
 
         return signals.exit_code()
     print(f"{k_total} variants {compiled.camera.width}x{compiled.camera.height}, {options.spp} spp on "
-          f"{result.devices} device(s): compile {result.compile_seconds:.2f} s{describe_counts()}, render {result.render_seconds:.2f} s "
+          f"{result.devices} device(s){'' if group is None else f' in each of {group.count} processes'}: compile {result.compile_seconds:.2f} s{describe_counts()}, render {result.render_seconds:.2f} s "
           f"-> {out}/variant_*.exr, contact_sheet.png, sweep.json")
     return 0
+
+
+def _die_with_parent() -> None:
+    """In a supervised child, before it runs: end it if its supervisor is killed (Linux's
+    PR_SET_PDEATHSIG; elsewhere nothing), so no orphan keeps a group's port or cores."""
+    import signal
+
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _relay_stderr(stream, fatal: list) -> None:
+    """Copy a group member's stderr through (progress bars included) up to an absl FATAL record
+    ("F1220 19:44:55.121 ... client.h:80] ..."), whose first status line is kept in `fatal`."""
+    import re
+
+    start = re.compile(rb"(^|\n)F\d{4} \d\d:\d\d:\d\d")
+    pending, swallowing, tail = b"", False, b""
+    while True:
+        chunk = os.read(stream.fileno(), 65536)
+        if not chunk:
+            break
+        if swallowing:
+            tail += chunk
+            continue
+        pending += chunk
+        m = start.search(pending)
+        if m:
+            sys.stderr.buffer.write(pending[: m.start() + len(m.group(1))])
+            tail, swallowing = pending[m.start():], True
+        else:
+            cut = max(pending.rfind(b"\n"), pending.rfind(b"\r")) + 1  # whole lines and progress updates
+            sys.stderr.buffer.write(pending[:cut])
+            pending = pending[cut:]
+        sys.stderr.buffer.flush()
+    if not swallowing:
+        sys.stderr.buffer.write(pending)
+        sys.stderr.buffer.flush()
+    status = re.search(rb"absl::Status: ([^\n]+)", tail)
+    if status:
+        fatal.append(status.group(1).decode(errors="replace").strip()[:200])
+
+
+def _group_member_done(group, interrupted: bool) -> int:
+    """A process other than 0 has given its share to process 0, which writes the outputs."""
+    from jaxrt import signals
+
+    print(f"jaxrt: process {group.index} of {group.count}: done{' (interrupted)' if interrupted else ''}; "
+          "process 0 writes the outputs", file=sys.stderr)
+    return signals.exit_code() if interrupted else 0
 
 
 def _fit(args) -> int:
@@ -618,6 +707,7 @@ def _configure_host(args) -> None:
     from jaxrt.errors import JaxrtError
 
     _check_host_arguments(args)
+    group = _group(args)  # a bad group is refused before anything else is set up
     given = _scene_flags_given(args) if getattr(args, "manifest", None) else []
     if given:
         raise JaxrtError(f"--manifest re-renders exactly what it records, so it takes no {', '.join(given)}; "
@@ -633,6 +723,18 @@ def _configure_host(args) -> None:
     except RuntimeError:  # only once JAX has started (a call from Python)
         print("jaxrt: warning: JAX has already started in this process; device count and FMA mode unchanged",
               file=sys.stderr)
+    if group is not None:
+        from jaxrt.devices import backend_started
+        from jaxrt.processes import join
+
+        if backend_started():
+            raise JaxrtError("--coordinator: a process joins its group before JAX starts; run the command in a "
+                             "fresh process")
+        _positive("join-timeout", args.join_timeout)
+        join(group, args.join_timeout)
+        from jaxrt import signals
+
+        signals.reclaim()  # JAX's preemption notifier took SIGTERM
     if not args.no_compile_cache:
         use_compile_cache(args.compile_cache or default_cache_dir())
 
@@ -640,8 +742,69 @@ def _configure_host(args) -> None:
 def main(argv=None) -> int:
     from jaxrt import signals
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    supervised = _needs_supervisor(argv)
+    if supervised is not None:
+        return supervised(argv)
     with signals.cli_signals():
         return _main(argv)
+
+
+SUPERVISED = "JAXRT_SUPERVISED"  # set in a group member's child: it does the work, its parent reports its end
+
+
+def _needs_supervisor(argv):
+    """A member of a process group runs its work in a child process (`_supervise`); None otherwise."""
+    if os.environ.get(SUPERVISED) == "1":
+        return None
+    try:
+        args = _parser().parse_args(argv)
+        group = _group(args)
+    except SystemExit:  # argparse's own message and exit code come from the normal path
+        return None
+    except Exception:  # a bad group is reported by the normal path, with the other input errors
+        return None
+    if group is None:
+        return None
+    return lambda argv: _supervise(argv, group)
+
+
+def _supervise(argv, group) -> int:
+    """Run the command in a child and wait. JAX's coordination service ends every process of a group
+    whose peer died (after `processes.HEARTBEAT_SECONDS`), or that never assembled, with a C++ abort
+    that no Python handler sees; here that end becomes one line (the abort's trace is not shown)
+    and exit 1. SIGINT and SIGTERM are passed to the child (its own session, so a terminal's Ctrl-C
+    reaches it once), which keeps what it can."""
+    import signal
+    import subprocess
+    import tempfile
+    import threading
+
+    from jaxrt.processes import JOINED_FILE
+
+    with tempfile.TemporaryDirectory(prefix="jaxrt-") as folder:
+        joined = os.path.join(folder, "joined")
+        child = subprocess.Popen([sys.executable, "-m", "jaxrt", *argv], env={**os.environ, SUPERVISED: "1", JOINED_FILE: joined},
+                                 stderr=subprocess.PIPE, start_new_session=True, preexec_fn=_die_with_parent)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda number, frame: child.send_signal(number))
+        fatal = []
+        relay = threading.Thread(target=_relay_stderr, args=(child.stderr, fatal), daemon=True)
+        relay.start()
+        code = child.wait()
+        relay.join(timeout=5)
+        assembled = os.path.exists(joined)
+    if code < 0 and -code in (signal.SIGABRT, signal.SIGSEGV, signal.SIGKILL):
+        where = f"process {group.index} of {group.count} (coordinator {group.coordinator})"
+        reason = f" [{fatal[0]}]" if fatal else ""
+        if not assembled:
+            print(f"jaxrt: error: {where}: the group did not assemble within --join-timeout (is process 0 running "
+                  f"and reachable at that address?); nothing written{reason}", file=sys.stderr)
+        else:
+            print(f"jaxrt: error: {where}: the group failed: a process of it stopped or stopped responding, and "
+                  f"this one was ended ({signal.Signals(-code).name}); nothing written{reason}", file=sys.stderr)
+        return 1
+    return 128 - code if code < 0 else code
 
 
 @contextlib.contextmanager

@@ -21,6 +21,7 @@ from jaxrt.devices import resolve_devices
 from jaxrt.driver import HostLoop, gb, memory_shortfall, pipelined
 from jaxrt.errors import JaxrtError
 from jaxrt.integrator import ROOT_DIMENSION, Context, Node, trace
+from jaxrt.processes import current as current_group, group_stop, stop_slots, sum_over_processes
 from jaxrt.options import ADAPTIVE_REPLICATES, GAUSSIAN_RADIUS, GAUSSIAN_SIGMA, TENT_RADIUS, AdaptiveOptions, RenderOptions
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
@@ -328,26 +329,57 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
     total_sq = np.zeros((n_pix, 3), np.float64)
     last = np.zeros((n_pix, 3), np.float32)  # the float32 sum of a single pass, for an exact mean
     count = np.zeros(n_pix, np.int64)
+    # In a process group (`jaxrt.processes`) each process folds its share of the calls into
+    # deltas, and every stage ends with their sum over the group added to the totals (the same
+    # in every process, so the adaptive rounds choose the same pixels everywhere).
+    group = current_group()
+    acc = (total, total_sq, last, count) if group is None else tuple(np.zeros_like(a) for a in (total, total_sq, last, count))
+    mine = (lambda items: items) if group is None else (lambda items: [items[i] for i in group.share(len(items))])
+    calls_done = [0]  # calls finished in the whole group (this process's alone without one)
 
     def dispatch(batch):
         ids, first = batch
         return compiled(scene, camera, key, jnp.asarray(ids), jnp.asarray(first, jnp.uint32))
 
     def fold(batch, out):
+        a_total, a_sq, a_last, a_count = acc
         ids = batch[0]
         s, s2 = np.asarray(out[0]), np.asarray(out[1])
         keep = ids >= 0
-        np.add.at(total, ids[keep], s[keep])  # a pixel may appear more than once in a batch
-        np.add.at(total_sq, ids[keep], s2[keep])
-        last[ids[keep]] = s[keep]
-        np.add.at(count, ids[keep], options.spp)
+        np.add.at(a_total, ids[keep], s[keep])  # a pixel may appear more than once in a batch
+        np.add.at(a_sq, ids[keep], s2[keep])
+        a_last[ids[keep]] = s[keep]
+        np.add.at(a_count, ids[keep], options.spp)
 
-    rounds, n_done = 0, None  # n_done: the first pass's tiles (the rounds count their own batches)
-    _log.info("rendering %dx%d at %d spp: %d calls on %d device(s)", camera.width, camera.height, options.spp,
-              len(tiles), len(devices))
-    with HostLoop(progress, len(tiles), "tile", "render", on_step=on_tile) as loop:
-        pipelined(((ids, np.zeros(ids.shape, np.uint32)) for ids in tiles), dispatch, fold, loop.step)
-        n_done = loop.done
+    def stage(items, first_pass: bool):
+        """Trace this process's share of `items`; in a group, then add everyone's deltas to the totals."""
+        items = mine(list(items))
+        done_before = loop.done
+        if group is None:
+            pipelined(items, dispatch, fold, loop.step)
+            calls_done[0] += loop.done - done_before
+            return
+        try:
+            pipelined(items, dispatch, fold, loop.step)
+            stopped = False
+        except KeyboardInterrupt:  # finish the stage with the group, then stop together
+            stopped = True
+        deltas = list(acc) if first_pass else [acc[0], acc[1], acc[3]]
+        summed = sum_over_processes(*deltas, np.array([loop.done - done_before], np.int64), stop_slots(stopped))
+        for target, d, delta in zip((total, total_sq, last, count) if first_pass else (total, total_sq, count),
+                                    summed[:-2], deltas):
+            target += d
+            delta[...] = 0
+        calls_done[0] += int(summed[-2][0])
+        if group_stop(summed[-1]):
+            raise KeyboardInterrupt
+
+    rounds, n_done = 0, None  # n_done: the first pass's calls (the rounds count their own batches)
+    _log.info("rendering %dx%d at %d spp: %d calls on %d device(s)%s", camera.width, camera.height, options.spp,
+              len(tiles), len(devices), "" if group is None else f" in each of {group.count} processes")
+    with HostLoop(progress, len(mine(list(tiles))), "tile", "render", on_step=on_tile) as loop:
+        stage(((ids, np.zeros(ids.shape, np.uint32)) for ids in tiles), first_pass=True)
+        n_done = calls_done[0]
         limit = (adaptive.max_spp // options.spp) * options.spp if adaptive else 0
         while adaptive is not None:
             noisy = (_relative_error(total, total_sq, count, options.replicate_size, adaptive.floor) > adaptive.error).reshape(camera.height, camera.width)
@@ -365,11 +397,11 @@ def render_tiles(scene: SceneArrays, camera: ThinLensCamera, key, options: Rende
             ids = np.full(n_batches * size, -1, np.int32)
             firsts = np.zeros(n_batches * size, np.uint32)
             ids[: len(pix)], firsts[: len(pix)] = pix, first
-            loop.restart(n_batches, f"adaptive round {rounds}: {len(need)} px")
-            pipelined(zip(ids.reshape(-1, size), firsts.reshape(-1, size)), dispatch, fold, loop.step)
+            loop.restart(len(mine(list(range(n_batches)))), f"adaptive round {rounds}: {len(need)} px")
+            stage(zip(ids.reshape(-1, size), firsts.reshape(-1, size)), first_pass=False)
     interrupted, render_seconds = loop.interrupted, loop.seconds
     if n_done is None:  # interrupted in the first pass
-        n_done = loop.done
+        n_done = calls_done[0] if group is not None else loop.done
     h, w = camera.height, camera.width
     done = count > 0
     one_pass = count == options.spp  # the same float32 division as `render`, so they agree bit for bit

@@ -74,6 +74,21 @@ def install() -> bool:
     return True
 
 
+def adopt(signum: int) -> None:
+    """Take a signal another process of a group received as this one's (for `exit_code`), unless
+    one was noted here."""
+    if _state["mode"] is not None and _state["pending"] is None:  # the CLI's handlers are installed
+        _state["pending"] = signum
+
+
+def reclaim() -> None:
+    """Install the handlers again where a library replaced them: `jax.distributed.initialize`
+    registers a SIGTERM handler of its own (its preemption notifier), which swallowed SIGTERM."""
+    if _state["mode"] is not None and threading.current_thread() is threading.main_thread():
+        for s in HANDLED:
+            signal.signal(s, _handle)
+
+
 def uninstall() -> None:
     if _state["mode"] is not None:
         for s, handler in _state.pop("old").items():

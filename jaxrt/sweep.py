@@ -28,6 +28,7 @@ from jaxrt.driver import HostLoop, pipelined
 from jaxrt.errors import JaxrtError
 from jaxrt.options import RenderOptions
 from jaxrt.params import apply, parameter, prepare
+from jaxrt.processes import current as current_group, group_stop, stop_slots, sum_over_processes
 from jaxrt.render import compile_program, pixel_moments, program_options, tile_layout
 from jaxrt.scene.compile import CompiledScene
 
@@ -75,6 +76,7 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
     if not keep_images and on_variant is None:
         raise JaxrtError("sweep: keep_images=False needs on_variant to receive the images")
     resolved, values = sweep_values(compiled, params, grid)
+    keep_images_asked = keep_images
     arrays, camera = prepare(compiled, resolved, values)
     devices = resolve_devices(devices)
     k_total = len(values[0])
@@ -99,10 +101,17 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
                                   (ident, program_options(options)))
     compile_seconds = time.perf_counter() - t0
 
+    # In a process group (`jaxrt.processes`) each process renders its share of the calls; the
+    # images are summed over the group at the end (each variant is one process's) and `on_variant`
+    # then runs in process 0 only, variant by variant.
+    group = current_group()
+    local_variant = on_variant if group is None else None
+    keep_images = keep_images or group is not None
+    calls = range(n_calls) if group is None else group.share(n_calls)
     images = np.zeros((k_total, n_pix, 3), np.float32) if keep_images else None
     done = np.zeros(k_total, bool)
-    with HostLoop(progress, n_calls * len(batches), "batch", "sweep") as loop:
-        for call in range(n_calls):
+    with HostLoop(progress, len(calls) * len(batches), "batch", "sweep") as loop:
+        for call in calls:
             vals = tuple(jnp.asarray(v[pick[call]]) for v in values)
             block = np.zeros((per_call, n_pix, 3), np.float32)
             pipelined(batches, lambda ids: compiled_fn(arrays, camera, key, jnp.asarray(ids), vals),
@@ -114,12 +123,21 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
                 if images is not None:
                     images[k] = block[j]
                 done[k] = True
-                if on_variant is not None:
-                    on_variant(int(k), image)
+                if local_variant is not None:
+                    local_variant(int(k), image)
+    interrupted = loop.interrupted
+    if group is not None:
+        images, finished, stops = sum_over_processes(images, done.astype(np.int32), stop_slots(interrupted))
+        done, interrupted = finished > 0, bool(group_stop(stops))
+        if on_variant is not None and group.is_main:
+            for k in np.nonzero(done)[0]:
+                on_variant(int(k), images[k].reshape(camera.height, camera.width, 3))
+        if not keep_images_asked:
+            images = None
     if images is not None:
         images = images.reshape(k_total, camera.height, camera.width, 3)
     return SweepResult(images, {p.path: v for p, v in zip(resolved, values)}, done, compile_seconds,
-                       loop.seconds, loop.interrupted, len(devices))
+                       loop.seconds, interrupted, len(devices))
 
 
 def _scatter(block, ids, out):

@@ -168,6 +168,12 @@ SLOW = {
         "test_reverse_mode_gradients_through_shared_instances_are_the_flattened_ones",
         "test_five_million_instanced_triangles_render_within_a_gigabyte",  # a fresh process
     ],
+    "test_processes.py": [  # fresh processes; the argument checks (in-process) stay in the quick subset
+        "test_two_processes_render_and_sweep_the_same_bits_as_one",
+        "test_a_dead_member_ends_the_group_in_one_line_within_a_bounded_time",
+        "test_a_group_that_never_assembles_is_reported_after_the_join_timeout",
+        "test_sigterm_to_one_member_stops_the_group_and_process_0_writes_the_partial_image",
+    ],
     "test_signals.py": [  # fresh processes; the import-window SIGTERM (no compile) stays in the quick subset
         "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGINT]",
         "test_a_signal_during_the_compile_exits_with_its_status_and_writes_nothing[SIGTERM]",

@@ -84,7 +84,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     The structure is the scene's ([render] accel and its parameters) unless `accel` names
     another; keyword `accel_params` are parameters of its build, over the scene's."""
     start = time.perf_counter()
-    _log.info("flattening %s (meshes loaded, instances placed in world space)",
+    _log.info("flattening %s (meshes loaded, transforms applied)",
               "the scene" if not scene.source or scene.source.startswith("<") else scene.source)
     spec = accel_spec(scene.render)
     flat: FlatScene = flatten(scene, spec.instancing)
@@ -101,18 +101,19 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         name, accel_params = resolve_auto(name, prims, accel_params)
     except ValueError as e:
         raise JaxrtError(f"compile_scene: {e}") from None
-    _log.info("building %s over %d primitives", name, prims.count)
     built_at = time.perf_counter()
     if flat.instances and not prims.count:  # nothing but shared instances: no structure under them
         structure, name, accel_params = None, "none", {}
     else:
+        _log.info("building %s over %d primitives", name, prims.count)
         structure = build_accel(name, prims, **accel_params)
     if flat.instances:  # the shared instances' two levels, over the structure of everything else
         _log.info("building %d instances of %d meshes (%d triangles placed, %d stored)", len(flat.instances),
                   len(flat.instance_meshes), flat.instanced_triangles, sum(len(m.triangles) for m in flat.instance_meshes))
         structure = build_two_level(structure, PrimitiveKinds.of_counts(prims.counts), prims.count,
                                     list(flat.instance_meshes), list(flat.instances))
-    _log.info("built %s in %.1f s", name, time.perf_counter() - built_at)
+    _log.info("built %s in %.1f s", name if not flat.instances else f"{name} and the instances' two levels",
+              time.perf_counter() - built_at)
     mats = list(flat.materials)
     arr = lambda attr, width: jnp.asarray(np.array([getattr(m, attr) for m in mats], np.float32).reshape(-1, *((width,) if width else ())))
     tex_names, tex_rows, images, image_size = pack_textures(scene.textures, scene.source)
