@@ -11,6 +11,7 @@ Writes experiments/results/processes.json and processes.png (`--replot` redraws 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import socket
@@ -73,17 +74,22 @@ def fill(record, args):
     for name, argv in WORK.items():
         entry, reference = {}, None
         for label, processes, devices in CONFIGS:
-            walls, renders = [], []
+            walls, renders, group_times = [], [], []
             for r in range(ROUNDS):
                 out = os.path.join(folder, f"{len(record['work'])}_{processes}_{devices}_{r}" + (".exr" if argv[0] == "render" else ""))
                 wall, stdout = run(argv, out, processes, devices)
                 walls.append(wall)
                 renders.append(float(re.search(r"render ([0-9.]+) s", stdout).group(1)))
+                manifest = os.path.join(out, "sweep.json") if argv[0] == "sweep" else os.path.splitext(out)[0] + ".json"
+                times = json.load(open(manifest))["times"]
+                group_times.append({k: v for k, v in times.items() if k.startswith("group_")})
                 files = _files(out)
                 reference = reference or files
                 same = files == reference
             entry[label] = {"processes": processes, "devices": devices, "wall_s": min(walls), "render_s": min(renders),
-                            "same_pixels_as_one_process": same}
+                            "same_pixels_as_one_process": same,
+                            # process 0's collectives in its fastest round: waiting for the group, gathering
+                            "group_times": group_times[renders.index(min(renders))]}
             print(name, label, entry[label], flush=True)
         record["work"][name] = entry
 

@@ -351,7 +351,7 @@ def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attr
         scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
-               "render_seconds": result.render_seconds}, extra=extra)
+               "render_seconds": result.render_seconds, **_group_times()}, extra=extra)
     files = [(out, exr_writer(result.image, extra_channels=channels, attributes=attributes, where=out))]
     if png:
         files.append((png, png_writer(result.image, args.exposure)))
@@ -512,7 +512,7 @@ def _sweep(args) -> int:
         scene, args.scene, seed=args.seed, width=compiled.camera.width, height=compiled.camera.height,
         outputs={"exr": [os.path.abspath(name(k)) for k in done], "contact_sheet": os.path.abspath(sheet_path)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
-               "render_seconds": result.render_seconds},
+               "render_seconds": result.render_seconds, **_group_times()},
         extra={"sweep": {"grid": args.grid, "chunk": args.chunk, "params": args.param,
                          "values": {p.path: v.tolist() for p, v in zip(resolved, values)}},
                "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
@@ -573,6 +573,15 @@ def _relay_stderr(stream, fatal: list) -> None:
     status = re.search(rb"absl::Status: ([^\n]+)", tail)
     if status:
         fatal.append(status.group(1).decode(errors="replace").strip()[:200])
+
+
+def _group_times() -> dict:
+    """Process 0's collectives, for the manifest (nothing when it ran alone)."""
+    from jaxrt import processes
+
+    if processes.current() is None:
+        return {}
+    return {f"group_{k}": v for k, v in processes.timings.items()}
 
 
 def _group_member_done(group, interrupted: bool) -> int:

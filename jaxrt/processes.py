@@ -50,6 +50,8 @@ class ProcessGroup:
 
 
 _joined: ProcessGroup | None = None
+# this process's collectives so far: waiting for the group at each gather, and the gathers themselves
+timings = {"wait_seconds": 0.0, "gather_seconds": 0.0, "gathers": 0}
 
 
 def current() -> ProcessGroup | None:
@@ -112,10 +114,18 @@ def sum_over_processes(*arrays: np.ndarray) -> list[np.ndarray]:
     group = current()
     if group is None or group.count == 1:
         return list(arrays)
+    import time
+
     from jax.experimental import multihost_utils
 
     views = [np.ascontiguousarray(a).view(np.uint32) for a in arrays]
+    start = time.perf_counter()
+    multihost_utils.sync_global_devices("jaxrt: gather")  # the wait for the slowest member, timed apart
+    waited = time.perf_counter()
     gathered = multihost_utils.process_allgather(views, tiled=False)  # each (count, *shape)
+    timings["wait_seconds"] += waited - start
+    timings["gather_seconds"] += time.perf_counter() - waited
+    timings["gathers"] += 1
     out = []
     for a, g in zip(arrays, gathered):
         parts = np.asarray(g).view(a.dtype)  # (count, *shape) in the original dtype

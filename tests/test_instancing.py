@@ -323,11 +323,13 @@ def test_five_million_instanced_triangles_render_within_a_gigabyte(tmp_path):
     path = tmp_path / "herd.toml"
     path.write_text(BIG_SCENE.format(spot=SPOT) + _herd(900))
     out = tmp_path / "herd.exr"
+    # The child's own peak: VmHWM belongs to its address space. (getrusage's ru_maxrss survives
+    # exec, so under pytest it reported the 5.3 GB worker that started the child.)
     code = textwrap.dedent(f"""
-        import resource, sys
+        import sys
         from jaxrt.cli import main
         rc = main(["render", {str(path)!r}, "-o", {str(out)!r}, "--no-compile-cache"])
-        print("MAXRSS_KB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        print("MAXRSS_KB", next(l.split()[1] for l in open("/proc/self/status") if l.startswith("VmHWM:")))
         sys.exit(rc)
     """)
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=REPO)
