@@ -268,6 +268,9 @@ def _render(args) -> int:
     cam = compiled.camera
     key = jax.random.key(args.seed)
     if args.beams:
+        if group is not None:
+            raise JaxrtError("--beams: beam tracing renders in one process (its host loop is not shared by a "
+                             "group); drop --coordinator")
         return _render_beams(args, scene, compiled, options, adaptive, key, out, png)
     if args.beam_option:
         raise JaxrtError("--beam-option: only with --beams")
@@ -717,6 +720,9 @@ def _configure_host(args) -> None:
 
     _check_host_arguments(args)
     group = _group(args)  # a bad group is refused before anything else is set up
+    if group is not None and getattr(args, "beams", False):
+        raise JaxrtError("--beams: beam tracing renders in one process (its host loop is not shared by a group); "
+                         "drop --coordinator")
     given = _scene_flags_given(args) if getattr(args, "manifest", None) else []
     if given:
         raise JaxrtError(f"--manifest re-renders exactly what it records, so it takes no {', '.join(given)}; "

@@ -136,6 +136,10 @@ def test_group_arguments_are_checked_before_any_work(tmp_path, monkeypatch, caps
         (["--num-processes", "2", "--process-id", "1"], {}, "needs the HOST:PORT of process 0"),
         ([], {"JAXRT_COORDINATOR": "127.0.0.1:5000", "JAXRT_NUM_PROCESSES": "two", "JAXRT_PROCESS_ID": "0"},
          "JAXRT_NUM_PROCESSES: expected an integer"),
+        # a valid group with --beams (which renders in one process), refused before joining: run
+        # as a supervisor's child would be, so that no child is started here
+        (["--beams", "--coordinator", "127.0.0.1:5000", "--num-processes", "2", "--process-id", "0"],
+         {"JAXRT_SUPERVISED": "1"}, "--beams: beam tracing renders in one process"),
     ]
     for flags, env, message in cases:
         for k, v in env.items():
