@@ -136,15 +136,8 @@ def sum_over_processes(*arrays: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def stop_code(interrupted: bool) -> int:
-    """This process's part of a group's stop: 0, or the exit code its interrupt asks for (130 / 143)."""
-    from jaxrt import signals
-
-    return signals.exit_code() if interrupted else 0
-
-
 def group_stop(codes: np.ndarray) -> int:
-    """The group's stop from every process's `stop_code` (summed over the group, one slot each):
+    """The group's stop from every process's `stop_slots` (summed over the group):
     the first process's nonzero code, adopted here so that this process exits with it too."""
     from jaxrt import signals
 
@@ -155,7 +148,10 @@ def group_stop(codes: np.ndarray) -> int:
 
 
 def stop_slots(interrupted: bool) -> np.ndarray:
-    """This process's slot of the group's stop codes (to be summed over the group)."""
+    """This process's slot of the group's stop codes, to be summed over the group: 0, or the exit
+    code its interrupt asks for (130 / 143)."""
+    from jaxrt import signals
+
     slots = np.zeros(current().count, np.int64)
-    slots[current().index] = stop_code(interrupted)
+    slots[current().index] = signals.exit_code() if interrupted else 0
     return slots

@@ -36,7 +36,7 @@ from jaxrt.accel.primitives import (AbstractAccel, Counters, Hit, RayConstants, 
                                     pack_primitives, padded, padded_length)
 from jaxrt.accel.queue import AbstractQueuedAccel
 from jaxrt.geometry.bounds import round_outward
-from jaxrt.geometry.slab import safe_denominator, slab_entry
+from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.shapes import PrimitiveKinds
 from jaxrt.shapes.triangle import WatertightRay, triangle_surface, watertight_ray
 
@@ -101,8 +101,8 @@ class TwoLevel(AbstractQueuedAccel, strict=True):
     instance_first: jax.Array  # (I,) first id of each instance's triangles, from first_instance_id
     instance_material: jax.Array  # (I,)
     world_from_object: jax.Array  # (I, 2, 3, 4) the transform at time 0 and 1
-    object_from_world: jax.Array  # (I, 3, 3) the inverse of the linear part at time 0 (static scenes)
-    normal_matrix: jax.Array  # (I, 2, 3, 3) inverse transposes at time 0 and 1 (shading normals)
+    normal_matrix: jax.Array  # (I, 2, 3, 3) inverse transposes at time 0 and 1 (shading normals; static
+    # scenes carry rays into object space by the transpose of the first, the host's float64 inverse)
     mesh_first: jax.Array  # (M,) each mesh's first row in the mesh tables
     mesh_triangles: jax.Array  # (T, 9) object-space vertices, meshes one after another, in their order
     mesh_normals: jax.Array  # (T, 9) object-space corner normals (unit)
@@ -128,10 +128,10 @@ class TwoLevel(AbstractQueuedAccel, strict=True):
             det = jnp.sum(c0 * rows[0])
             ok = det != 0
             inv = [r / jnp.where(ok, det, 1.0) for r in rows]
-        else:
+        else:  # the inverse's rows are the columns of its transpose, the normal matrix
             m, ok = self.world_from_object[instance, 0], jnp.asarray(True)
-            inv = self.object_from_world[instance]
-            inv = [inv[0], inv[1], inv[2]]
+            nm = self.normal_matrix[instance, 0]
+            inv = [nm[:, 0], nm[:, 1], nm[:, 2]]
         rel = [o[j] - m[j, 3] for j in range(3)]
         oo = tuple(inv[k][0] * rel[0] + inv[k][1] * rel[1] + inv[k][2] * rel[2] for k in range(3))
         dd = tuple(inv[k][0] * d[0] + inv[k][1] * d[1] + inv[k][2] * d[2] for k in range(3))
@@ -148,7 +148,7 @@ class TwoLevel(AbstractQueuedAccel, strict=True):
 
     def _step(self, s: _Lane, any_hit: bool) -> _Lane:
         top = s.instance < 0
-        done = top & (s.node >= self.n_top)
+        done = self._finished(s)
         row = self.nodes[s.base + jnp.minimum(s.node, self.nodes.shape[0] // 8 - 1)]
         skip, info = _bits(row[6]), _bits(row[7])
         _, enter = slab_entry(*s.o, *s.inv, row[0], row[1], row[2], row[3], row[4], row[5], s.t)
@@ -256,8 +256,7 @@ def _octant(d):
 
 
 def _inverse(d: tuple) -> tuple:
-    """`safe_inverse` per component."""
-    return tuple(1.0 / safe_denominator(x) for x in d)
+    return tuple(safe_inverse(x) for x in d)
 
 
 def instance_surface(scene, o, d, local_id, time):
@@ -360,8 +359,7 @@ def build_two_level(rest: AbstractAccel | None, rest_kinds: PrimitiveKinds, rest
         rest=rest, nodes=f32(nodes.reshape(-1, 8)), n_top=jnp.int32(n_top), mesh_root=i32(roots), mesh_end=i32(ends),
         rows=f32(rows), instance_mesh=i32([i.mesh for i in instances]),
         instance_first=i32(np.r_[0, np.cumsum(inst_sizes)[:-1]]), instance_material=i32([i.material for i in instances]),
-        world_from_object=f32(both[:, :, :3, :]), object_from_world=f32(np.linalg.inv(linear[:, 0])),
-        normal_matrix=f32(np.swapaxes(np.linalg.inv(linear), -1, -2)),
+        world_from_object=f32(both[:, :, :3, :]), normal_matrix=f32(np.swapaxes(np.linalg.inv(linear), -1, -2)),
         mesh_first=i32(np.r_[0, np.cumsum(mesh_sizes)[:-1]]),
         mesh_triangles=f32(np.concatenate([m.triangles for m in meshes]).reshape(-1, 9)),
         mesh_normals=f32(np.concatenate([m.normals for m in meshes]).reshape(-1, 9)),

@@ -96,6 +96,13 @@ def check_build_memory(n_triangles: int, where: str, available: int | None = Non
                          "instancing = \"share\")")
 
 
+def _face_normals(tri: np.ndarray) -> np.ndarray:
+    """Unit normals (T, 3) of triangles (T, 3, 3) by their winding; 0 for degenerate ones."""
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
+
+
 def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     """`instancing`: "flatten" copies every mesh placement into world space; "share" keeps each
     distinct mesh once, in object space, with its placements (`FlatScene.instances`, traced by
@@ -128,10 +135,7 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     def world_triangles(v, f, vn, m):
         t = tf.apply_points(m, v)[f]
         if vn is None:
-            fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-            length = np.linalg.norm(fn, axis=1, keepdims=True)
-            fn = np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
-            return t, np.repeat(fn[:, None, :], 3, axis=1)
+            return t, np.repeat(_face_normals(t)[:, None, :], 3, axis=1)
         return t, tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
 
     def add_triangles(v, f, vn, m, m_end, mat_id, uv=None):
@@ -189,9 +193,7 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
         if name not in shared_index:
             tri = v[f]
             if vn is None:  # flat: the face normal at every corner (object space)
-                fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-                length = np.linalg.norm(fn, axis=1, keepdims=True)
-                normals = np.repeat((fn / np.where(length > 0, length, 1))[:, None, :], 3, axis=1)
+                normals = np.repeat(_face_normals(tri)[:, None, :], 3, axis=1)
             else:
                 normals = vn[f]
             shared_index[name] = len(shared_meshes)
