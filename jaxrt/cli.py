@@ -23,7 +23,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxrt", description="A functional ray tracer in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene file (or the built-in default scene) to EXR + PNG")
-    r.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
+    r.add_argument("scene", nargs="?", help="scene file (.toml, or Mitsuba 3 .xml); omitted: the built-in default scene")
     r.add_argument("--manifest", help="re-render exactly what this manifest (written beside every output) records")
     r.add_argument("-o", "--output", default="render.exr", help="output EXR path (default: render.exr); "
                    "a PNG preview is written beside it")
@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --beams: layers, pieces, vertices, sphere_vertices, batch or edge_batch (see README)")
     w = sub.add_parser("sweep", help="render variants of a scene from one compiled program: one EXR per variant "
                        "and a contact sheet")
-    w.add_argument("scene", nargs="?", help="scene file (.toml); omitted: the built-in default scene")
+    w.add_argument("scene", nargs="?", help="scene file (.toml, or Mitsuba 3 .xml); omitted: the built-in default scene")
     w.add_argument("--param", action="append", required=True, metavar="PATH=START:STOP:COUNT",
                    help="a parameter and its values, e.g. camera.focus_distance=2:6:16 or "
                    "lights[0].position=0,4,2:4,4,2:5 (vectors as x,y,z), or PATH=v1,v2,... for a scalar list; "
@@ -56,7 +56,7 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
     f = sub.add_parser("fit", help="recover camera focus parameters from a target image (Levenberg-Marquardt, "
                        "forward-mode derivatives)")
-    f.add_argument("scene", help="scene file (.toml) the target shows")
+    f.add_argument("scene", help="scene file (.toml or Mitsuba 3 .xml) the target shows")
     f.add_argument("target", help="target image: EXR (linear) or PNG (sRGB); the fit renders at its size")
     f.add_argument("--params", default="camera.focus_distance,camera.aperture",
                    help="comma-separated parameters to fit (default: focus distance and aperture; camera.fov too)")
@@ -124,6 +124,26 @@ def _group(args):
     return group_from(args.coordinator, args.num_processes, args.process_id)
 
 
+def _load_scene(args):
+    """The scene file (TOML or Mitsuba XML, with --define's parameters), or the default scene."""
+    import re
+
+    import jaxrt
+    from jaxrt.errors import JaxrtError
+
+    args.defines = {}
+    for item in args.define:
+        name, eq, value = item.partition("=")
+        if not eq or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+            raise JaxrtError(f"--define: expected NAME=VALUE (NAME a letter or _ then letters, digits, _), got {item!r}")
+        args.defines[name] = value
+    if not args.scene:
+        if args.defines:
+            raise JaxrtError("--define: sets parameters of a Mitsuba XML scene; no scene file is given")
+        return jaxrt.default_scene()
+    return jaxrt.load_scene(args.scene, args.defines)
+
+
 def _add_scene_options(p) -> None:
     """Settings shared by render and sweep: they override the scene file's tables. The [render]
     ones are made from their definitions (`jaxrt.options.RENDER_TABLE`): same names, defaults, limits."""
@@ -143,6 +163,8 @@ def _add_scene_options(p) -> None:
         default = s["default"]
         p.add_argument(_flag(key), type=s["kind"], choices=s["choices"],
                        help=f"{s['help']} (default: the scene's [render] {key}, else {default}" + (f"; {limits})" if limits else ")"))
+    p.add_argument("--define", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of a Mitsuba XML scene (its $NAME, over the file's <default>); repeatable")
     p.add_argument("--aperture", type=float, help="thin lens radius in world units (0 = pinhole)")
     p.add_argument("--focus-distance", type=float, help="distance of the plane in focus along the view direction")
 
@@ -250,6 +272,7 @@ def _render(args) -> int:
         record = read_manifest(args.manifest)
         scene = scene_from_manifest(args.manifest, record)
         args.scene, args.seed, args.width, args.height = record["scene"], record["seed"], record["width"], record["height"]
+        args.defines = record.get("defines", {})
         if record.get("primary") == "beams":
             args.beams, args.beam_option = True, [f"{k}={v}" for k, v in record["beam_options"].items()]
         mismatch = version_mismatch(record)
@@ -257,7 +280,7 @@ def _render(args) -> int:
             print(f"jaxrt: warning: {args.manifest}: versions differ ({mismatch}); the image may differ in the last bits",
                   file=sys.stderr)
     else:
-        scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
+        scene = _load_scene(args)
     scene = _with_overrides(scene, args)
     from jaxrt.driver import check_host_memory
 
@@ -351,7 +374,7 @@ def _write_outputs(args, scene, compiled, out, png, result, channels: dict, attr
     manifest_path = os.path.splitext(out)[0] + ".json"
     cam = compiled.camera
     manifest = make_manifest(
-        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height,
+        scene, args.scene, seed=args.seed, width=cam.width, height=cam.height, defines=args.defines,
         outputs={"exr": os.path.abspath(out), "png": png and os.path.abspath(png)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
                "render_seconds": result.render_seconds, **_group_times()}, extra=extra)
@@ -479,8 +502,7 @@ def _sweep(args) -> int:
     if writes:
         check_output_path(os.path.join(out if os.path.isdir(out) else os.path.dirname(os.path.abspath(out)),
                                        "sweep.json"), "-o/--output")
-    scene = jaxrt.load_scene(args.scene) if args.scene else jaxrt.default_scene()
-    scene = _with_overrides(scene, args)
+    scene = _with_overrides(_load_scene(args), args)
     options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
     resolved, values = jaxrt.sweep_values(compiled, params, args.grid)  # errors before any folder is made
@@ -512,7 +534,7 @@ def _sweep(args) -> int:
         atomic_write(sheet_path, lambda tmp: Image.fromarray(sheet, "RGB").save(tmp, format="PNG"))
     manifest_path = os.path.join(out, "sweep.json")
     write_manifest(manifest_path, make_manifest(
-        scene, args.scene, seed=args.seed, width=compiled.camera.width, height=compiled.camera.height,
+        scene, args.scene, seed=args.seed, width=compiled.camera.width, height=compiled.camera.height, defines=args.defines,
         outputs={"exr": [os.path.abspath(name(k)) for k in done], "contact_sheet": os.path.abspath(sheet_path)},
         times={"build_seconds": compiled.build_seconds, "compile_seconds": result.compile_seconds,
                "render_seconds": result.render_seconds, **_group_times()},
@@ -615,7 +637,7 @@ def _fit(args) -> int:
     check_output_path(args.output, "-o/--output")
     check_output_path(record_path, "the fit's record")
     target = read_linear_image(args.target, "target")
-    scene = _with_overrides(jaxrt.load_scene(args.scene), args)
+    scene = _with_overrides(_load_scene(args), args)
     options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
     params = [p.strip() for p in args.params.split(",") if p.strip()]
@@ -637,7 +659,8 @@ def _fit(args) -> int:
     result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
                              options=options, multistart=args.multistart, max_steps=args.max_steps,
                              pool=args.pool)
-    record = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target), "seed": args.seed,
+    record = {"scene": os.path.abspath(args.scene), **({"defines": args.defines} if args.defines else {}),
+              "target": os.path.abspath(args.target), "seed": args.seed,
               "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,
               "warnings": result.warnings,
               "method": result.method, "steps": result.steps, "seconds": result.seconds,

@@ -35,7 +35,7 @@ def _settings(obj) -> dict:
 
 
 def make_manifest(scene, scene_path: str | None, *, seed: int, width: int, height: int, outputs: dict, times: dict,
-                  extra: dict | None = None) -> dict:
+                  extra: dict | None = None, defines: dict | None = None) -> dict:
     import jax
     import jaxlib
 
@@ -58,6 +58,7 @@ def make_manifest(scene, scene_path: str | None, *, seed: int, width: int, heigh
         "fma_contraction": not bitwise_mode(),  # see jaxrt.devices: the bits depend on it
         "outputs": outputs,
         "times": times,
+        **({"defines": dict(defines)} if defines else {}),  # a Mitsuba XML scene's parameters
         **(extra or {}),
     }
 
@@ -98,7 +99,7 @@ def scene_from_manifest(path: str, m: dict):
             raise JaxrtError(f"{path}: scene: {m['scene']} not found")
         if file_sha256(m["scene"]) != m["scene_sha256"]:
             raise JaxrtError(f"{path}: scene_sha256: {m['scene']} has changed since this manifest was written")
-        scene = jaxrt.load_scene(m["scene"])
+        scene = jaxrt.load_scene(m["scene"], m.get("defines"))
     for name, mesh in m.get("meshes", {}).items():
         if not os.path.isfile(mesh["file"]) or file_sha256(mesh["file"]) != mesh["sha256"]:
             raise JaxrtError(f"{path}: meshes.{name}: {mesh['file']} is missing or has changed")

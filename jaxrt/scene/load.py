@@ -27,9 +27,17 @@ def nesting_depth(data) -> int:
     return deepest
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
-    """Read and validate a scene file. Mesh paths are taken relative to the file's folder."""
+def load_scene(path: str | os.PathLike, defines: dict | None = None) -> Scene:
+    """Read and validate a scene file: jaxrt's TOML, or a Mitsuba 3 XML scene (``.xml``, the subset
+    docs/mitsuba.md lists; `defines` set its ``$name`` parameters). Mesh and texture paths are
+    taken relative to the file's folder."""
     path = os.fspath(path)
+    if _is_xml(path):
+        from jaxrt.scene.mitsuba import load_mitsuba
+
+        return load_mitsuba(path, defines)
+    if defines:
+        raise SceneError(path, "defines (--define) set parameters of Mitsuba XML scenes; this is a TOML scene")
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
@@ -50,21 +58,23 @@ def load_scene(path: str | os.PathLike) -> Scene:
     return scene_from_dict(data, path)
 
 
-def _foreign_format_hint(path: str) -> str:
-    """A hint when the file is another renderer's scene (jaxrt reads only its own TOML)."""
+def _head(path: str) -> bytes:
     try:
         with open(path, "rb") as f:
-            head = f.read(4096).lstrip()
+            return f.read(4096).lstrip()
     except OSError:
-        return ""
-    name = path.lower()
-    if name.endswith(".xml") or head.startswith((b"<?xml", b"<scene")):
-        kind = "a Mitsuba XML scene"
-    elif name.endswith(".pbrt") or any(w in head for w in (b"WorldBegin", b"LookAt", b"Camera \"")):
-        kind = "a pbrt scene"
-    else:
-        return ""
-    return f" (this looks like {kind}; jaxrt reads its own TOML scene format, docs/scene-format.md)"
+        return b""
+
+
+def _is_xml(path: str) -> bool:
+    return path.lower().endswith(".xml") or (os.path.isfile(path) and _head(path).startswith((b"<?xml", b"<scene")))
+
+
+def _foreign_format_hint(path: str) -> str:
+    """A hint when the file is another renderer's scene that jaxrt does not read."""
+    if path.lower().endswith(".pbrt") or any(w in _head(path) for w in (b"WorldBegin", b"LookAt", b"Camera \"")):
+        return " (this looks like a pbrt scene; jaxrt reads its own TOML scene format, docs/scene-format.md, and Mitsuba 3 XML)"
+    return ""
 
 
 def scene_from_dict(data: dict, source: str) -> Scene:
