@@ -1,7 +1,10 @@
 """An independent reference: render a jaxrt scene with Mitsuba 3 (pip `mitsuba`, the `direct`
 integrator, box filter) and store the image with the variance of each pixel's mean.
 
-    python experiments/mitsuba_reference.py [SCENE.toml] [--spp 1024] [--runs 8] [--width 64 --height 64] [-o OUT.exr]
+    python experiments/mitsuba_reference.py [SCENE.toml | SCENE.xml] [--spp 1024] [--runs 8] [--width 64 --height 64] [-o OUT.exr]
+
+A Mitsuba XML scene (scenes/mitsuba/) is read by Mitsuba itself, with its `<default>`s width,
+height and spp set from the flags; a TOML scene is exported as follows.
 
 The scene's flattened world-space triangles are exported per material as OBJ meshes (diffuse BSDFs,
 two-sided like jaxrt's); area lights become area emitters on their triangles, point lights Mitsuba
@@ -79,6 +82,11 @@ def to_mitsuba(scene, width: int, height: int, spp: int, seed: int, folder: str)
     return out
 
 
+def _film_filter(mitsuba_scene) -> str:
+    text = str(mitsuba_scene.sensors()[0].film().rfilter())
+    return text.split("Filter")[0].lower() or text
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scene", nargs="?", default=os.path.join(REPO, "scenes", "cornell_area_light.toml"))
@@ -95,12 +103,16 @@ def main(argv=None) -> int:
     mi.set_variant("scalar_rgb")
     import jaxrt
 
-    scene = jaxrt.load_scene(args.scene)
+    xml = args.scene.lower().endswith(".xml")
+    scene = None if xml else jaxrt.load_scene(args.scene)
     images = []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
         for seed in range(args.runs):
-            ms = mi.load_dict(to_mitsuba(scene, args.width, args.height, args.spp, seed, folder))
+            if xml:  # Mitsuba reads the file itself: its <default>s width, height and spp are set here
+                ms = mi.load_file(args.scene, width=str(args.width), height=str(args.height), spp=str(args.spp))
+            else:
+                ms = mi.load_dict(to_mitsuba(scene, args.width, args.height, args.spp, seed, folder))
             images.append(np.asarray(mi.render(ms, spp=args.spp, seed=seed), np.float64)[..., :3])
     seconds = time.perf_counter() - t0
     stack = np.stack(images)
@@ -113,7 +125,7 @@ def main(argv=None) -> int:
               "seconds": seconds}
     jaxrt.write_exr(out, mean.astype(np.float32), extra_channels={f"variance.{ch}": variance[..., i] for i, ch in enumerate("RGB")},
                     attributes={"mitsuba_version": mi.__version__, "spp": args.spp * args.runs, "integrator": "direct",
-                                "filter": "box"})
+                                "filter": _film_filter(ms)})
     import json
 
     with open(os.path.splitext(out)[0] + ".json", "w") as f:

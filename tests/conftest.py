@@ -162,6 +162,10 @@ SLOW = {
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[nested_grid]",
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[octree]",
     ],
+    "test_mitsuba_xml.py": [
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20]",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21]",
+    ],
     "test_instancing.py": [
         "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",
         "test_shared_instances_render_the_flattened_image",

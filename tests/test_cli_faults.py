@@ -214,12 +214,14 @@ def test_a_manifest_takes_no_scene_settings(tmp_path, capsys):
                      tmp_path, capsys), "--manifest", "--width, --spp")
 
 
-@pytest.mark.parametrize("name,text,kind", [("scene.xml", '<?xml version="1.0"?>\n<scene version="3.0.0"/>\n', "Mitsuba XML"),
-                                            ("scene.pbrt", 'LookAt 0 0 5  0 0 0  0 1 0\nWorldBegin\n', "pbrt")])
-def test_another_renderers_scene_is_named_as_such(tmp_path, capsys, name, text, kind):
-    (tmp_path / name).write_text(text)
-    _refused(run_cli(["render", tmp_path / name, "-o", tmp_path / "o.exr"], tmp_path, capsys),
-             name, "invalid TOML", f"looks like a {kind} scene")
+def test_another_renderers_scene_is_named_as_such(tmp_path, capsys):
+    (tmp_path / "scene.pbrt").write_text('LookAt 0 0 5  0 0 0  0 1 0\nWorldBegin\n')
+    _refused(run_cli(["render", tmp_path / "scene.pbrt", "-o", tmp_path / "o.exr"], tmp_path, capsys),
+             "scene.pbrt", "invalid TOML", "looks like a pbrt scene")
+    # a Mitsuba XML scene is read (tests/test_mitsuba_xml.py); an empty one says what it lacks, by line
+    (tmp_path / "scene.xml").write_text('<?xml version="1.0"?>\n<scene version="3.0.0"/>\n')
+    _refused(run_cli(["render", tmp_path / "scene.xml", "-o", tmp_path / "o.exr"], tmp_path, capsys),
+             "scene.xml:2: <scene>", "no <sensor>")
 
 
 def test_a_scene_too_large_to_flatten_is_refused_before_it_is_built(tmp_path, capsys, monkeypatch):

@@ -43,12 +43,24 @@ def load_mesh_uvs(path: str, n_vertices: int) -> np.ndarray | None:
     return np.asarray(uv, np.float64)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (unit; zero-area fans fall back to +z)."""
+NORMAL_WEIGHTINGS = ("area", "angle")
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weighting: str = "area") -> np.ndarray:
+    """Unit vertex normals: the incident faces' normals weighted by their area, or by their angle
+    at the vertex (Thürmer and Wüthrich; what Mitsuba 3 computes for a mesh without normals).
+    Zero-area fans fall back to +z."""
     tri = vertices[faces]
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    if weighting == "angle":
+        length = np.linalg.norm(face_n, axis=1, keepdims=True)
+        face_n = np.where(length > 0, face_n / np.where(length > 0, length, 1), 0.0)
     n = np.zeros_like(vertices)
     for k in range(3):
-        np.add.at(n, faces[:, k], face_n)
+        weight = 1.0
+        if weighting == "angle":
+            a, b = tri[:, (k + 1) % 3] - tri[:, k], tri[:, (k + 2) % 3] - tri[:, k]
+            weight = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1))[:, None]
+        np.add.at(n, faces[:, k], weight * face_n)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.where(length > 0, n / np.where(length > 0, length, 1), np.array([0.0, 0.0, 1.0]))

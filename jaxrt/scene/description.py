@@ -16,6 +16,7 @@ from jaxrt.errors import SceneError
 from jaxrt.accel import accel_parameters
 from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, implied_accel, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
+from jaxrt.io.mesh import NORMAL_WEIGHTINGS
 import jaxrt.validate as v
 from jaxrt.shading.lights import AREA_LIGHT_KINDS
 
@@ -363,7 +364,9 @@ class Quad(_Validated):
 class MeshAsset(_Validated):
     """A triangle mesh, from a file (OBJ, PLY, STL, ... through trimesh) or given inline.
 
-    `file` is relative to the scene file. `smooth` interpolates vertex normals for shading.
+    `file` is relative to the scene file. `smooth` interpolates vertex normals for shading, made
+    from the faces' normals weighted by their `normals` ("area", or "angle" at the vertex as
+    Mitsuba 3 does).
     """
 
     file: str | None = None
@@ -371,9 +374,11 @@ class MeshAsset(_Validated):
     faces: tuple | None = None
     uvs: tuple | None = None  # per vertex (u, v), with `vertices`; files bring their own
     smooth: bool = False
+    normals: str = "area"
     _SPEC: ClassVar = dict(file=v.optional(v.string), vertices=v.optional(lambda x, w: _rows(x, w, 3, float)),
                            faces=v.optional(lambda x, w: _rows(x, w, 3, int)),
-                           uvs=v.optional(lambda x, w: _rows(x, w, 2, float)), smooth=v.boolean)
+                           uvs=v.optional(lambda x, w: _rows(x, w, 2, float)), smooth=v.boolean,
+                           normals=v.choice(NORMAL_WEIGHTINGS))
 
     def _check(self, where):
         if (self.file is None) == (self.vertices is None):

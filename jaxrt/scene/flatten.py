@@ -127,7 +127,7 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
             else:
                 v, f = np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64)
                 uv = None if asset.uvs is None else np.asarray(asset.uvs, np.float64)
-            cache[name] = (v, f, vertex_normals(v, f) if asset.smooth else None, uv)
+            cache[name] = (v, f, vertex_normals(v, f, asset.normals) if asset.smooth else None, uv)
         return cache[name]
 
     n_tris = [0]

@@ -8,6 +8,7 @@ given to `load_mitsuba(path, defines)` (the CLI's ``--define name=value``).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -28,19 +29,13 @@ SUPPORTED = {
     "rfilter": ("box", "tent", "gaussian"),
     "sampler": ("independent", "stratified", "multijitter", "ldsampler", "orthogonal"),
     "shape": ("obj", "ply", "rectangle", "cube", "sphere", "disk"),
-    "bsdf": ("diffuse", "twosided", "conductor", "dielectric"),
+    "bsdf": ("diffuse", "twosided", "conductor", "dielectric"),  # the last two are refused with the reason
     "texture": ("bitmap",),
     "emitter": ("area", "point"),
 }
 # jaxrt's sampler for each: the expectation is the same, only the noise differs (docs/mitsuba.md)
 SAMPLERS = {"independent": "independent", "stratified": "stratified", "multijitter": "stratified",
             "ldsampler": "sobol", "orthogonal": "sobol"}
-# Mitsuba's named indices of refraction (its ior.h table) that a dielectric may give by name
-IOR_NAMES = {"vacuum": 1.0, "helium": 1.000036, "hydrogen": 1.000132, "air": 1.000277, "carbon dioxide": 1.00045,
-             "water": 1.3330, "acetone": 1.36, "ethanol": 1.361, "carbon tetrachloride": 1.461, "glycerol": 1.4729,
-             "benzene": 1.501, "silicone oil": 1.52045, "bromine": 1.661, "water ice": 1.31, "fused quartz": 1.458,
-             "pyrex": 1.470, "acrylic glass": 1.49, "polypropylene": 1.49, "bk7": 1.5046, "sodium chloride": 1.544,
-             "amber": 1.55, "pet": 1.5750, "diamond": 2.419}
 FILM_DIAGONAL_MM = math.hypot(36.0, 24.0)  # Mitsuba's focal_length is in 35 mm film units (diagonal field of view)
 DISK_SEGMENTS = 128  # a disk that is not a light is this polygon (DiskLight's rays see the same)
 _SUBSTITUTE = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
@@ -178,7 +173,7 @@ class _Reader:
             elif c.tag == "lookat":
                 origin, target = (np.array(self.numbers(c, self.attr(c, k), 3)) for k in ("origin", "target"))
                 up = np.array(self.numbers(c, self.attr(c, "up", "0, 1, 0"), 3))
-                steps.append(_look_at(origin, target, up, lambda msg: self.fail(c, msg)))
+                steps.append(_look_at(origin, target, up, functools.partial(self.fail, c)))
             else:
                 self.fail(c, "unsupported transform step; expected translate, rotate, scale, matrix or lookat")
         m = tf.compose(steps)
@@ -287,8 +282,8 @@ class _Reader:
         render = self.integrator(integrator, root)
         camera, film = self.sensor(sensor)
         render.update(film)
-        return dict(camera=camera, render=render, materials=self.materials, textures=self.textures,
-                    meshes=self.meshes, shapes=tuple(self.shapes), lights=tuple(self.lights))
+        return {"camera": camera, "render": render, "materials": self.materials, "textures": self.textures,
+                "meshes": self.meshes, "shapes": tuple(self.shapes), "lights": tuple(self.lights)}
 
     def integrator(self, node: Node | None, root: Node) -> dict:
         if node is None:
@@ -362,6 +357,9 @@ class _Reader:
             value = self.scalar(p, name, "string", allowed[0])
             if value.lower() not in allowed:
                 self.fail(node, f"{name} {value!r}: jaxrt writes linear RGB float32 EXR; expected one of {', '.join(allowed)}")
+        # jaxrt's filters take samples beyond the image's border as sample_border = true does; with
+        # Mitsuba's default (false) a tent or gaussian differs in the border pixels (docs/mitsuba.md)
+        self.scalar(p, "sample_border", "boolean", False)
         rfilter = p.pop("rfilter", None)
         filter_name = "gaussian"
         if rfilter is not None:
@@ -410,7 +408,6 @@ class _Reader:
     def bsdf(self, node: Node, v_flip: bool) -> dict:
         kind = self.kind(node)
         p = self.props(node)
-        black = (0.0, 0.0, 0.0)
         if kind == "twosided":  # jaxrt's surfaces reflect on both sides (docs/mitsuba.md)
             inner = [c for c in p.values() if c.tag == "bsdf"]
             if len(inner) != 1 or len(p) != 1:
@@ -424,33 +421,8 @@ class _Reader:
             if c.tag == "texture":
                 return {"diffuse": (1.0, 1.0, 1.0), "texture": self.texture(c, v_flip)}
             return {"diffuse": self.color(c)}
-        if kind == "conductor":
-            material = self.scalar(p, "material", "string", "none")
-            if material != "none" or "eta" in p or "k" in p:
-                self.fail(node, "only the perfect mirror (material \"none\") is supported: jaxrt's mirror has no "
-                          "complex Fresnel term")
-            c = p.pop("specular_reflectance", None)
-            self.done(node, p)
-            return {"diffuse": black, "mirror": (1.0, 1.0, 1.0) if c is None else self.color(c)}
-        # dielectric
-        ior = []
-        for name, default in (("int_ior", "bk7"), ("ext_ior", "air")):
-            c = p.pop(name, None)
-            text = default if c is None else self.attr(c, "value")
-            if c is not None and c.tag not in ("float", "string"):
-                self.fail(c, "expected a <float> or <string> index of refraction")
-            try:
-                ior.append(float(text))
-            except ValueError:
-                if text.lower() not in IOR_NAMES:
-                    self.fail(c or node, f"unknown index of refraction {text!r}; named ones: {', '.join(IOR_NAMES)}")
-                ior.append(IOR_NAMES[text.lower()])
-        for name in ("specular_reflectance", "specular_transmittance"):
-            c = p.pop(name, None)
-            if c is not None and self.color(c) != (1.0, 1.0, 1.0):
-                self.fail(c, "jaxrt's dielectric reflects and transmits by Fresnel alone (1.0)")
-        self.done(node, p)
-        return {"diffuse": black, "transmission": (1.0, 1.0, 1.0), "ior": ior[0] / ior[1]}
+        self.fail(node, f"a smooth {kind} needs the path integrator: under Mitsuba's `direct` it shows only the lights it "
+                  "reflects, and jaxrt's integrator, which follows the reflected ray, cannot reproduce that")
 
     def texture(self, node: Node, v_flip: bool) -> str:
         self.kind(node)
@@ -485,7 +457,7 @@ class _Reader:
             flip_tex = self.scalar(p, "flip_tex_coords", "boolean", True) if kind == "obj" else False
             self.done(node, p)
             name = f"mesh_line{node.line}"
-            self.meshes[name] = {"file": path, "smooth": not face_normals}
+            self.meshes[name] = {"file": path, "smooth": not face_normals, "normals": "angle"}  # Mitsuba's weighting
             self.shapes.append({"type": "mesh", "mesh": name, "material": self.material(bsdf, v_flip=not flip_tex),
                                 "transform": _matrix_step(m)})
             return

@@ -24,6 +24,8 @@
             <integer name="width" value="$width"/>
             <integer name="height" value="$height"/>
             <rfilter type="tent"/>
+            <!-- filter the pixels at the border with samples beyond it, as jaxrt does -->
+            <boolean name="sample_border" value="true"/>
         </film>
     </sensor>
 

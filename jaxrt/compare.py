@@ -1,0 +1,31 @@
+"""Two renders of one scene compared in expectation, each with the variance of its pixel means
+(jaxrt's `RenderResult.variance`; a reference's from the spread of independent runs)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def agreement(image, variance, reference, reference_variance) -> dict:
+    """Per-pixel z-scores of the difference of two estimates, and of the difference of their means.
+
+    * ``z_mean``: the difference of the image means over its standard error (normal if the
+      renders agree in expectation);
+    * ``beyond2``, ``beyond4``: the fractions of pixel channels with |z| > 2 and > 4 (a normal
+      gives 0.0455 and 6.3e-5; a variance estimate of few degrees of freedom, more);
+    * ``mean_ratio``: the image's mean over the reference's, per channel.
+
+    Pixel channels where both variances are 0 (every sample the same, e.g. background both miss)
+    have no z; they are counted apart as ``unresolved`` (their fraction), with ``unresolved_gap``
+    the largest |image - reference| among them.
+    """
+    image, reference = np.asarray(image, np.float64), np.asarray(reference, np.float64)
+    var = np.asarray(variance, np.float64) + np.asarray(reference_variance, np.float64)
+    known = var > 0
+    z = (image - reference)[known] / np.sqrt(var[known])
+    z_mean = (image.mean() - reference.mean()) / np.sqrt(var.sum()) * image.size
+    channels = image.reshape(-1, image.shape[-1])
+    return {"z_mean": float(z_mean), "beyond2": float(np.mean(np.abs(z) > 2)), "beyond4": float(np.mean(np.abs(z) > 4)),
+            "mean_ratio": (channels.mean(axis=0) / reference.reshape(channels.shape).mean(axis=0)).tolist(),
+            "unresolved": float(np.mean(~known)),
+            "unresolved_gap": float(np.max(np.abs(image - reference)[~known], initial=0.0))}

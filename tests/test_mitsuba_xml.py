@@ -1,0 +1,210 @@
+"""Mitsuba 3 XML scenes: what they map to, what is refused (by line), and renders of the same file
+by jaxrt and by Mitsuba 3 (references made by experiments/mitsuba_reference.py) agreeing."""
+
+import json
+import math
+import os
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt.errors import SceneError
+from jaxrt.scene.flatten import flatten
+
+from conftest import REPO, run_cli
+
+XML = os.path.join(REPO, "scenes", "mitsuba")
+
+
+def _rot_y(degrees):
+    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def test_the_cornell_box_maps_to_what_its_xml_describes():
+    scene = jaxrt.load_scene(os.path.join(XML, "cornell_box.xml"))
+    cam = scene.camera
+    assert (cam.width, cam.height, cam.fov, cam.fov_axis) == (256, 256, 39.3, "y")
+    np.testing.assert_allclose(cam.position, [0, 1, 3.9])
+    np.testing.assert_allclose(np.subtract(cam.look_at, cam.position), [0, 0, -1], atol=1e-12)  # toward the target
+    np.testing.assert_allclose(cam.up, [0, 1, 0], atol=1e-12)
+    r = scene.render
+    assert (r.spp, r.sampler, r.filter, r.max_depth, r.light_samples) == (64, "independent", "box", 1, 1)
+    # the light: a 0.5 x 0.4 rectangle at y = 1.99 emitting downward (rotated +90 degrees about x)
+    light, = scene.lights
+    normal = np.cross(light.edge_u, light.edge_v)
+    np.testing.assert_allclose(normal / np.linalg.norm(normal), [0, -1, 0], atol=1e-12)
+    assert math.isclose(np.linalg.norm(normal), 0.5 * 0.4)
+    np.testing.assert_allclose(np.add(light.corner, np.add(light.edge_u, light.edge_v) / 2), [0, 1.99, 0], atol=1e-12)
+    assert light.radiance == (17.0, 12.0, 4.0)
+    flat = flatten(scene)
+    # the tall block, from the transform steps written out independently: scale, rotate, translate
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    tall = corners * [0.3, 0.6, 0.3] @ _rot_y(20).T + [-0.35, 0.6, -0.35]
+    tri = flat.triangles.reshape(-1, 3)
+    found = [np.min(np.linalg.norm(tri - c, axis=1)) for c in tall]
+    assert max(found) < 1e-6  # every corner of the tall block is a vertex
+    # walls: 5 rectangles (2 triangles each), 2 cubes (12 each); the sphere; its diffuse 0.3 (a <spectrum>)
+    assert len(flat.triangles) == 5 * 2 + 2 * 12 + 2  # + the light's two emitter triangles
+    np.testing.assert_allclose(flat.spheres[0, :4], [0.4, 0.85, 0.3, 0.25])
+    assert scene.materials["blue"].diffuse == (0.3, 0.3, 0.3)
+    assert scene.materials["white"].diffuse == (0.73, 0.71, 0.68)  # twosided of diffuse
+
+
+def test_defaults_and_defines_substitute_names(tmp_path):
+    path = os.path.join(XML, "cornell_box.xml")
+    scene = jaxrt.load_scene(path, {"spp": "8", "width": "20"})
+    assert (scene.render.spp, scene.camera.width, scene.camera.height) == (8, 20, 256)
+    with pytest.raises(SceneError, match="defines .* Mitsuba XML"):
+        jaxrt.load_scene(os.path.join(REPO, "scenes", "cornell_box.toml"), {"spp": "8"})
+
+
+def _xml(tmp_path, body, integrator='<integrator type="direct"/>', sensor=None):
+    """A scene file with `body` after a default sensor; returns its path."""
+    sensor = sensor or """<sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0, 0, 5" target="0, 0, 0" up="0, 1, 0"/></transform>
+    </sensor>"""
+    text = f'<?xml version="1.0"?>\n<scene version="3.0.0">\n{integrator}\n{sensor}\n{textwrap.dedent(body)}\n</scene>\n'
+    path = tmp_path / "s.xml"
+    path.write_text(text)
+    return str(path)
+
+
+SPHERE = '<shape type="sphere"/>'
+
+# (body, integrator, sensor, line of the element named, fragments of the message)
+REFUSED = {
+    "path integrator": (SPHERE, '<integrator type="path"/>', None, 3, ["integrator type 'path'", "supported: direct"]),
+    "no integrator": (SPHERE, "", None, 2, ["default is `path`", "no path tracer"]),
+    "environment light": ('<emitter type="envmap"/>', None, None, 8, ["environment light is not implemented"]),
+    "a constant sky": ('<emitter type="constant"/>' + SPHERE, None, None, 8, ["environment light"]),
+    "rough plastic": ('<shape type="sphere"><bsdf type="roughplastic"/></shape>', None, None, 8, ["bsdf type 'roughplastic'"]),
+    "a mirror under direct": ('<shape type="sphere"><bsdf type="conductor"/></shape>', None, None, 8,
+                              ["smooth conductor needs the path integrator"]),
+    "an unknown property": ('<shape type="sphere"><bsdf type="diffuse"><float name="alpha" value="0.1"/></bsdf></shape>',
+                            None, None, 8, ['<float name="alpha">', 'not supported inside <bsdf type="diffuse">']),
+    "a mesh light": ('<shape type="cube"><emitter type="area"/></shape>', None, None, 8, ["area lights on a cube"]),
+    "an undefined name": ('<shape type="sphere"><float name="radius" value="$r"/></shape>', None, None, 8,
+                          ["$r is not defined"]),
+    "an include": ('<include filename="other.xml"/>', None, None, 8, ["<include>", "unsupported element"]),
+    "a missing mesh": ('<shape type="obj"><string name="filename" value="nowhere.obj"/></shape>', None, None, 8,
+                       ["mesh file not found", "nowhere.obj"]),
+    "an unknown id": ('<shape type="sphere"><ref id="gold"/></shape>', None, None, 8, ["no object with id 'gold'"]),
+    "a textured sphere": ('<shape type="sphere"><bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
+                          '<string name="filename" value="s.xml"/></texture></bsdf></shape>', None, None, 8,
+                          ["textures on a sphere"]),
+    "a squashed sphere": ('<shape type="sphere"><transform name="to_world"><scale x="2"/></transform></shape>',
+                          None, None, 8, ["rotation, uniform scale and translation"]),
+    "a mirrored sensor": (SPHERE, None, '<sensor type="perspective"><transform name="to_world"><scale x="-1"/>'
+                          '</transform></sensor>', 4, ["rotation and a translation"]),
+    "clip planes": (SPHERE, None, '<sensor type="perspective"><float name="near_clip" value="0.5"/></sensor>', 4,
+                    ["no clip planes"]),
+    "a spectrum by wavelength": ('<shape type="sphere"><bsdf type="diffuse"><spectrum name="reflectance" '
+                                 'value="400:0.1, 700:0.5"/></bsdf></shape>', None, None, 8, ["per wavelength"]),
+    "a gaussian of another width": (SPHERE, None, '<sensor type="perspective"><film type="hdrfilm"><rfilter type="gaussian">'
+                                    '<float name="stddev" value="1"/></rfilter></film></sensor>', 4, ["stddev 0.5"]),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED))
+def test_what_jaxrt_cannot_render_as_mitsuba_does_is_refused_by_line(tmp_path, case):
+    body, integrator, sensor, line, fragments = REFUSED[case]
+    path = _xml(tmp_path, body, *([integrator] if integrator is not None else []), sensor=sensor)
+    with pytest.raises(SceneError) as e:
+        jaxrt.load_scene(path)
+    message = str(e.value)
+    assert message.startswith(f"{path}:{line}: "), message
+    for fragment in fragments:
+        assert fragment in message, (fragment, message)
+
+
+def test_malformed_xml_and_old_versions_name_the_line(tmp_path):
+    path = tmp_path / "bad.xml"
+    path.write_text('<scene version="3.0.0">\n<shape type="sphere">\n</scene>\n')
+    with pytest.raises(SceneError, match=r"bad.xml:3: invalid XML: mismatched tag"):
+        jaxrt.load_scene(path)
+    path.write_text('<scene version="0.6.0">\n<shape type="sphere"/>\n</scene>\n')
+    with pytest.raises(SceneError, match=r"bad.xml:1: <scene>: version '0.6.0'.*upgrade"):
+        jaxrt.load_scene(path)
+
+
+def test_cli_renders_an_xml_with_defines_and_its_manifest_replays_them(tmp_path, capsys):
+    out = tmp_path / "cb.exr"
+    args = ["render", os.path.join(XML, "cornell_box.xml"), "-o", out, "--define", "spp=2", "--define", "width=16",
+            "--define", "height=12", "--no-progress", "--quiet"]
+    r = run_cli(args, tmp_path, capsys)
+    assert r.returncode == 0, r.stderr
+    image, header = jaxrt.read_exr(str(out))
+    assert image.shape == (12, 16, 3) and image.max() > 0.1
+    manifest = json.loads((tmp_path / "cb.json").read_text())
+    assert manifest["defines"] == {"spp": "2", "width": "16", "height": "12"}
+    r = run_cli(["render", "--manifest", tmp_path / "cb.json", "-o", tmp_path / "again.exr", "--no-progress", "--quiet"],
+                tmp_path, capsys)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(jaxrt.read_exr(str(tmp_path / "again.exr"))[0], image)
+    # a define without "=", and one for a TOML scene: exit 2, one line naming the flag
+    for bad in (["--define", "spp"], ["--define", "spp=2"]):
+        scene = os.path.join(XML, "cornell_box.xml") if bad[1] == "spp" else os.path.join(REPO, "scenes", "cornell_box.toml")
+        r = run_cli(["render", scene, "-o", tmp_path / "x.exr", *bad], tmp_path, capsys)
+        assert r.returncode == 2 and "define" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def _reference(name):
+    image, header = jaxrt.read_exr(os.path.join(REPO, "scenes", "reference", f"{name}_xml_mitsuba.exr"))
+    variance = np.stack([header["channels_data"][f"variance.{c}"] for c in "RGB"], axis=-1)  # 8 runs: 7 dof
+    return image, variance, int(header["spp"])
+
+
+def _render(scene, spp, key):
+    compiled = jaxrt.compile_scene(scene)
+    options, _ = jaxrt.options_from_settings(scene.render, "test")
+    result = jaxrt.render_tiles(compiled.arrays, compiled.camera, key, options)
+    return np.asarray(result.image), np.asarray(result.variance)
+
+
+def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
+    """The README's criteria: each channel's mean within 0.5% of Mitsuba's, and per-pixel z-scores
+    distributed as they should be. A pixel whose `spp` samples were all equal (all missed a rare
+    bright path, e.g. a defocused light's halo) reports variance 0; there the reference's
+    per-sample variance, scaled to `spp` samples, stands in for it."""
+    from jaxrt.compare import agreement
+
+    variance = np.where(variance > 0, variance, ref_var * n_ref / spp)
+    a = agreement(image, variance, ref, ref_var)
+    ok = (abs(a["z_mean"]) < 4 and max(abs(r - 1) for r in a["mean_ratio"]) < 0.005 and beyond2[0] < a["beyond2"] < beyond2[1]
+          and a["beyond4"] < 0.008 and a["unresolved_gap"] < 1e-4)
+    return ok, a
+
+
+# Measured (3 keys each, jaxrt's independent sampler; the reference 32768 spp):
+#   cornell_box at 2048 spp: mean ratios 0.9984-0.9996 (their sd 0.1%: 0.5% is 5 sd), z_mean -2.1..-0.6,
+#     beyond2 0.041-0.046 (a normal: 0.0455), beyond4 0-1e-4;
+#   textured_thinlens at 256 spp: ratios within 0.04% (sd 0.03%), beyond2 0.064-0.068, beyond4
+#     0.0024-0.0032 (the excess over a normal: skewed pixels, rare bright samples through the lens).
+# So the beyond2 windows below and beyond4 < 0.008 sit 5-10 sd (sd about 0.002) from what was
+# measured: a chance failure is rarer than 1e-4. Rejected (measured): +5% everywhere (ratio; z_mean
+# 71-255), +2% in blue only (ratio; beyond2 0.20-0.23), a 1-pixel shift (beyond2 0.69-0.87), the
+# variance doubled (beyond2 0.030 textured, about 0.01 Cornell) or halved (0.13 textured), the
+# texture's v flipped (below), the thin lens read as a pinhole (beyond2 0.19, beyond4 0.06).
+@pytest.mark.parametrize("name,spp,beyond2", [("cornell_box", 2048, (0.03, 0.07)), ("textured_thinlens", 256, (0.045, 0.09))])
+def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2):
+    ref, ref_var, n_ref = _reference(name)
+    h, w = ref.shape[:2]
+    scene = jaxrt.load_scene(os.path.join(XML, f"{name}.xml"), {"width": str(w), "height": str(h), "spp": str(spp)})
+    assert scene.render.sampler == "independent"  # its variance has spp - 1 degrees of freedom
+    image, variance = _render(scene, spp, jax.random.key(7))
+    ok, a = _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2)
+    assert ok, a
+    for wrong in (image * 1.05, image * [1, 1, 1.02], np.roll(image, 1, axis=1)):
+        assert not _accepted(wrong, variance, ref, ref_var, n_ref, spp, beyond2)[0]
+    assert not any(_accepted(image, variance * f, ref, ref_var, n_ref, spp, beyond2)[0] for f in (0.5, 2.0))
+    if scene.textures:  # the uv convention: the same scene with v flipped is far off (mean ratio 0.79 in blue)
+        import dataclasses
+
+        flipped = scene.replace(textures={k: dataclasses.replace(t, scale=(t.scale[0], -t.scale[1]))
+                                          for k, t in scene.textures.items()})
+        assert not _accepted(*_render(flipped, spp, jax.random.key(7)), ref, ref_var, n_ref, spp, beyond2)[0]
