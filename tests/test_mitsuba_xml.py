@@ -208,3 +208,17 @@ def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2):
         flipped = scene.replace(textures={k: dataclasses.replace(t, scale=(t.scale[0], -t.scale[1]))
                                           for k, t in scene.textures.items()})
         assert not _accepted(*_render(flipped, spp, jax.random.key(7)), ref, ref_var, n_ref, spp, beyond2)[0]
+
+
+def test_angle_weighted_normals_do_not_depend_on_how_faces_are_split():
+    """At a cube's corner three square faces meet at 90 degrees each, however each square is split
+    into triangles, so angle weighting (Mitsuba's) gives (+-1, +-1, +-1) / sqrt(3) at every corner.
+    Area weighting counts a corner that two triangles of one square share twice, and tilts it."""
+    from jaxrt.io.mesh import vertex_normals
+    from jaxrt.scene.mitsuba import _cube
+
+    v, f = (np.array(x) for x in _cube())
+    expected = v / np.sqrt(3)
+    np.testing.assert_allclose(vertex_normals(v, f, "angle"), expected, atol=1e-12)
+    tilt = np.degrees(np.arccos(np.clip(np.sum(vertex_normals(v, f, "area") * expected, axis=1), -1, 1)))
+    assert tilt.max() > 5  # measured 19.5 degrees at the six corners the triangles share unevenly
