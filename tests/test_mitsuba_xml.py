@@ -167,17 +167,12 @@ def _render(scene, spp, key):
 
 
 def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
-    """The README's criteria: each channel's mean within 0.5% of Mitsuba's, and per-pixel z-scores
-    distributed as they should be. A pixel whose `spp` samples were all equal (all missed a rare
-    bright path, e.g. a defocused light's halo) reports variance 0; there the reference's
-    per-sample variance, scaled to `spp` samples, stands in for it."""
-    from jaxrt.compare import agreement
+    """The README's criteria (`jaxrt.compare.passes`): each channel's mean within 0.5% of Mitsuba's,
+    and per-pixel z-scores distributed as they should be."""
+    from jaxrt.compare import agreement, floored_variance, passes
 
-    variance = np.where(variance > 0, variance, ref_var * n_ref / spp)
-    a = agreement(image, variance, ref, ref_var)
-    ok = (abs(a["z_mean"]) < 4 and max(abs(r - 1) for r in a["mean_ratio"]) < 0.005 and beyond2[0] < a["beyond2"] < beyond2[1]
-          and a["beyond4"] < 0.008 and a["unresolved_gap"] < 1e-4)
-    return ok, a
+    a = agreement(image, floored_variance(variance, ref_var, n_ref, spp), ref, ref_var)
+    return passes(a, beyond2), a
 
 
 # Measured (3 keys each, jaxrt's independent sampler; the reference 32768 spp):
