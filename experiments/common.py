@@ -121,6 +121,17 @@ def study_main(name: str, fill, plot, add_arguments=None) -> None:
     plot(record, os.path.join(RESULTS, f"{name}.png"))
 
 
+def panels(n: int, width: float = 5, height: float = 4):
+    """A row of `n` chart panels, drawn headless: (figure, axes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, n, figsize=(width * n, height), squeeze=False)
+    return fig, axes[0]
+
+
 def save_figure(fig, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -8,7 +8,7 @@ spp, rendered by Mitsuba from the file itself by experiments/mitsuba_reference.p
 
 * agreement: jaxrt renders the file with `--keys` keys at the spp of tests/test_mitsuba_xml.py;
   the mean ratio to the reference per channel, the z statistics, and how many renders pass the
-  test's criteria (`jaxrt.compare.passes`, the same windows);
+  test's criteria (`jaxrt.compare.passes`, the same windows and light samples);
 * time at equal RMSE: both renderers at 4-256 spp with the file's sampler (independent), the
   RMSE against the reference (its own noise subtracted; the squared error averaged over
   `--repeats` renders, since a few bright outliers dominate one render's), and the time each needs to reach the
@@ -32,12 +32,14 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import RESULTS, machine_record, save_figure, write_results
+from common import RESULTS, machine_record, panels, save_figure, write_results
 from vs_mitsuba import fit_time_at
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# scene -> (spp of the agreement renders, window of the fraction of |z| > 2), as in tests/test_mitsuba_xml.py
-SCENES = {"cornell_box": (2048, (0.03, 0.07)), "textured_thinlens": (256, (0.045, 0.09))}
+# scene -> (spp of the agreement renders, window of the fraction of |z| > 2, light samples there or
+# None for the file's), as in tests/test_mitsuba_xml.py
+SCENES = {"cornell_box": (2048, (0.03, 0.07), None), "textured_thinlens": (256, (0.045, 0.09), None),
+          "sky": (128, (0.03, 0.07), 8)}
 
 
 def reference(name):
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     mi.set_variant(args.variant)
     spps = [s for s in (4, 16, 64, 256, 1024) if s <= args.max_spp]
     record = {**machine_record(), "mitsuba": mi.__version__, "mitsuba_variant": args.variant, "spp": spps, "scenes": {}}
-    for name, (agree_spp, window) in SCENES.items():
+    for name, (agree_spp, window, light_samples) in SCENES.items():
         path = os.path.join(REPO, "scenes", "mitsuba", f"{name}.xml")
         ref, ref_var, ref_spp = reference(name)
         h, w = ref.shape[:2]
@@ -95,8 +97,9 @@ def main(argv=None) -> int:
         scene = jaxrt.load_scene(path, defines(agree_spp))
         compiled = jaxrt.compile_scene(scene)
         options, _ = jaxrt.options_from_settings(scene.render, path)
+        agree_options = dataclasses.replace(options, light_samples=light_samples or options.light_samples)
         for k in range(args.keys):
-            r = jaxrt.render_tiles(compiled.arrays, compiled.camera, jax.random.key(100 + k), options, devices="all")
+            r = jaxrt.render_tiles(compiled.arrays, compiled.camera, jax.random.key(100 + k), agree_options, devices="all")
             a = agreement(r.image, floored_variance(r.variance, ref_var, ref_spp, agree_spp), ref, ref_var)
             a["passes"] = passes(a, window)
             entry["agreement"].append(a)
@@ -154,14 +157,9 @@ def table(record) -> str:
 
 
 def chart(record):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(record["scenes"])
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
-    for ax, name in zip(axes[0], names):
+    fig, axes = panels(len(names))
+    for ax, name in zip(axes, names):
         e = record["scenes"][name]
         for renderer, style in (("mitsuba", "--"), ("jaxrt", "-")):
             runs = [e["runs"][f"{renderer}/{n}"] for n in record["spp"]]

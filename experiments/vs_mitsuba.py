@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import MESHES, RESULTS, machine_record, write_results  # noqa: E402
+from common import MESHES, RESULTS, machine_record, panels, write_results  # noqa: E402
 from mitsuba_reference import to_mitsuba  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -182,14 +182,9 @@ def main(argv=None) -> int:
 
 
 def chart(record):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(record["scenes"])
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
-    for ax, name in zip(axes[0], names):
+    fig, axes = panels(len(names))
+    for ax, name in zip(axes, names):
         entry = record["scenes"][name]
         for renderer, samplers, style in (("mitsuba", MITSUBA_SAMPLERS, "--"), ("jaxrt", JAXRT_SAMPLERS, "-")):
             for s in samplers:

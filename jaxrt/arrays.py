@@ -31,12 +31,18 @@ class Features:
     has_emission: bool
     has_glossy: bool = False
     has_motion: bool = False
+    has_environment: bool = False
     area_light_kinds: tuple = ()  # which of `shading.lights.AREA_LIGHT_KINDS` the scene has
     texture_kinds: tuple = ()  # which of `shading.textures.TEXTURE_KINDS` its materials use
 
     @property
     def has_area_lights(self) -> bool:
         return bool(self.area_light_kinds)
+
+    @property
+    def has_lights(self) -> bool:
+        """Whether a hit takes light samples at all."""
+        return self.has_point_lights or self.has_area_lights or self.has_environment
 
 
 # The materials' numeric fields: name -> components (3: RGB, 0: a scalar), as the host packs them
@@ -81,9 +87,10 @@ class SceneArrays(eqx.Module):
     area_lights: jax.Array  # (A, lights.ROW): point, u, v, unit normal, area, radius (`jaxrt.shading.lights`)
     area_light_kind: jax.Array  # (A,) index into `jaxrt.shading.lights.AREA_LIGHT_KINDS`
     area_light_radiance: jax.Array  # (A, 3)
-    background: jax.Array  # (3,)
+    background: jax.Array  # (3,) what missed rays see: the background, or the environment light's radiance
     triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners
     texture_rows: jax.Array = None  # (X, textures.ROW)
     images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
     image_size: jax.Array = None  # (I, 2) rows, columns of each
+    environment: jax.Array = None  # (3,) the environment light's radiance (zeros without one)
     features: Features = eqx.field(static=True, default=None)

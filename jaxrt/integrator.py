@@ -31,12 +31,13 @@ from jaxrt.options import RenderOptions
 from jaxrt.sampling.hashing import combine
 from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
+from jaxrt.sampling.warps import sample_phong_direction
 from jaxrt.arrays import SceneArrays
 
 # Shadow rays stop this fraction short of the light, so a light on a surface is not self-blocked.
 SHADOW_SHORTEN = 1e-4
 # Dimension codes mixed into a node's seed (see `Node`).
-_MIRROR, _REFRACT, _GLOSSY_DIRECTION, _GLOSSY_CHILD, _AREA_LIGHT = 1, 2, 3, 4, 1000
+_MIRROR, _REFRACT, _GLOSSY_DIRECTION, _GLOSSY_CHILD, _ENVIRONMENT, _AREA_LIGHT = 1, 2, 3, 4, 5, 1000
 ROOT_DIMENSION = 4  # the dimension seed of a camera ray (render.py draws film, lens, time from 1, 2, 3)
 
 
@@ -139,6 +140,23 @@ def area_light_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Nod
     return _shadow_query(s, s.p + dist * wi, lit, fcos * radiance * factor)
 
 
+def environment_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions, j) -> ShadowQuery:
+    """Sample `j` of `options.light_samples` of the environment light reflected at hit `s` towards
+    `wo`: a direction drawn cosine-weighted about the shading normal (pdf cos / pi, so a Lambertian
+    sample carries exactly albedo * radiance), and its shadow ray to infinity."""
+    (kd, ks, exponent), needs = _lobes(scene, s)
+    n_samples = options.light_samples
+    u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples,
+                         combine(node.dim, _ENVIRONMENT))
+    wi = sample_phong_direction(u, s.n_shade, 1.0)
+    cos_t = jnp.dot(s.n_shade, wi)
+    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
+    lit = needs & (cos_t > 0) & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    value = fcos * (jnp.pi / jnp.where(cos_t > 0, cos_t, 1.0)) * scene.environment
+    origin = offset_origin(s.p, s.n_geom, wi, s.extent)
+    return ShadowQuery(value, lit, origin, wi, jnp.where(lit, jnp.inf, -1.0))
+
+
 def _area_lights(scene: SceneArrays):
     """Each area light's (row, kind, radiance, index): the per-light arguments of `area_light_query`."""
     return (scene.area_lights, scene.area_light_kind, scene.area_light_radiance,
@@ -147,29 +165,37 @@ def _area_lights(scene: SceneArrays):
 
 def light_queries(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions):
     """All light samples of hit `s` at once: (point-light queries stacked (L_point,), area-light
-    queries stacked (L_area, light_samples)); None for a kind the scene lacks (`jaxrt.wavefront`)."""
+    queries stacked (L_area, light_samples), environment queries (1, light_samples)); None for a
+    kind the scene lacks (`jaxrt.wavefront`)."""
     feats = scene.features
-    point = area = None
+    point = area = sky = None
+    samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
     if feats.has_point_lights:
         point = jax.vmap(lambda pos, i: point_light_query(scene, s, wo, pos, i))(scene.light_position, scene.light_intensity)
     if feats.has_area_lights:
-        samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
         one = lambda *light: jax.vmap(lambda j: area_light_query(scene, s, wo, ctx, node, options, *light, j))(samples)
         area = jax.vmap(one)(*_area_lights(scene))
-    return point, area
+    if feats.has_environment:
+        sky = jax.tree.map(lambda x: x[None], jax.vmap(lambda j: environment_query(scene, s, wo, ctx, node, options, j))(samples))
+    return point, area, sky
 
 
-def light_total(point: ShadowQuery | None, point_seen, area: ShadowQuery | None, area_seen):
+def light_total(point: ShadowQuery | None, point_seen, area: ShadowQuery | None, area_seen,
+                sky: ShadowQuery | None = None, sky_seen=None):
     """Direct light from `light_queries` and whether each one's light is seen: the point lights
-    one after another, then each area light's mean over its samples (the order `direct_light` adds them in)."""
+    one after another, then each area light's mean over its samples, then the environment's (the
+    order `direct_light` adds them in)."""
     total = jnp.zeros(3, jnp.float32)
     running_sum = lambda start, values: jax.lax.scan(lambda acc, v: (acc + v, None), start, values)[0]
     if point is not None:
         total = running_sum(total, jnp.where(point_seen[:, None], point.value, 0.0))
-    if area is not None:
-        zero, n = jnp.zeros(3, jnp.float32), area.value.shape[1]
-        one_light = lambda acc, light: (acc + running_sum(zero, jnp.where(light[1][:, None], light[0], 0.0)) / n, None)
-        total = jax.lax.scan(one_light, total, (area.value, area_seen))[0]
+    def one_light(acc, light):  # a light's mean over its samples
+        value, light_seen = light
+        return acc + running_sum(jnp.zeros(3, jnp.float32), jnp.where(light_seen[:, None], value, 0.0)) / value.shape[0], None
+
+    for lights, seen in ((area, area_seen), (sky, sky_seen)):
+        if lights is not None:
+            total = jax.lax.scan(one_light, total, (lights.value, seen))[0]
     return total
 
 
@@ -192,6 +218,10 @@ def direct_light(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, o
             return acc + acc_l / options.light_samples, None
 
         total, _ = jax.lax.scan(one_area_light, total, _area_lights(scene))
+    if feats.has_environment:
+        one_sample = lambda acc_l, j: (add(acc_l, environment_query(scene, s, wo, ctx, node, options, j)), None)
+        acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), jnp.arange(options.light_samples, dtype=jnp.uint32))
+        total = total + acc_l / options.light_samples
     return total
 
 
@@ -213,7 +243,7 @@ def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
         t_search = jnp.float32(0.0)
     s = evaluate_hit(scene, o, d, prim, t_search, ctx.time)
     radiance = emitted(scene, s)
-    if scene.features.has_point_lights or scene.features.has_area_lights:
+    if scene.features.has_lights:
         radiance = radiance + direct_light(scene, s, -d, ctx, node, options)
     return radiance, s
 

@@ -27,7 +27,7 @@ from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS
 from jaxrt.scene.compile import CompiledScene, SceneArrays
-from jaxrt.scene.description import PointLight
+from jaxrt.scene.description import AREA_LIGHTS, EnvironmentLight, PointLight
 import jaxrt.validate as validate
 from jaxrt.shading.lights import emitter_material_id
 
@@ -115,9 +115,11 @@ def _dotted(obj, dotted: str):
 def parameter_paths(compiled: CompiledScene) -> list[str]:
     """Every path `parameter` accepts for this scene."""
     scene = compiled.scene
-    paths = [f"camera.{f}" for f in CAMERA_FIELDS] + ["background"]
+    sky = any(isinstance(light, EnvironmentLight) for light in scene.lights)
+    paths = [f"camera.{f}" for f in CAMERA_FIELDS] + ([] if sky else ["background"])
     for i, light in enumerate(scene.lights):
-        paths += [f"lights[{i}].position", f"lights[{i}].intensity"] if isinstance(light, PointLight) else [f"lights[{i}].radiance"]
+        if not isinstance(light, EnvironmentLight):
+            paths += [f"lights[{i}].position", f"lights[{i}].intensity"] if isinstance(light, PointLight) else [f"lights[{i}].radiance"]
     paths += [f"materials.{name}.{f}" for name in scene.materials for f in MATERIAL_FIELDS]
     return paths
 
@@ -132,6 +134,8 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
             raise fail(f"the camera's sweepable fields are {', '.join(CAMERA_FIELDS)}")
         return _camera_parameter(m.group(1), scene.camera)
     if path == "background":
+        if any(isinstance(light, EnvironmentLight) for light in scene.lights):
+            raise fail("with an environment light, missed rays see its radiance, which is not a parameter yet")
         return Parameter("background", (3,), lambda s, c: s.background,
                          lambda s, c, v: (eqx.tree_at(lambda x: x.background, s, jnp.asarray(v, jnp.float32)), c),
                          ident=("background",), rules=lambda value: validate.color(value, "background"))
@@ -142,6 +146,8 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
             raise fail(f"the scene has {len(scene.lights)} light(s)")
         light = scene.lights[i]
         before = scene.lights[:i]
+        if isinstance(light, EnvironmentLight):
+            raise fail("the environment light's radiance is not a sweep or fit parameter yet")
         if isinstance(light, PointLight):
             row = sum(isinstance(l, PointLight) for l in before)
             if field not in ("position", "intensity"):
@@ -151,7 +157,7 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
         if field != "radiance":
             raise fail(f"an area light's sweepable field is radiance (its size and pose are geometry, built into "
                        f"the acceleration structure: compile one scene per value)")
-        row = sum(not isinstance(l, PointLight) for l in before)
+        row = sum(isinstance(l, AREA_LIGHTS) for l in before)
         emitter = emitter_material_id(len(scene.materials), row)
         radiance = _row_parameter(path, ("area_light_radiance",), row, 3)
         emission = _row_parameter(path, ("materials.emission",), emitter, 3)

@@ -91,8 +91,8 @@ def _stack_nodes(node: Node):
 
 def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions):
     """Direct light of a wave of hits: every light sample's shadow ray in one batched any-hit search."""
-    point, area = jax.vmap(lambda s_, wo_, c, n: light_queries(scene, s_, wo_, c, n, options))(s, wo, ctx, node)
-    queries = [q for q in (point, area) if q is not None]
+    kinds = jax.vmap(lambda s_, wo_, c, n: light_queries(scene, s_, wo_, c, n, options))(s, wo, ctx, node)
+    queries = [q for q in kinds if q is not None]
 
     def rays(q):  # a kind's queries (wave, ...) as flat rays, each at its sample's time
         n = q.lit.size
@@ -101,10 +101,9 @@ def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: Render
 
     blocked = scene.accel.any_hit_batch(*(jnp.concatenate(x) for x in zip(*map(rays, queries))))
     ends = np.cumsum([q.lit.size for q in queries])[:-1]
-    seen = [q.lit & ~b.reshape(q.lit.shape) for q, b in zip(queries, jnp.split(blocked, ends))]
-    point_seen = seen.pop(0) if point is not None else None
-    area_seen = seen.pop(0) if area is not None else None
-    return jax.vmap(light_total)(point, point_seen, area, area_seen)
+    seen = iter(q.lit & ~b.reshape(q.lit.shape) for q, b in zip(queries, jnp.split(blocked, ends)))
+    seen = [None if q is None else next(seen) for q in kinds]  # each kind's, None where it has none
+    return jax.vmap(light_total)(kinds[0], seen[0], kinds[1], seen[1], kinds[2], seen[2])
 
 
 def _take(q: _Queue, wave: int):
@@ -124,7 +123,7 @@ def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, w
     hit = scene.accel.closest_hit_batch(o, d, jnp.where(valid, jnp.inf, -1.0), sample_ctx.time)
     s = jax.vmap(lambda o_, d_, p, t, tm: evaluate_hit(scene, o_, d_, p, t, tm))(o, d, hit.prim, hit.t, sample_ctx.time)
     value = jax.vmap(lambda s_: emitted(scene, s_))(s)
-    if scene.features.has_point_lights or scene.features.has_area_lights:
+    if scene.features.has_lights:
         value = value + _direct(scene, s, -d, sample_ctx, node, options)
     radiance = q.radiance.at[jnp.where(valid, sample, n_samples)].add(thr * value)
     if branching == 0 or options.max_depth <= 1:

@@ -25,6 +25,10 @@ _OWN_CACHE = _CACHE_ENV not in os.environ
 if _OWN_CACHE:
     os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxrt-test-compile-cache-")
 use_compile_cache(default_cache_dir())
+# Start the backend now, with the flags above: a CLI command run in-process (run_cli) before any
+# test had started it would configure the host itself, FMA-free by default, and every later test
+# in that worker would then compute other bits (found: the pinned images changed after one did).
+jax.devices()
 
 
 def pytest_unconfigure(config):
@@ -163,8 +167,9 @@ SLOW = {
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[octree]",
     ],
     "test_mitsuba_xml.py": [
-        "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20]",
-        "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21]",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20-None]",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21-None]",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[sky-128-beyond22-8]",
     ],
     "test_instancing.py": [
         "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",

@@ -80,8 +80,9 @@ SPHERE = '<shape type="sphere"/>'
 REFUSED = {
     "path integrator": (SPHERE, '<integrator type="path"/>', None, 3, ["integrator type 'path'", "supported: direct"]),
     "no integrator": (SPHERE, "", None, 2, ["default is `path`", "no path tracer"]),
-    "environment light": ('<emitter type="envmap"/>', None, None, 8, ["environment light is not implemented"]),
-    "a constant sky": ('<emitter type="constant"/>' + SPHERE, None, None, 8, ["environment light"]),
+    "an environment map": ('<emitter type="envmap"/>', None, None, 8, ["an environment map is not implemented yet"]),
+    "a spot light": ('<emitter type="spot"/>' + SPHERE, None, None, 8, ["emitter type 'spot' is not supported",
+                                                                        "supported: point, constant"]),
     "rough plastic": ('<shape type="sphere"><bsdf type="roughplastic"/></shape>', None, None, 8, ["bsdf type 'roughplastic'"]),
     "a mirror under direct": ('<shape type="sphere"><bsdf type="conductor"/></shape>', None, None, 8,
                               ["smooth conductor needs the path integrator"]),
@@ -185,11 +186,22 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
 # 71-255), +2% in blue only (ratio; beyond2 0.20-0.23), a 1-pixel shift (beyond2 0.69-0.87), the
 # variance doubled (beyond2 0.030 textured, about 0.01 Cornell) or halved (0.13 textured), the
 # texture's v flipped (below), the thin lens read as a pinhole (beyond2 0.19, beyond4 0.06).
-@pytest.mark.parametrize("name,spp,beyond2", [("cornell_box", 2048, (0.03, 0.07)), ("textured_thinlens", 256, (0.045, 0.09))])
-def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2):
+#   sky at 128 spp with 8 light samples (the file says 1): ratios within 0.03%, beyond2 0.041-0.051,
+#     beyond4 0.0003-0.001. With 1 light sample per spp many pixels' samples never met the few
+#     directions the sphere and block hide near the horizon, and reported a variance far too small
+#     (beyond4 up to 0.011): jaxrt's cosine-weighted sky samples are exact where nothing occludes
+#     them, so the rare occluded ones decide the variance.
+@pytest.mark.parametrize("name,spp,beyond2,light_samples", [("cornell_box", 2048, (0.03, 0.07), None),
+                                                             ("textured_thinlens", 256, (0.045, 0.09), None),
+                                                             ("sky", 128, (0.03, 0.07), 8)])
+def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples):
+    import dataclasses
+
     ref, ref_var, n_ref = _reference(name)
     h, w = ref.shape[:2]
     scene = jaxrt.load_scene(os.path.join(XML, f"{name}.xml"), {"width": str(w), "height": str(h), "spp": str(spp)})
+    if light_samples:
+        scene = scene.replace(render=dataclasses.replace(scene.render, light_samples=light_samples))
     assert scene.render.sampler == "independent"  # its variance has spp - 1 degrees of freedom
     image, variance = _render(scene, spp, jax.random.key(7))
     ok, a = _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2)
@@ -198,8 +210,6 @@ def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2):
         assert not _accepted(wrong, variance, ref, ref_var, n_ref, spp, beyond2)[0]
     assert not any(_accepted(image, variance * f, ref, ref_var, n_ref, spp, beyond2)[0] for f in (0.5, 2.0))
     if scene.textures:  # the uv convention: the same scene with v flipped is far off (mean ratio 0.79 in blue)
-        import dataclasses
-
         flipped = scene.replace(textures={k: dataclasses.replace(t, scale=(t.scale[0], -t.scale[1]))
                                           for k, t in scene.textures.items()})
         assert not _accepted(*_render(flipped, spp, jax.random.key(7)), ref, ref_var, n_ref, spp, beyond2)[0]

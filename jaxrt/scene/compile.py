@@ -23,7 +23,7 @@ from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS, Features, Materials,
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.options import accel_spec
-from jaxrt.scene.description import PointLight, Scene, area_lights, check_accel_params
+from jaxrt.scene.description import EnvironmentLight, PointLight, Scene, area_lights, check_accel_params
 from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.io.image import read_linear_image
 from jaxrt.shading.lights import AREA_LIGHT_KINDS, ROW as LIGHT_ROW, area_light_rows
@@ -120,6 +120,8 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     tex_index = np.array([tex_names.index(m.texture) if m.texture is not None else -1 for m in mats], np.int32)
     materials = Materials(**{f: arr(f, width) for f, width in MATERIAL_FIELDS.items()}, texture=jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
+    skies = [l.radiance for l in scene.lights if isinstance(l, EnvironmentLight)]
+    sky = np.asarray(skies[0] if skies else (0.0, 0.0, 0.0), np.float32)
     area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
     used = (set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
             | {i.material for i in flat.instances})
@@ -130,6 +132,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         has_point_lights=len(point_lights) > 0,
         **{flag: any(np.max(getattr(m, f)) > 0 for m in used_mats) for f, flag in MATERIAL_FEATURE.items()},
         has_motion=moving,
+        has_environment=bool(skies),
         area_light_kinds=tuple(k for i, k in enumerate(AREA_LIGHT_KINDS) if i in set(area_kinds.tolist())),
         texture_kinds=tuple(k for k in TEXTURE_KINDS if any(m.texture is not None and scene.textures[m.texture].type == k
                                                             for m in used_mats)),
@@ -152,11 +155,12 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         area_lights=_nonempty(area_rows, (1, LIGHT_ROW)),
         area_light_kind=_nonempty(area_kinds, (1,)),
         area_light_radiance=_nonempty(area_radiance, (1, 3)),
-        background=jnp.asarray(scene.background, jnp.float32),
+        background=jnp.asarray(np.asarray(scene.background, np.float32) + sky),  # (the background is black with a sky)
         triangle_uv=_nonempty(flat.triangle_uv.reshape(-1, 6).astype(f32), (1, 6)),
         texture_rows=jnp.asarray(tex_rows),
         images=jnp.asarray(images),
         image_size=jnp.asarray(image_size),
+        environment=jnp.asarray(sky),
         features=features,
     )
     return CompiledScene(arrays, make_camera(scene, width, height), scene, time.perf_counter() - start, name,

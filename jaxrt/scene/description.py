@@ -270,7 +270,19 @@ class SphereLight(_Validated):
     _SPEC: ClassVar = dict(center=v.vec3, radius=lambda x, w: v.number(x, w, positive=True), radiance=v.color)
 
 
-LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight}
+@dataclass(frozen=True)
+class EnvironmentLight(_Validated):
+    """Light from every direction at infinity: `radiance` (W/(sr m^2) per channel), uniform over the
+    sphere. It lights the scene (sampled over each shading point's hemisphere, cosine-weighted,
+    `light_samples` shadow rays to infinity) and is what missed rays see. At most one per scene, and
+    the scene's `background` (which lights nothing) must then be black."""
+
+    radiance: tuple = (1.0, 1.0, 1.0)
+    _SPEC: ClassVar = dict(radiance=v.color)
+
+
+LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight,
+               "environment": EnvironmentLight}
 # the area lights: the kinds `jaxrt.shading.lights` packs and samples
 AREA_LIGHTS = tuple(LIGHT_TYPES[kind] for kind in AREA_LIGHT_KINDS)
 
@@ -579,6 +591,12 @@ class Scene(_Validated):
     def _check(self, where):
         if not self.shapes:
             raise SceneError(f"{where}: shapes", "the scene is empty; add at least one shape")
+        skies = [i for i, light in enumerate(self.lights) if isinstance(light, EnvironmentLight)]
+        if len(skies) > 1:
+            raise SceneError(f"{where}: lights[{skies[1]}]", "a scene has at most one environment light")
+        if skies and any(self.background):
+            raise SceneError(f"{where}: background", "must be black with an environment light, which is what "
+                             "missed rays see (give the sky as its radiance)")
         for name, m in self.materials.items():
             if m.texture is not None and m.texture not in self.textures:
                 raise SceneError(f"{where}: materials.{name}.texture",

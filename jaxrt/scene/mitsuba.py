@@ -524,11 +524,17 @@ class _Reader:
 
     def emitter(self, node: Node):
         kind = self.attr(node, "type")
-        if kind in ("constant", "envmap"):
-            self.fail(node, "environment light is not implemented yet: missed rays see the scene's background, which lights nothing")
-        if kind != "point":
-            self.fail(node, f"emitter type {kind!r} is not supported at the top level; supported: point (and area on a shape)")
+        if kind == "envmap":
+            self.fail(node, "an environment map is not implemented yet; a constant environment is (<emitter type=\"constant\">)")
+        if kind not in ("point", "constant"):
+            self.fail(node, f"emitter type {kind!r} is not supported at the top level; supported: point, constant "
+                      "(and area on a shape)")
         p = self.props(node)
+        if kind == "constant":
+            c = p.pop("radiance", None)
+            self.done(node, p)
+            self.lights.append({"type": "environment", "radiance": (1.0, 1.0, 1.0) if c is None else self.color(c)})
+            return
         m = self.to_world(p)
         position = tf.apply_points(m, _point(self, p, "position"))
         c = p.pop("intensity", None)
