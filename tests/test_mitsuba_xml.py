@@ -94,6 +94,9 @@ REFUSED = {
     "an include": ('<include filename="other.xml"/>', None, None, 8, ["<include>", "unsupported element"]),
     "a missing mesh": ('<shape type="obj"><string name="filename" value="nowhere.obj"/></shape>', None, None, 8,
                        ["mesh file not found", "nowhere.obj"]),
+    "a BSDF given twice": ('<bsdf type="diffuse" id="a"/><shape type="sphere"><ref id="a"/><bsdf type="diffuse"/></shape>',
+                           None, None, 8, ["'bsdf' is given twice inside <shape type=\"sphere\">"]),
+    "two integrators": (SPHERE, '<integrator type="direct"/><integrator type="direct"/>', None, 3, ["more than one integrator"]),
     "an unknown id": ('<shape type="sphere"><ref id="gold"/></shape>', None, None, 8, ["no object with id 'gold'"]),
     "a textured sphere": ('<shape type="sphere"><bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
                           '<string name="filename" value="s.xml"/></texture></bsdf></shape>', None, None, 8,

@@ -190,14 +190,16 @@ class _Reader:
                 target = self.named.get(self.attr(c, "id"))
                 if target is None:
                     self.fail(c, f"no object with id {self.attr(c, 'id')!r} (defined: {sorted(self.named) or 'none'})")
-                name = c.attrs.get("name", target.tag)
-                out[name] = target
+                name, value = c.attrs.get("name", target.tag), target
             elif c.tag in PROPERTIES:
-                out[self.attr(c, "name")] = c
+                name, value = self.attr(c, "name"), c
             elif c.tag in OBJECTS:
-                out[c.attrs.get("name", c.tag)] = c
+                name, value = c.attrs.get("name", c.tag), c
             else:
                 self.fail(c, f"unsupported element inside {node.describe()}")
+            if name in out:
+                self.fail(c, f"{name!r} is given twice inside {node.describe()}")
+            out[name] = value
         return out
 
     def done(self, node: Node, props: dict, ignored: tuple = ()):
@@ -267,6 +269,8 @@ class _Reader:
                     self.fail(c, "more than one sensor; jaxrt renders one camera per scene")
                 sensor = c
             elif c.tag == "integrator":
+                if integrator is not None:
+                    self.fail(c, "more than one integrator")
                 integrator = c
             elif c.tag == "shape":
                 self.shape(c)
