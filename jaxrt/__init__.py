@@ -25,6 +25,7 @@ from jaxrt.params import Parameter, parameter, parameter_paths
 from jaxrt.sweep import SweepResult, sweep, sweep_values
 from jaxrt.fit import FitResult, fit_focus
 from jaxrt.beam import BeamImage, BeamOptions, render_beams, render_beams_host
+from jaxrt.aovs import AOV_NAMES, render_aovs
 
 __version__ = "0.1.0"
 
@@ -34,5 +35,5 @@ __all__ = [
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "read_linear_image", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",
     "SweepResult", "sweep", "sweep_values", "FitResult", "fit_focus", "Texture", "bitwise_mode", "configure_host",
-    "BeamImage", "BeamOptions", "render_beams", "render_beams_host",
+    "BeamImage", "BeamOptions", "render_beams", "render_beams_host", "AOV_NAMES", "render_aovs",
 ]

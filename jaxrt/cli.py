@@ -36,6 +36,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--beams", action="store_true", help="primary visibility by beam tracing: one beam per pixel "
                    "with analytic coverage of spheres and planar primitives (pinhole, static scene, box filter; "
                    "--spp does not apply); the EXR gains a beam_unresolved channel")
+    r.add_argument("--aov", action="append", default=[], choices=("depth", "normal", "albedo", "prim_id"),  # = jaxrt.AOV_NAMES (tested)
+                   help="an auxiliary image of the camera rays' first hits, as EXR channels beside the radiance "
+                   "(repeatable): depth, normal (shading, world space), albedo (diffuse, textured), prim_id")
     r.add_argument("--beam-option", action="append", default=[], metavar="NAME=VALUE",
                    help="with --beams: layers, pieces, vertices, sphere_vertices, batch or edge_batch (see README)")
     w = sub.add_parser("sweep", help="render variants of a scene from one compiled program: one EXR per variant "
@@ -273,6 +276,7 @@ def _render(args) -> int:
         scene = scene_from_manifest(args.manifest, record)
         args.scene, args.seed, args.width, args.height = record["scene"], record["seed"], record["width"], record["height"]
         args.defines = record.get("defines", {})
+        args.aov = record.get("aovs", [])
         if record.get("primary") == "beams":
             args.beams, args.beam_option = True, [f"{k}={v}" for k, v in record["beam_options"].items()]
         mismatch = version_mismatch(record)
@@ -290,6 +294,8 @@ def _render(args) -> int:
     compiled = jaxrt.compile_scene(scene, width=args.width, height=args.height)
     cam = compiled.camera
     key = jax.random.key(args.seed)
+    if args.aov and args.beams:
+        raise JaxrtError("--aov: not with --beams (its pixels are beams, not camera samples)")
     if args.beams:
         if group is not None:
             raise JaxrtError("--beams: beam tracing renders in one process (its host loop is not shared by a "
@@ -309,8 +315,13 @@ def _render(args) -> int:
         "jaxrt_partial": int(not result.complete), "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}",
         "jaxrt_adaptive_rounds": result.rounds,
     }
-    written = _write_outputs(args, scene, compiled, out, png, result, result.exr_channels(), attributes, {
-        "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
+    channels = result.exr_channels()
+    if args.aov:  # a pass of its own over the same camera samples (jaxrt.aovs)
+        from jaxrt.aovs import render_aovs
+
+        channels.update(render_aovs(compiled.arrays, cam, key, options, tuple(dict.fromkeys(args.aov))))
+    written = _write_outputs(args, scene, compiled, out, png, result, channels, attributes, {
+        "aovs": list(dict.fromkeys(args.aov)), "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
         "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum()),
         "processes": 1 if group is None else group.count})
     samples = int(result.sample_count.sum())
