@@ -8,11 +8,10 @@ import os
 
 import jax
 import numpy as np
+from conftest import run_cli
 
 import jaxrt
 from jaxrt.aovs import render_aovs
-
-from conftest import run_cli
 
 ALBEDO = (0.5, 0.3, 0.8)
 
