@@ -166,6 +166,10 @@ SLOW = {
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[nested_grid]",
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[octree]",
     ],
+    "test_aovs.py": [
+        "test_aovs_see_the_radiance_renders_camera_samples",
+        "test_cli_writes_the_aovs_asked_for_and_the_manifest_replays_them",
+    ],
     "test_mitsuba_xml.py": [
         "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21-None]",
