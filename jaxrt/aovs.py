@@ -9,7 +9,8 @@ read beside the radiance.
 
 The first three are means over the pixel's camera samples, the very rays the radiance render
 draws with the same key and options (`render.camera_ray`), so edges are antialiased as the image
-is. They are a pass of their own: the radiance program is not recompiled for them.
+is. They are a pass of their own, in calls of at most `RAYS_PER_CALL` camera rays: the radiance
+program is not recompiled for them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from jaxrt.shading.materials import reflectance
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"),
                 "albedo": ("albedo.R", "albedo.G", "albedo.B"), "prim_id": ("prim_id",)}
 AOV_NAMES = tuple(AOV_CHANNELS)
-PIXELS_PER_CALL = 1024
+RAYS_PER_CALL = 1 << 16  # camera rays per call (pixels x samples): bounds the pass's memory
 
 
 def _first_hits(scene, camera, key, pixel_ids, n_samples: int, options):
@@ -56,9 +57,10 @@ def render_aovs(scene, camera, key, options, names=AOV_NAMES, n_samples: int | N
         raise ValueError(f"unknown AOV {unknown[0]!r}; expected one of {', '.join(AOV_NAMES)}")
     n = n_samples or options.spp
     count = camera.width * camera.height
-    ids = np.arange(-(-count // PIXELS_PER_CALL) * PIXELS_PER_CALL, dtype=np.int32)
+    per_call = max(1, RAYS_PER_CALL // n)
+    ids = np.arange(-(-count // per_call) * per_call, dtype=np.int32)
     parts = [np.asarray(_first_hits_jit(scene, camera, key, jnp.asarray(np.minimum(chunk, count - 1)), n, options))
-             for chunk in ids.reshape(-1, PIXELS_PER_CALL)]
+             for chunk in ids.reshape(-1, per_call)]
     table = np.concatenate(parts)[:count].reshape(camera.height, camera.width, 8)
     columns = {"depth": [0], "normal": [1, 2, 3], "albedo": [4, 5, 6], "prim_id": [7]}
     return {channel: table[..., column] for name in names for channel, column in zip(AOV_CHANNELS[name], columns[name])}
