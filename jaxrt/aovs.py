@@ -27,6 +27,7 @@ from jaxrt.shading.materials import reflectance
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"),
                 "albedo": ("albedo.R", "albedo.G", "albedo.B"), "prim_id": ("prim_id",)}
 AOV_NAMES = tuple(AOV_CHANNELS)
+_COLUMNS = [c for channels in AOV_CHANNELS.values() for c in channels]  # the columns `_first_hits` returns
 RAYS_PER_CALL = 1 << 16  # camera rays per call (pixels x samples): bounds the pass's memory
 
 
@@ -61,6 +62,5 @@ def render_aovs(scene, camera, key, options, names=AOV_NAMES, n_samples: int | N
     ids = np.arange(-(-count // per_call) * per_call, dtype=np.int32)
     parts = [np.asarray(_first_hits_jit(scene, camera, key, jnp.asarray(np.minimum(chunk, count - 1)), n, options))
              for chunk in ids.reshape(-1, per_call)]
-    table = np.concatenate(parts)[:count].reshape(camera.height, camera.width, 8)
-    columns = {"depth": [0], "normal": [1, 2, 3], "albedo": [4, 5, 6], "prim_id": [7]}
-    return {channel: table[..., column] for name in names for channel, column in zip(AOV_CHANNELS[name], columns[name])}
+    table = np.concatenate(parts)[:count].reshape(camera.height, camera.width, len(_COLUMNS))
+    return {channel: table[..., _COLUMNS.index(channel)] for name in names for channel in AOV_CHANNELS[name]}

@@ -315,13 +315,13 @@ def _render(args) -> int:
         "jaxrt_partial": int(not result.complete), "jaxrt_tiles_done": f"{result.tiles_done}/{result.tiles_total}",
         "jaxrt_adaptive_rounds": result.rounds,
     }
-    channels = result.exr_channels()
-    if args.aov:  # a pass of its own over the same camera samples (jaxrt.aovs)
+    channels, aovs = result.exr_channels(), tuple(dict.fromkeys(args.aov))  # (each once, in the order asked)
+    if aovs:  # a pass of its own over the same camera samples (jaxrt.aovs)
         from jaxrt.aovs import render_aovs
 
-        channels.update(render_aovs(compiled.arrays, cam, key, options, tuple(dict.fromkeys(args.aov))))
+        channels.update(render_aovs(compiled.arrays, cam, key, options, aovs))
     written = _write_outputs(args, scene, compiled, out, png, result, channels, attributes, {
-        "aovs": list(dict.fromkeys(args.aov)), "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
+        "aovs": list(aovs), "accel": scene.render.accel, "accel_built": _built(compiled), "complete": result.complete,
         "batches_done": f"{result.tiles_done}/{result.tiles_total}", "samples": int(result.sample_count.sum()),
         "processes": 1 if group is None else group.count})
     samples = int(result.sample_count.sum())

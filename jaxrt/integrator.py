@@ -210,18 +210,17 @@ def direct_light(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, o
     if feats.has_point_lights:
         total, _ = jax.lax.scan(lambda acc, light: (add(acc, point_light_query(scene, s, wo, *light)), None), total,
                                 (scene.light_position, scene.light_intensity))
-    if feats.has_area_lights:
-        def one_area_light(acc, light):
-            one_sample = lambda acc_l, j: (add(acc_l, area_light_query(scene, s, wo, ctx, node, options, *light, j)), None)
-            samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
-            acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), samples)
-            return acc + acc_l / options.light_samples, None
+    def sample_mean(query):  # a light's mean over its `light_samples` queries `query(j)`
+        samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
+        acc_l, _ = jax.lax.scan(lambda acc_l, j: (add(acc_l, query(j)), None), jnp.zeros(3, jnp.float32), samples)
+        return acc_l / options.light_samples
 
+    if feats.has_area_lights:
+        one_area_light = lambda acc, light: (acc + sample_mean(
+            lambda j: area_light_query(scene, s, wo, ctx, node, options, *light, j)), None)
         total, _ = jax.lax.scan(one_area_light, total, _area_lights(scene))
     if feats.has_environment:
-        one_sample = lambda acc_l, j: (add(acc_l, environment_query(scene, s, wo, ctx, node, options, j)), None)
-        acc_l, _ = jax.lax.scan(one_sample, jnp.zeros(3, jnp.float32), jnp.arange(options.light_samples, dtype=jnp.uint32))
-        total = total + acc_l / options.light_samples
+        total = total + sample_mean(lambda j: environment_query(scene, s, wo, ctx, node, options, j))
     return total
 
 

@@ -115,7 +115,7 @@ def _dotted(obj, dotted: str):
 def parameter_paths(compiled: CompiledScene) -> list[str]:
     """Every path `parameter` accepts for this scene."""
     scene = compiled.scene
-    sky = any(isinstance(light, EnvironmentLight) for light in scene.lights)
+    sky = compiled.arrays.features.has_environment
     paths = [f"camera.{f}" for f in CAMERA_FIELDS] + ([] if sky else ["background"])
     for i, light in enumerate(scene.lights):
         if not isinstance(light, EnvironmentLight):
@@ -134,7 +134,7 @@ def parameter(compiled: CompiledScene, path: str) -> Parameter:
             raise fail(f"the camera's sweepable fields are {', '.join(CAMERA_FIELDS)}")
         return _camera_parameter(m.group(1), scene.camera)
     if path == "background":
-        if any(isinstance(light, EnvironmentLight) for light in scene.lights):
+        if compiled.arrays.features.has_environment:
             raise fail("with an environment light, missed rays see its radiance, which is not a parameter yet")
         return Parameter("background", (3,), lambda s, c: s.background,
                          lambda s, c, v: (eqx.tree_at(lambda x: x.background, s, jnp.asarray(v, jnp.float32)), c),

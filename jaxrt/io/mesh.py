@@ -46,15 +46,22 @@ def load_mesh_uvs(path: str, n_vertices: int) -> np.ndarray | None:
 NORMAL_WEIGHTINGS = ("area", "angle")
 
 
+def face_normals(tri: np.ndarray) -> np.ndarray:
+    """Unit normals (T, 3) of triangles (T, 3, 3) by their winding; 0 for degenerate ones."""
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weighting: str = "area") -> np.ndarray:
     """Unit vertex normals: the incident faces' normals weighted by their area, or by their angle
     at the vertex (Thürmer and Wüthrich; what Mitsuba 3 computes for a mesh without normals).
     Zero-area fans fall back to +z."""
     tri = vertices[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
     if weighting == "angle":
-        length = np.linalg.norm(face_n, axis=1, keepdims=True)
-        face_n = np.where(length > 0, face_n / np.where(length > 0, length, 1), 0.0)
+        face_n = face_normals(tri)
+    else:
+        face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
     n = np.zeros_like(vertices)
     for k in range(3):
         weight = 1.0

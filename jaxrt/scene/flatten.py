@@ -14,7 +14,7 @@ import numpy as np
 
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
-from jaxrt.io.mesh import load_mesh, load_mesh_uvs, vertex_normals
+from jaxrt.io.mesh import face_normals, load_mesh, load_mesh_uvs, vertex_normals
 from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, Sphere, area_lights
 from jaxrt.accel.instances import Instance, Mesh
 from jaxrt.shading.lights import AREA_LIGHTS
@@ -96,13 +96,6 @@ def check_build_memory(n_triangles: int, where: str, available: int | None = Non
                          "instancing = \"share\")")
 
 
-def _face_normals(tri: np.ndarray) -> np.ndarray:
-    """Unit normals (T, 3) of triangles (T, 3, 3) by their winding; 0 for degenerate ones."""
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(fn, axis=1, keepdims=True)
-    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
-
-
 def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     """`instancing`: "flatten" copies every mesh placement into world space; "share" keeps each
     distinct mesh once, in object space, with its placements (`FlatScene.instances`, traced by
@@ -135,7 +128,7 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     def world_triangles(v, f, vn, m):
         t = tf.apply_points(m, v)[f]
         if vn is None:
-            return t, np.repeat(_face_normals(t)[:, None, :], 3, axis=1)
+            return t, np.repeat(face_normals(t)[:, None, :], 3, axis=1)
         return t, tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
 
     def add_triangles(v, f, vn, m, m_end, mat_id, uv=None):
@@ -193,7 +186,7 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
         if name not in shared_index:
             tri = v[f]
             if vn is None:  # flat: the face normal at every corner (object space)
-                normals = np.repeat(_face_normals(tri)[:, None, :], 3, axis=1)
+                normals = np.repeat(face_normals(tri)[:, None, :], 3, axis=1)
             else:
                 normals = vn[f]
             shared_index[name] = len(shared_meshes)

@@ -31,7 +31,6 @@ SUPPORTED = {
     "shape": ("obj", "ply", "rectangle", "cube", "sphere", "disk"),
     "bsdf": ("diffuse", "twosided", "conductor", "dielectric"),  # the last two are refused with the reason
     "texture": ("bitmap",),
-    "emitter": ("area", "point"),
 }
 # jaxrt's sampler for each: the expectation is the same, only the noise differs (docs/mitsuba.md)
 SAMPLERS = {"independent": "independent", "stratified": "stratified", "multijitter": "stratified",
@@ -88,7 +87,7 @@ class _Reader:
         self.user_defines = set(defines)
         self.named: dict[str, Node] = {}
         self.materials: dict = {}
-        self.material_of: dict[int, str] = {}  # id(bsdf node) -> material name
+        self.material_of: dict[tuple, str] = {}  # (id(bsdf node), v flipped) -> material name
         self.textures: dict = {}
         self.meshes: dict = {}
         self.shapes: list = []
@@ -202,10 +201,9 @@ class _Reader:
             out[name] = value
         return out
 
-    def done(self, node: Node, props: dict, ignored: tuple = ()):
-        for name, c in props.items():
-            if name not in ignored:
-                self.fail(c, f"not supported inside {node.describe()} (docs/mitsuba.md lists what is read)")
+    def done(self, node: Node, props: dict):
+        for c in props.values():
+            self.fail(c, f"not supported inside {node.describe()} (docs/mitsuba.md lists what is read)")
 
     def kind(self, node: Node) -> str:
         t = self.attr(node, "type")
@@ -548,7 +546,7 @@ class _Reader:
 
 
 def _textured(bsdf: Node, reader: _Reader) -> bool:
-    return any(c.tag == "texture" or (c.tag == "ref" and reader.named.get(c.attrs.get("id"), Node("", {}, 0)).tag == "texture")
+    return any(c.tag == "texture" or (c.tag == "ref" and getattr(reader.named.get(c.attrs.get("id")), "tag", None) == "texture")
                or (c.tag == "bsdf" and _textured(c, reader)) for c in bsdf.children)
 
 
@@ -605,7 +603,4 @@ def load_mitsuba(path: str, defines: dict | None = None):
 
     path = os.fspath(path)
     reader = _Reader(path, defines or {})
-    data = reader.read(parse_xml(path))
-    data["meshes"] = {k: {kk: (list(vv) if isinstance(vv, tuple) else vv) for kk, vv in m.items()} for k, m in data["meshes"].items()}
-    data["camera"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in data["camera"].items()}
-    return scene_from_dict({k: (list(v) if isinstance(v, tuple) else v) for k, v in data.items()}, path)
+    return scene_from_dict(reader.read(parse_xml(path)), path)
