@@ -114,47 +114,87 @@ def _lobes(scene: SceneArrays, s: Surface):
     return lobes, s.hit & lobes.reflects
 
 
-def point_light_query(scene: SceneArrays, s: Surface, wo, pos, intensity) -> ShadowQuery:
-    """The light of the point light at `pos` reflected at hit `s` towards `wo`."""
+class Lobe(NamedTuple):
+    """What a light sample is weighed against at a hit: `evaluate(wi) -> (f cos_i (3,), the
+    density with which the hit's BSDF sampling picks wi)` and whether the hit reflects at all.
+    The cook integrator's (`cook_lobe`) has density 0: its light samples are not combined with
+    BSDF samples, so each weighs 1. The path integrator's (`jaxrt.path`) combines them."""
+
+    evaluate: object
+    reflects: jnp.ndarray
+
+
+def cook_lobe(scene: SceneArrays, s: Surface, wo) -> Lobe:
+    """Lambert + the Phong highlight (the lobes the cook integrator takes from the lights only)."""
     (kd, ks, exponent), needs = _lobes(scene, s)
+    return Lobe(lambda wi: (brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi), 0.0), needs)
+
+
+def light_sample_weight(factor, n_samples: int, bsdf_pdf):
+    """The power heuristic's weight (Veach 1997) of one of `n_samples` light samples whose density
+    is 1 / `factor`, against one BSDF sample of density `bsdf_pdf`:
+    (n p_L)^2 / ((n p_L)^2 + p_B^2), written without dividing by p_L (0 for a missed light)."""
+    r = bsdf_pdf * factor / n_samples
+    return 1.0 / (1.0 + r * r)
+
+
+def point_light_query(scene: SceneArrays, s: Surface, wo, pos, intensity, lobe: Lobe | None = None) -> ShadowQuery:
+    """The light of the point light at `pos` reflected at hit `s` towards `wo` (a delta light: no
+    BSDF sample can find it, so its samples weigh 1)."""
+    lobe = cook_lobe(scene, s, wo) if lobe is None else lobe
     to_light = pos - s.p
     dist2 = jnp.dot(to_light, to_light)
     dist = safe_sqrt(dist2)
     wi = to_light / jnp.where(dist > 0, dist, 1.0)
-    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-    lit = needs & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    fcos = lobe.evaluate(wi)[0]
+    lit = lobe.reflects & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
     return _shadow_query(s, pos, lit, fcos * intensity / jnp.where(dist2 > 0, dist2, 1.0))
 
 
 def area_light_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions,
-                     row, kind, radiance, index, j) -> ShadowQuery:
+                     row, kind, radiance, index, j, lobe: Lobe | None = None) -> ShadowQuery:
     """Sample `j` of `options.light_samples` of area light `index` (its packed `row`, `kind`,
-    `radiance`), reflected at hit `s` towards `wo`."""
-    (kd, ks, exponent), needs = _lobes(scene, s)
+    `radiance`), reflected at hit `s` towards `wo`; weighed against `lobe`'s BSDF sampling when
+    that has a density (`light_sample_weight`)."""
+    combined = lobe is not None
+    lobe = cook_lobe(scene, s, wo) if lobe is None else lobe
     n_samples = options.light_samples
     seed = combine(node.dim, _AREA_LIGHT + index)
     u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples, seed)
     wi, dist, factor, ok = sample_area_light(scene.features.area_light_kinds, row, kind, s.p, u)
-    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-    lit = needs & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-    return _shadow_query(s, s.p + dist * wi, lit, fcos * radiance * factor)
+    fcos, bsdf_pdf = lobe.evaluate(wi)
+    lit = lobe.reflects & ok & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    value = fcos * radiance * factor
+    if combined:
+        value = value * light_sample_weight(factor, n_samples, bsdf_pdf)
+    return _shadow_query(s, s.p + dist * wi, lit, value)
 
 
-def environment_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions, j) -> ShadowQuery:
+def environment_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions, j,
+                      lobe: Lobe | None = None) -> ShadowQuery:
     """Sample `j` of `options.light_samples` of the environment light reflected at hit `s` towards
     `wo`: a direction drawn cosine-weighted about the shading normal (pdf cos / pi, so a Lambertian
     sample carries exactly albedo * radiance), and its shadow ray to infinity."""
-    (kd, ks, exponent), needs = _lobes(scene, s)
+    combined = lobe is not None
+    lobe = cook_lobe(scene, s, wo) if lobe is None else lobe
     n_samples = options.light_samples
     u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples,
                          combine(node.dim, _ENVIRONMENT))
     wi = sample_phong_direction(u, s.n_shade, 1.0)
     cos_t = jnp.dot(s.n_shade, wi)
-    fcos = brdf_times_cos(kd, ks, exponent, s.n_shade, wo, wi)
-    lit = needs & (cos_t > 0) & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-    value = fcos * (jnp.pi / jnp.where(cos_t > 0, cos_t, 1.0)) * scene.environment
+    fcos, bsdf_pdf = lobe.evaluate(wi)
+    lit = lobe.reflects & (cos_t > 0) & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    factor = jnp.pi / jnp.where(cos_t > 0, cos_t, 1.0)
+    value = fcos * factor * scene.environment
+    if combined:
+        value = value * light_sample_weight(factor, n_samples, bsdf_pdf)
     origin = offset_origin(s.p, s.n_geom, wi, s.extent)
     return ShadowQuery(value, lit, origin, wi, jnp.where(lit, jnp.inf, -1.0))
+
+
+def environment_pdf(s_n_shade, wi):
+    """The density with which `environment_query` at a hit of shading normal `s_n_shade` draws `wi`."""
+    return jnp.maximum(jnp.dot(s_n_shade, wi), 0.0) / jnp.pi
 
 
 def _area_lights(scene: SceneArrays):
@@ -163,20 +203,24 @@ def _area_lights(scene: SceneArrays):
             jnp.arange(scene.area_lights.shape[0], dtype=jnp.uint32))
 
 
-def light_queries(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions):
+def light_queries(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions,
+                  lobe: Lobe | None = None, sampled_lights: bool = True):
     """All light samples of hit `s` at once: (point-light queries stacked (L_point,), area-light
     queries stacked (L_area, light_samples), environment queries (1, light_samples)); None for a
-    kind the scene lacks (`jaxrt.wavefront`)."""
+    kind the scene lacks, and for the area and environment lights without `sampled_lights`
+    (`jaxrt.wavefront`, `jaxrt.path`). `lobe`: see `Lobe` (None: the cook integrator's)."""
     feats = scene.features
     point = area = sky = None
     samples = jnp.arange(options.light_samples, dtype=jnp.uint32)
     if feats.has_point_lights:
-        point = jax.vmap(lambda pos, i: point_light_query(scene, s, wo, pos, i))(scene.light_position, scene.light_intensity)
-    if feats.has_area_lights:
-        one = lambda *light: jax.vmap(lambda j: area_light_query(scene, s, wo, ctx, node, options, *light, j))(samples)
+        point = jax.vmap(lambda pos, i: point_light_query(scene, s, wo, pos, i, lobe))(scene.light_position,
+                                                                                       scene.light_intensity)
+    if feats.has_area_lights and sampled_lights:
+        one = lambda *light: jax.vmap(lambda j: area_light_query(scene, s, wo, ctx, node, options, *light, j, lobe))(samples)
         area = jax.vmap(one)(*_area_lights(scene))
-    if feats.has_environment:
-        sky = jax.tree.map(lambda x: x[None], jax.vmap(lambda j: environment_query(scene, s, wo, ctx, node, options, j))(samples))
+    if feats.has_environment and sampled_lights:
+        sky = jax.tree.map(lambda x: x[None], jax.vmap(
+            lambda j: environment_query(scene, s, wo, ctx, node, options, j, lobe))(samples))
     return point, area, sky
 
 

@@ -20,6 +20,8 @@ import jaxrt.validate as v
 SAMPLER_NAMES = ("independent", "stratified", "sobol")  # jaxrt.sampling.samplers implements them (tested equal)
 FILTERS = ("box", "tent", "gaussian")
 SCHEDULES = ("auto", "wavefront", "per_sample")
+INTEGRATORS = ("cook", "path")  # jaxrt.integrator (distributed ray tracing), jaxrt.path (path tracing)
+DIRECT_SAMPLING = ("mis", "light", "bsdf")  # the path integrator's strategies for light from lights
 ACCEL_NAMES = ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp", "brute", "auto")  # = jaxrt.accel.ACCEL_BUILDERS (tested)
 BVH_SPLITS = ("sah", "midpoint", "median", "hierarchy")
 INSTANCING = ("auto", "share", "flatten")  # how mesh placements are stored (`jaxrt.scene.flatten.flatten`)
@@ -86,8 +88,16 @@ class RenderOptions:
       batch. Forward mode (`jax.jvp`, `jax.jacfwd`) needs no such option.
     """
 
+    integrator: str = setting("cook", "cook: distributed ray tracing (direct light at every hit, mirror, glass and glossy "
+                              "rays followed); path: path tracing with next-event estimation (all indirect light)",
+                              choices=INTEGRATORS)
     spp: int = setting(4, "samples per pixel (camera rays); a pixel is the mean of its samples", minimum=1)
     max_depth: int = setting(5, "surface interactions per path (1 = direct light only)", minimum=1)
+    direct_sampling: str = setting("mis", "path: how light from lights is sampled: mis (light and BSDF samples, power "
+                                   "heuristic), light (light samples only), bsdf (BSDF samples only; point lights "
+                                   "still by light samples)", choices=DIRECT_SAMPLING)
+    rr_depth: int = setting(5, "path: Russian roulette from this surface interaction on (survival probability "
+                            "min(max throughput, 0.95), as Mitsuba 3)", minimum=1)
     min_throughput: float = setting(1e-3, "adaptive depth control: a child ray is traced only if its throughput "
                                     "(max channel) exceeds this", minimum=0.0)
     tile_size: int = setting(16, "tile edge in pixels (ray coherence; the image does not depend on it)", minimum=1)
@@ -109,8 +119,11 @@ class RenderOptions:
         _check_fields(self)
         if self.batch % 64:
             raise ValueError(f"RenderOptions.batch must be a multiple of 64, got {self.batch!r}")
+        if self.integrator == "path" and self.schedule == "per_sample":
+            raise ValueError("RenderOptions: the path integrator traces waves of paths; schedule='per_sample' is "
+                             "the cook integrator's (use 'auto')")
         # Point indices of deep glossy trees must fit in 32 bits (stratified / sobol index them).
-        if self.spp * self.glossy_samples ** (self.max_depth - 1) * self.light_samples >= 2**32 and self.sampler != "independent":
+        if self.integrator == "cook" and self.spp * self.glossy_samples ** (self.max_depth - 1) * self.light_samples >= 2**32 and self.sampler != "independent":
             raise ValueError("spp * glossy_samples^(max_depth - 1) * light_samples must stay below 2^32 for the "
                              f"{self.sampler} sampler; use sampler='independent' or fewer samples")
 

@@ -27,6 +27,7 @@ from jaxrt.sampling.keys import pixel_seed
 from jaxrt.sampling.samplers import sample_2d_seeded
 from jaxrt.sampling.warps import tent, truncated_gaussian
 from jaxrt.arrays import SceneArrays
+from jaxrt.path import trace_paths
 from jaxrt.wavefront import camera_waves, trace_wave, uses_wavefront
 
 _log = logging.getLogger(__name__)
@@ -49,6 +50,9 @@ def camera_sample(scene: SceneArrays, camera: ThinLensCamera, seed, pid, sample,
     """Radiance of camera sample `sample` of pixel `pid` with the pixel's seed (`keys.pixel_seed`):
     film, lens and time, then trace. The sample belongs to replicate ``sample // replicate_size``
     (see `jaxrt.sampling.samplers`)."""
+    if options.integrator == "path":
+        raise ValueError("camera_sample traces one sample's ray tree (the cook integrator); the path integrator "
+                         "traces waves of paths: use pixel_moments or render")
     return trace(scene, *camera_ray(scene, camera, seed, pid, sample, options), options)
 
 
@@ -93,7 +97,8 @@ def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, fi
     if uses_wavefront(scene, options):
         make_ray = lambda pid, k: camera_ray(scene, camera, pixel_seed(key, pid), pid, k, options)
         (o, d, ctx, node), live = camera_waves(make_ray, pixel_ids, first_sample, n_samples)
-        values = trace_wave(scene, o, d, ctx, node, options, live)[: pids.shape[0] * n_samples].reshape(-1, n_samples, 3)
+        trace_rays = trace_paths if options.integrator == "path" else trace_wave
+        values = trace_rays(scene, o, d, ctx, node, options, live)[: pids.shape[0] * n_samples].reshape(-1, n_samples, 3)
         step = lambda acc, k: (_accumulate(acc, values[:, k], k, size), None)
         return jax.lax.scan(step, (zero, zero, zero), ks)[0][:2]
 

@@ -73,7 +73,10 @@ def uses_wavefront(scene: SceneArrays, options: RenderOptions) -> bool:
     0.3-1.0x with brute force, whose per-ray scan has nothing to balance and runs best in the
     per-sample schedule's small cache-resident batches (experiments/schedules.py). Not where one
     wave's full trees overflow `QUEUE_RAYS` (many glossy rays per hit, deep): the per-sample
-    stack holds such a tree in depth x branching rays."""
+    stack holds such a tree in depth x branching rays. The path integrator always runs as waves
+    (`jaxrt.path`)."""
+    if options.integrator == "path":
+        return True
     if options.schedule == "auto":
         return isinstance(scene.accel, AbstractQueuedAccel) and WAVE_RAYS * _tree_rays(scene, options) <= QUEUE_RAYS
     return options.schedule == "wavefront"
@@ -89,9 +92,15 @@ def _stack_nodes(node: Node):
     return jnp.stack([node.depth, node.point, node.count, node.dim], axis=-1)
 
 
-def _direct(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions):
-    """Direct light of a wave of hits: every light sample's shadow ray in one batched any-hit search."""
-    kinds = jax.vmap(lambda s_, wo_, c, n: light_queries(scene, s_, wo_, c, n, options))(s, wo, ctx, node)
+def direct_batch(scene: SceneArrays, s, wo, ctx: Context, node: Node, options: RenderOptions, lobe=None,
+                 sampled_lights: bool = True):
+    """Direct light of a wave of hits: every light sample's shadow ray in one batched any-hit search.
+    `lobe` (None: the cook integrator's) is `(per-lane pytree, make)`: `make(pytree, surface, wo)`
+    gives each lane's `integrator.Lobe`; `sampled_lights`: see `light_queries`."""
+    def queries_of(s_, wo_, c, n, b):
+        return light_queries(scene, s_, wo_, c, n, options, None if lobe is None else lobe[1](b, s_, wo_), sampled_lights)
+
+    kinds = jax.vmap(queries_of)(s, wo, ctx, node, None if lobe is None else lobe[0])
     queries = [q for q in kinds if q is not None]
 
     def rays(q):  # a kind's queries (wave, ...) as flat rays, each at its sample's time
@@ -124,7 +133,7 @@ def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, w
     s = jax.vmap(lambda o_, d_, p, t, tm: evaluate_hit(scene, o_, d_, p, t, tm))(o, d, hit.prim, hit.t, sample_ctx.time)
     value = jax.vmap(lambda s_: emitted(scene, s_))(s)
     if scene.features.has_lights:
-        value = value + _direct(scene, s, -d, sample_ctx, node, options)
+        value = value + direct_batch(scene, s, -d, sample_ctx, node, options)
     radiance = q.radiance.at[jnp.where(valid, sample, n_samples)].add(thr * value)
     if branching == 0 or options.max_depth <= 1:
         return q._replace(head=jnp.minimum(q.head + wave, q.tail), radiance=radiance)

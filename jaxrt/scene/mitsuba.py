@@ -23,19 +23,28 @@ from jaxrt.geometry import transform as tf
 OBJECTS = ("bsdf", "texture", "shape", "emitter", "sensor", "film", "rfilter", "sampler", "integrator")
 PROPERTIES = ("float", "integer", "boolean", "string", "rgb", "spectrum", "point", "vector", "transform")
 SUPPORTED = {
-    "integrator": ("direct",),
+    "integrator": ("direct", "path"),
     "sensor": ("perspective", "thinlens"),
     "film": ("hdrfilm",),
     "rfilter": ("box", "tent", "gaussian"),
     "sampler": ("independent", "stratified", "multijitter", "ldsampler", "orthogonal"),
     "shape": ("obj", "ply", "rectangle", "cube", "sphere", "disk"),
-    "bsdf": ("diffuse", "twosided", "conductor", "dielectric"),  # the last two are refused with the reason
+    "bsdf": ("diffuse", "twosided", "conductor", "dielectric"),
     "texture": ("bitmap",),
 }
 # jaxrt's sampler for each: the expectation is the same, only the noise differs (docs/mitsuba.md)
 SAMPLERS = {"independent": "independent", "stratified": "stratified", "multijitter": "stratified",
             "ldsampler": "sobol", "orthogonal": "sobol"}
 FILM_DIAGONAL_MM = math.hypot(36.0, 24.0)  # Mitsuba's focal_length is in 35 mm film units (diagonal field of view)
+# Mitsuba's max_depth -1 (unbounded): jaxrt traces at most this many interactions (Russian
+# roulette ends paths long before: a path that survives 64 diffuse bounces of albedo 0.8 carries 6e-7)
+UNBOUNDED_DEPTH = 64
+# Mitsuba's named indices of refraction (its documentation's table)
+IOR_NAMES = {"vacuum": 1.0, "helium": 1.00004, "hydrogen": 1.00013, "air": 1.00028, "carbon dioxide": 1.00045,
+             "water": 1.3330, "acetone": 1.36, "ethanol": 1.361, "carbon tetrachloride": 1.461, "glycerol": 1.4729,
+             "benzene": 1.501, "silicone oil": 1.52045, "bromine": 1.661, "water ice": 1.31, "fused quartz": 1.458,
+             "pyrex": 1.470, "acrylic glass": 1.49, "polypropylene": 1.49, "bk7": 1.5046, "sodium chloride": 1.544,
+             "amber": 1.55, "pet": 1.5750, "diamond": 2.419}
 DISK_SEGMENTS = 128  # a disk that is not a light is this polygon (DiskLight's rays see the same)
 _SUBSTITUTE = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
 
@@ -288,20 +297,35 @@ class _Reader:
                 "meshes": self.meshes, "shapes": tuple(self.shapes), "lights": tuple(self.lights)}
 
     def integrator(self, node: Node | None, root: Node) -> dict:
-        if node is None:
-            self.fail(root, "no <integrator>: Mitsuba's default is `path`, and jaxrt has no path tracer yet; "
-                      "add <integrator type=\"direct\"/>")
-        self.kind(node)
+        """Mitsuba's `direct` and `path` as jaxrt's path integrator: Mitsuba counts the camera ray's
+        segment in max_depth, jaxrt surface interactions, so jaxrt's max_depth is one less, and
+        `direct` is max_depth 1 (light and BSDF samples with the power heuristic, as Mitsuba's).
+        No integrator is Mitsuba's default, `path` with max_depth -1."""
+        if node is None:  # Mitsuba's default: path, unbounded
+            return {"integrator": "path", "max_depth": UNBOUNDED_DEPTH, "rr_depth": 5}
+        kind = self.kind(node)
         p = self.props(node)
-        shading = self.scalar(p, "shading_samples", "integer", 1)
-        emitter = self.scalar(p, "emitter_samples", "integer", shading)
-        self.scalar(p, "bsdf_samples", "integer", shading)  # jaxrt samples the lights alone (docs/mitsuba.md)
         if self.scalar(p, "hide_emitters", "boolean", False):
             self.fail(node, "hide_emitters = true is not supported (jaxrt's camera rays see the lights)")
+        if kind == "path":
+            depth = self.scalar(p, "max_depth", "integer", -1)
+            rr_depth = self.scalar(p, "rr_depth", "integer", 5)
+            self.done(node, p)
+            if depth == 0 or depth == 1 or depth < -1:
+                self.fail(node, f"max_depth {depth}: jaxrt renders at least one surface interaction (max_depth >= 2, "
+                          "or -1 for unbounded)")
+            if rr_depth < 1:
+                self.fail(node, f"rr_depth must be at least 1, got {rr_depth}")
+            return {"integrator": "path", "max_depth": UNBOUNDED_DEPTH if depth == -1 else depth - 1, "rr_depth": rr_depth}
+        shading = self.scalar(p, "shading_samples", "integer", 1)
+        emitter = self.scalar(p, "emitter_samples", "integer", shading)
+        bsdf = self.scalar(p, "bsdf_samples", "integer", shading)
         self.done(node, p)
-        if emitter < 1:
-            self.fail(node, "emitter_samples must be at least 1")
-        return {"max_depth": 1, "light_samples": emitter}
+        if emitter < 0 or bsdf < 0 or emitter + bsdf == 0:
+            self.fail(node, "emitter_samples and bsdf_samples must be >= 0, and not both 0")
+        # jaxrt takes one BSDF sample per hit: more in Mitsuba is the same expectation, less noise
+        sampling = "mis" if emitter and bsdf else ("light" if emitter else "bsdf")
+        return {"integrator": "path", "max_depth": 1, "light_samples": max(emitter, 1), "direct_sampling": sampling}
 
     def sensor(self, node: Node) -> tuple[dict, dict]:
         kind = self.kind(node)
@@ -423,8 +447,47 @@ class _Reader:
             if c.tag == "texture":
                 return {"diffuse": (1.0, 1.0, 1.0), "texture": self.texture(c, v_flip)}
             return {"diffuse": self.color(c)}
-        self.fail(node, f"a smooth {kind} needs the path integrator: under Mitsuba's `direct` it shows only the lights it "
-                  "reflects, and jaxrt's integrator, which follows the reflected ray, cannot reproduce that")
+        if kind == "conductor":  # smooth: a mirror of the given reflectance (no metal's Fresnel)
+            material = self.scalar(p, "material", "string", "none")
+            for name in ("eta", "k"):
+                if name in p:
+                    self.fail(p[name], f"{name}: jaxrt's smooth conductor is a mirror of specular_reflectance "
+                              "(material \"none\"), without a metal's Fresnel curve")
+            if material != "none":
+                self.fail(node, f"material {material!r}: jaxrt's smooth conductor is a mirror of specular_reflectance "
+                          "(material \"none\")")
+            reflectance = self._color_or(p, "specular_reflectance", (1.0, 1.0, 1.0))
+            self.done(node, p)
+            return {"diffuse": (0.0, 0.0, 0.0), "mirror": reflectance}
+        interior, exterior = self.ior(p, "int_ior", "bk7"), self.ior(p, "ext_ior", "air")
+        reflect = self._color_or(p, "specular_reflectance", (1.0, 1.0, 1.0))
+        transmit = self._color_or(p, "specular_transmittance", (1.0, 1.0, 1.0))
+        self.done(node, p)
+        if reflect != (1.0, 1.0, 1.0) or max(transmit) != 1.0:
+            self.fail(node, "jaxrt's dielectric reflects the Fresnel fraction unscaled: specular_reflectance must be 1 "
+                      "and the largest channel of specular_transmittance 1")
+        return {"diffuse": (0.0, 0.0, 0.0), "transmission": transmit, "ior": interior / exterior}
+
+    def _color_or(self, props: dict, name: str, default: tuple) -> tuple:
+        c = props.pop(name, None)
+        return default if c is None else self.color(c)
+
+    def ior(self, props: dict, name: str, default: str) -> float:
+        """An index of refraction: a number, or one of Mitsuba's names (`IOR_NAMES`)."""
+        c = props.pop(name, None)
+        if c is None:
+            return IOR_NAMES[default]
+        text = self.attr(c, "value")
+        if c.tag == "string":
+            if text.lower() not in IOR_NAMES:
+                self.fail(c, f"unknown index of refraction {text!r}; expected a number or one of {', '.join(IOR_NAMES)}")
+            return IOR_NAMES[text.lower()]
+        if c.tag != "float":
+            self.fail(c, f"expected <float name=\"{name}\"> or a named <string>")
+        value = self.scalar({name: c}, name, "float", None)
+        if value <= 0:
+            self.fail(c, f"{name} must be positive, got {value}")
+        return value
 
     def texture(self, node: Node, v_flip: bool) -> str:
         self.kind(node)

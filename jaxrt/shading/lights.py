@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -30,11 +31,14 @@ DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below t
 class AreaLightKind:
     """pack(light) -> (ROW,) float64; emitter(light) -> ("sphere", (4,) center and radius) or
     ("triangles", vertices (V, 3), faces (F, 3)); sample(row, x, u) -> (wi, distance to the light
-    point, factor, valid), where the reflected radiance estimate is ``f cos_i * radiance * factor``."""
+    point, factor, valid), where the reflected radiance estimate is ``f cos_i * radiance * factor``
+    (factor = 1 / the solid-angle pdf); pdf(row, x, y) -> the solid-angle density with which
+    `sample` from `x` picks the direction to the light point `y` (for multiple importance sampling)."""
 
     pack: Callable
     emitter: Callable
     sample: Callable
+    pdf: Callable
 
 
 def _disk_frame(normal):
@@ -97,15 +101,36 @@ def _sample_by_area(warp):
     return sample
 
 
-def _sample_sphere(row, x, u):
-    """Uniform in the cone the sphere subtends (a point inside it gets nothing)."""
+def _pdf_by_area(row, x, y):
+    """Area sampling's solid-angle density: distance^2 / (cos at the light * area)."""
+    n, area = row[9:12], row[12]
+    w = y - x
+    dist2 = jnp.dot(w, w)
+    cos_l = -jnp.dot(n, w) / jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
+    return jnp.where(cos_l > 0, dist2 / jnp.where(cos_l > 0, cos_l * area, 1.0), 0.0)
+
+
+def _cone_one_minus(row, x):
+    """1 - cos of the half angle of the cone the sphere light subtends from `x`, and whether x is outside."""
     p, radius = row[:3], row[13]
     dc = p - x
     d2 = jnp.dot(dc, dc)
     outside = d2 > radius * radius
     sin2 = jnp.where(outside, radius * radius / jnp.where(d2 > 0, d2, 1.0), 1.0)
-    cos_max = safe_sqrt(1.0 - sin2)
-    one_minus = sin2 / (1.0 + cos_max)
+    return sin2 / (1.0 + safe_sqrt(1.0 - sin2)), outside
+
+
+def _pdf_sphere(row, x, y):
+    one_minus, outside = _cone_one_minus(row, x)
+    return jnp.where(outside, 1.0 / (2.0 * jnp.pi * jnp.where(outside, one_minus, 1.0)), 0.0)
+
+
+def _sample_sphere(row, x, u):
+    """Uniform in the cone the sphere subtends (a point inside it gets nothing)."""
+    p, radius = row[:3], row[13]
+    dc = p - x
+    d2 = jnp.dot(dc, dc)
+    one_minus, outside = _cone_one_minus(row, x)
     axis = dc / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
     wi = normalize(to_world(uniform_cone(u, one_minus), axis))
     b = jnp.dot(wi, dc)
@@ -116,9 +141,9 @@ def _sample_sphere(row, x, u):
 
 # name (as in the scene file's light `type`) -> kind; the order is the device's kind index
 AREA_LIGHTS = {
-    "quad": AreaLightKind(_pack_quad, _quad_emitter, _sample_by_area(lambda u: u)),
-    "disk": AreaLightKind(_pack_disk, _disk_emitter, _sample_by_area(concentric_disk)),
-    "sphere": AreaLightKind(_pack_sphere, _sphere_emitter, _sample_sphere),
+    "quad": AreaLightKind(_pack_quad, _quad_emitter, _sample_by_area(lambda u: u), _pdf_by_area),
+    "disk": AreaLightKind(_pack_disk, _disk_emitter, _sample_by_area(concentric_disk), _pdf_by_area),
+    "sphere": AreaLightKind(_pack_sphere, _sphere_emitter, _sample_sphere, _pdf_sphere),
 }
 AREA_LIGHT_KINDS = tuple(AREA_LIGHTS)
 
@@ -137,12 +162,21 @@ def emitter_material_id(n_scene_materials: int, row: int) -> int:
     return n_scene_materials + row
 
 
-def sample_area_light(kinds: tuple, row, kind, x, u):
-    """A direction from `x` towards the area light `row` of kind index `kind`, drawn with `u`;
-    `kinds` are the compiled kinds (only those are traced). See `AreaLightKind.sample`."""
-    results = [AREA_LIGHTS[name].sample(row, x, u) for name in kinds]
+def _by_kind(kinds: tuple, kind, results: list):
+    """The result of the kind with index `kind` among the compiled `kinds`' `results`."""
     out = results[0]
     for name, other in zip(kinds[1:], results[1:]):
         sel = kind == AREA_LIGHT_KINDS.index(name)
-        out = tuple(jnp.where(sel, b, a) for a, b in zip(out, other))
+        out = jax.tree.map(lambda a, b: jnp.where(sel, b, a), out, other)
     return out
+
+
+def sample_area_light(kinds: tuple, row, kind, x, u):
+    """A direction from `x` towards the area light `row` of kind index `kind`, drawn with `u`;
+    `kinds` are the compiled kinds (only those are traced). See `AreaLightKind.sample`."""
+    return _by_kind(kinds, kind, [AREA_LIGHTS[name].sample(row, x, u) for name in kinds])
+
+
+def area_light_pdf(kinds: tuple, row, kind, x, y):
+    """The solid-angle density with which `sample_area_light` from `x` picks the light point `y`."""
+    return _by_kind(kinds, kind, [AREA_LIGHTS[name].pdf(row, x, y) for name in kinds])

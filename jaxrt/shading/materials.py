@@ -1,7 +1,8 @@
 """Materials: what a hit reflects. The lobes direct light evaluates (`reflectance`: Lambert with its
 texture, and the Phong highlight; `brdf_times_cos`), the deterministic children (mirror
 reflection, Fresnel-weighted dielectric reflection and refraction: `specular_children`) and the
-glossy lobe's sampled children (`glossy_child`).
+glossy lobe's sampled children (`glossy_child`); and, for the path integrator, the same lobes
+as one BSDF that is sampled and evaluated (`scatter`, `sample_scatter`, `evaluate_scatter`).
 
 All functions are loop-free and differentiable in the material parameters and directions.
 """
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 
 from jaxrt.arrays import SceneArrays
 from jaxrt.geometry.ray import normalize, reflect, safe_sqrt
-from jaxrt.sampling.warps import sample_phong_direction
+from jaxrt.sampling.warps import phong_lobe_pdf, sample_phong_direction
 from jaxrt.shading.textures import texture_color
 
 
@@ -97,3 +98,70 @@ def specular_children(d, n, entering, mirror, transmission, ior):
     d_reflect = reflect(d, n)
     d_refract = normalize(d / eta + (cos_i / eta - cos_t) * n)
     return d_reflect, w_reflect, d_refract, w_refract
+
+
+class Scatter(NamedTuple):
+    """A hit's lobes as one BSDF for the path integrator: the continuous lobes (Lambert, the Phong
+    highlight, the glossy lobe: ``f cos = glossy * phong pdf`` about the mirror direction, as the
+    cook integrator's glossy rays carry it) and the delta lobes (mirror / Fresnel reflection,
+    refraction), with the probabilities a sample picks each: proportional to its weight (max
+    channel). The continuous density is the mixture's (one-sample MIS over lobes, as pbrt does)."""
+
+    diffuse: jnp.ndarray
+    specular: jnp.ndarray
+    exponent: jnp.ndarray
+    glossy: jnp.ndarray
+    reflect_weight: jnp.ndarray
+    refract_weight: jnp.ndarray
+    refract_direction: jnp.ndarray
+    p_diffuse: jnp.ndarray  # picks a cosine-weighted direction
+    p_lobe: jnp.ndarray  # picks a direction from the Phong lobe (the highlight and the glossy lobe share it)
+    p_reflect: jnp.ndarray
+    p_refract: jnp.ndarray
+
+
+def scatter(scene: SceneArrays, s, d) -> Scatter:
+    """The BSDF of hit `s` (an `integrator.Surface`) for the ray direction `d`; lobes a scene's
+    `Features` lack are zeros (compiled out)."""
+    feats, m = scene.features, scene.materials
+    kd, ks, exponent = reflectance(scene, s.material, s.uv)
+    zero = jnp.zeros(3, jnp.float32)
+    glossy = m.glossy[s.material] if feats.has_glossy else zero
+    w_reflect, w_refract, d_refract = zero, zero, d
+    if feats.has_mirror or feats.has_dielectric:
+        _, w_reflect, d_refract, w_refract = specular_children(
+            d, s.n_shade, s.entering, m.mirror[s.material], m.transmission[s.material], m.ior[s.material])
+        w_refract = jnp.broadcast_to(w_refract, (3,))
+    weights = jnp.stack([jnp.max(kd), jnp.max(ks) + jnp.max(glossy), jnp.max(w_reflect), jnp.max(w_refract)])
+    total = jnp.sum(weights)
+    p = jnp.where(s.hit & (total > 0), weights / jnp.where(total > 0, total, 1.0), 0.0)
+    return Scatter(kd, ks, exponent, glossy, w_reflect, w_refract, d_refract, *p)
+
+
+def evaluate_scatter(b: Scatter, s, wo, wi):
+    """(f cos_i (3,), the density of `sample_scatter` picking `wi` through a continuous lobe) at
+    hit `s` (shading and geometric normals) from `wo`; nothing below the geometric surface."""
+    mirror_dir = 2.0 * jnp.dot(s.n_shade, wo) * s.n_shade - wo
+    lobe_pdf = phong_lobe_pdf(jnp.dot(mirror_dir, wi), b.exponent)
+    above = jnp.dot(wi, s.n_geom) > 0
+    fcos = brdf_times_cos(b.diffuse, b.specular, b.exponent, s.n_shade, wo, wi) + b.glossy * lobe_pdf
+    pdf = b.p_diffuse * jnp.maximum(jnp.dot(s.n_shade, wi), 0.0) / jnp.pi + b.p_lobe * lobe_pdf
+    return jnp.where(above, fcos, 0.0), pdf
+
+
+def sample_scatter(b: Scatter, s, wo, u_lobe, u_direction):
+    """A direction from the BSDF: (wi, weight f cos / pdf (3,), continuous density; 0 for a delta
+    lobe). `u_lobe` picks the lobe, `u_direction` (2,) the direction within it."""
+    mirror_dir = 2.0 * jnp.dot(s.n_shade, wo) * s.n_shade - wo
+    edges = jnp.cumsum(jnp.stack([b.p_diffuse, b.p_lobe, b.p_reflect]))
+    lobe = jnp.sum((u_lobe >= edges).astype(jnp.int32))  # 0 diffuse, 1 Phong lobe, 2 reflect, 3 refract
+    wi = jnp.where(lobe == 0, sample_phong_direction(u_direction, s.n_shade, 1.0),
+                   sample_phong_direction(u_direction, mirror_dir, b.exponent))
+    wi = jnp.where(lobe == 2, mirror_dir, jnp.where(lobe == 3, b.refract_direction, wi))
+    fcos, pdf = evaluate_scatter(b, s, wo, wi)
+    continuous = lobe <= 1
+    p_delta = jnp.where(lobe == 2, b.p_reflect, b.p_refract)
+    delta_weight = jnp.where(lobe == 2, b.reflect_weight, b.refract_weight) / jnp.where(p_delta > 0, p_delta, 1.0)
+    weight = jnp.where(continuous, jnp.where(pdf > 0, fcos / jnp.where(pdf > 0, pdf, 1.0), 0.0),
+                       jnp.where(p_delta > 0, delta_weight, 0.0))
+    return wi, weight, jnp.where(continuous, pdf, 0.0)
