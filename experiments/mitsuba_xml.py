@@ -39,7 +39,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # scene -> (spp of the agreement renders, window of the fraction of |z| > 2, light samples there or
 # None for the file's), as in tests/test_mitsuba_xml.py
 SCENES = {"cornell_box": (2048, (0.03, 0.07), None), "textured_thinlens": (256, (0.045, 0.09), None),
-          "sky": (128, (0.03, 0.07), 8)}
+          "sky": (128, (0.03, 0.07), 8), "cornell_box_path": (512, (0.03, 0.07), None),
+          "glass_and_mirror": (256, (0.03, 0.07), None)}
 
 
 def reference(name):

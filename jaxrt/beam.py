@@ -599,6 +599,9 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
     if scene.features.has_motion:
         raise JaxrtError("beam tracing renders static scenes: this scene has moving primitives "
                          "(motion blur needs time samples; render with rays instead)")
+    if options.integrator != "cook":
+        raise JaxrtError("beam tracing shades what it sees with the cook integrator's ray trees: "
+                         f"RenderOptions.integrator must be 'cook', got {options.integrator!r}")
     if options.filter != "box":
         raise JaxrtError(f"beam tracing integrates the pixel's box: RenderOptions.filter must be 'box', got {options.filter!r}")
     if not scene.features.has_spheres:

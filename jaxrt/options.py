@@ -65,6 +65,13 @@ def _check_fields(obj) -> None:
 class RenderOptions:
     """How a pixel is computed (static: change one, and the program recompiles).
 
+    * integrator: "cook" (the default) is distributed ray tracing (`jaxrt.integrator`): direct
+      light at every hit, mirror, glass and glossy rays followed, no diffuse interreflection;
+      `min_throughput` and `glossy_samples` are its. "path" is path tracing (`jaxrt.path`): one
+      path per sample through every lobe, light samples and BSDF samples combined
+      (`direct_sampling`), Russian roulette from `rr_depth` on; max_depth 1 is direct light with
+      MIS (Mitsuba's `direct`). Both read `max_depth` as surface interactions per path.
+
     * replicates: the stratified and sobol samplers can split a pixel's spp samples into this many
       independently randomized point sets (the largest divisor of spp not above it), so that the
       variance of the pixel's mean is estimated honestly from the spread of their means
@@ -98,14 +105,14 @@ class RenderOptions:
                                    "still by light samples)", choices=DIRECT_SAMPLING)
     rr_depth: int = setting(5, "path: Russian roulette from this surface interaction on (survival probability "
                             "min(max throughput, 0.95), as Mitsuba 3)", minimum=1)
-    min_throughput: float = setting(1e-3, "adaptive depth control: a child ray is traced only if its throughput "
+    min_throughput: float = setting(1e-3, "cook: adaptive depth control: a child ray is traced only if its throughput "
                                     "(max channel) exceeds this", minimum=0.0)
     tile_size: int = setting(16, "tile edge in pixels (ray coherence; the image does not depend on it)", minimum=1)
     batch: int = setting(256, "pixels per call of the compiled program (a multiple of 64)", minimum=64, flag=False)
     sampler: str = setting("sobol", "sample generator", choices=SAMPLER_NAMES)
     filter: str = setting("box", "pixel reconstruction filter", choices=FILTERS)
     light_samples: int = setting(1, "shadow rays per area light per shading point (soft shadows)", minimum=1, maximum=1024)
-    glossy_samples: int = setting(1, "rays drawn from the glossy lobe per glossy hit (each carries 1/N)", minimum=1, maximum=64)
+    glossy_samples: int = setting(1, "cook: rays drawn from the glossy lobe per glossy hit (each carries 1/N)", minimum=1, maximum=64)
     reverse_mode: bool = setting(False, "the ray tree as a fixed-trip loop, for jax.grad", flag=False)
     schedule: str = setting("auto", "how a call's rays are scheduled: wavefront (all rays through one queue, "
                             "jaxrt.wavefront), per_sample (each sample's ray tree on its own stack, pixels in lockstep), "

@@ -174,6 +174,14 @@ SLOW = {
         "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[sky-128-beyond22-8]",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box_path-512-beyond23-None]",
+        "test_glass_and_a_mirror_under_path_render_as_mitsuba_does_pixel_by_pixel",
+        "test_glass_and_a_mirror_under_path_match_mitsubas_image_mean_to_its_standard_error",
+    ],
+    "test_path.py": [
+        "test_reverse_and_forward_mode_match_each_other_and_central_differences",
+        "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[small light, diffuse]",
+        "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[big light, sharp highlight]",
     ],
     "test_instancing.py": [
         "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",

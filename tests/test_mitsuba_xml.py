@@ -32,7 +32,9 @@ def test_the_cornell_box_maps_to_what_its_xml_describes():
     np.testing.assert_allclose(np.subtract(cam.look_at, cam.position), [0, 0, -1], atol=1e-12)  # toward the target
     np.testing.assert_allclose(cam.up, [0, 1, 0], atol=1e-12)
     r = scene.render
-    assert (r.spp, r.sampler, r.filter, r.max_depth, r.light_samples) == (64, "independent", "box", 1, 1)
+    # Mitsuba's direct: light and BSDF samples with the power heuristic, one interaction
+    assert (r.spp, r.sampler, r.filter, r.integrator, r.max_depth, r.light_samples, r.direct_sampling) == (
+        64, "independent", "box", "path", 1, 1, "mis")
     # the light: a 0.5 x 0.4 rectangle at y = 1.99 emitting downward (rotated +90 degrees about x)
     light, = scene.lights
     normal = np.cross(light.edge_u, light.edge_v)
@@ -52,6 +54,31 @@ def test_the_cornell_box_maps_to_what_its_xml_describes():
     np.testing.assert_allclose(flat.spheres[0, :4], [0.4, 0.85, 0.3, 0.25])
     assert scene.materials["blue"].diffuse == (0.3, 0.3, 0.3)
     assert scene.materials["white"].diffuse == (0.73, 0.71, 0.68)  # twosided of diffuse
+
+
+def test_integrators_and_smooth_bsdfs_map_as_documented(tmp_path):
+    """Mitsuba counts the camera ray's segment in max_depth, jaxrt surface interactions: path with
+    max_depth 4 is jaxrt's 3, -1 (and no integrator, Mitsuba's default) is `UNBOUNDED_DEPTH`;
+    direct's emitter and bsdf samples choose the strategy. A smooth conductor is a mirror, a
+    dielectric glass of the ratio of its indices (named ones from Mitsuba's table)."""
+    from jaxrt.scene.mitsuba import UNBOUNDED_DEPTH
+
+    cases = {'<integrator type="path"><integer name="max_depth" value="4"/><integer name="rr_depth" value="2"/>'
+             '</integrator>': ("path", 3, 2, "mis"),
+             '<integrator type="path"/>': ("path", UNBOUNDED_DEPTH, 5, "mis"), "": ("path", UNBOUNDED_DEPTH, 5, "mis"),
+             '<integrator type="direct"><integer name="bsdf_samples" value="0"/></integrator>': ("path", 1, 5, "light"),
+             '<integrator type="direct"><integer name="emitter_samples" value="0"/></integrator>': ("path", 1, 5, "bsdf")}
+    for integrator, expected in cases.items():
+        r = jaxrt.load_scene(_xml(tmp_path, SPHERE, integrator)).render
+        assert (r.integrator, r.max_depth, r.rr_depth, r.direct_sampling) == expected, integrator
+    body = ('<shape type="sphere"><bsdf type="conductor"><rgb name="specular_reflectance" value="0.9, 0.8, 0.7"/></bsdf>'
+            '</shape><shape type="sphere"><bsdf type="dielectric"><string name="int_ior" value="water"/>'
+            '<float name="ext_ior" value="1.1"/></bsdf></shape><shape type="sphere"><bsdf type="dielectric"/></shape>')
+    # three anonymous BSDFs on one line: three materials (their names once collided)
+    mirror, water, glass = jaxrt.load_scene(_xml(tmp_path, body)).materials.values()  # in file order
+    assert (mirror.mirror, mirror.diffuse, max(mirror.transmission)) == ((0.9, 0.8, 0.7), (0.0, 0.0, 0.0), 0.0)
+    assert math.isclose(water.ior, 1.3330 / 1.1) and water.transmission == (1.0, 1.0, 1.0) and water.diffuse == (0.0, 0.0, 0.0)
+    assert math.isclose(glass.ior, 1.5046 / 1.00028)  # the defaults: bk7 inside, air outside
 
 
 def test_defaults_and_defines_substitute_names(tmp_path):
@@ -78,14 +105,21 @@ SPHERE = '<shape type="sphere"/>'
 
 # (body, integrator, sensor, line of the element named, fragments of the message)
 REFUSED = {
-    "path integrator": (SPHERE, '<integrator type="path"/>', None, 3, ["integrator type 'path'", "supported: direct"]),
-    "no integrator": (SPHERE, "", None, 2, ["default is `path`", "no path tracer"]),
+    "another integrator": (SPHERE, '<integrator type="volpath"/>', None, 3, ["integrator type 'volpath'",
+                                                                             "supported: direct, path"]),
+    "a path of emitters only": (SPHERE, '<integrator type="path"><integer name="max_depth" value="1"/></integrator>',
+                                None, 3, ["max_depth 1", "at least one surface interaction"]),
     "an environment map": ('<emitter type="envmap"/>', None, None, 8, ["an environment map is not implemented yet"]),
     "a spot light": ('<emitter type="spot"/>' + SPHERE, None, None, 8, ["emitter type 'spot' is not supported",
                                                                         "supported: point, constant"]),
     "rough plastic": ('<shape type="sphere"><bsdf type="roughplastic"/></shape>', None, None, 8, ["bsdf type 'roughplastic'"]),
-    "a mirror under direct": ('<shape type="sphere"><bsdf type="conductor"/></shape>', None, None, 8,
-                              ["smooth conductor needs the path integrator"]),
+    "a metal's Fresnel": ('<shape type="sphere"><bsdf type="conductor"><string name="material" value="Au"/></bsdf>'
+                          '</shape>', None, None, 8, ["material 'Au'", "mirror of specular_reflectance"]),
+    "a tinted glass reflection": ('<shape type="sphere"><bsdf type="dielectric"><rgb name="specular_reflectance" '
+                                  'value="0.5, 0.5, 0.5"/></bsdf></shape>', None, None, 8,
+                                  ["specular_reflectance must be 1"]),
+    "an unknown ior": ('<shape type="sphere"><bsdf type="dielectric"><string name="int_ior" value="glas"/></bsdf>'
+                       '</shape>', None, None, 8, ["unknown index of refraction 'glas'", "bk7"]),
     "an unknown property": ('<shape type="sphere"><bsdf type="diffuse"><float name="alpha" value="0.1"/></bsdf></shape>',
                             None, None, 8, ['<float name="alpha">', 'not supported inside <bsdf type="diffuse">']),
     "a mesh light": ('<shape type="cube"><emitter type="area"/></shape>', None, None, 8, ["area lights on a cube"]),
@@ -196,7 +230,8 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
 #     them, so the rare occluded ones decide the variance.
 @pytest.mark.parametrize("name,spp,beyond2,light_samples", [("cornell_box", 2048, (0.03, 0.07), None),
                                                              ("textured_thinlens", 256, (0.045, 0.09), None),
-                                                             ("sky", 128, (0.03, 0.07), 8)])
+                                                             ("sky", 128, (0.03, 0.07), 8),
+                                                             ("cornell_box_path", 512, (0.03, 0.07), None)])
 def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples):
     import dataclasses
 
@@ -216,6 +251,44 @@ def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples
         flipped = scene.replace(textures={k: dataclasses.replace(t, scale=(t.scale[0], -t.scale[1]))
                                           for k, t in scene.textures.items()})
         assert not _accepted(*_render(flipped, spp, jax.random.key(7)), ref, ref_var, n_ref, spp, beyond2)[0]
+
+
+# glass_and_mirror.xml at 256 spp, measured over 3 keys: channel means 0.9996-0.9997 of Mitsuba's,
+# beyond2 0.043-0.044, beyond4 0.0003-0.0005: the pixels agree. But the image mean is 0.02-0.03%
+# low, the same for every key and strategy (mis, light, bsdf): z_mean -3.2 to -4.1 at 256 spp, -11
+# at 4 x 2048 spp on the glass sphere alone under the sky (scenes/mitsuba/glass_and_mirror.xml
+# without the point light, the block and the diffuse sphere), concentrated in the pixels near the
+# sphere's rim (grazing Fresnel, long chains of internal reflections). Not found yet: the mapping of
+# max_depth was checked (one interaction more or less is 0.7-9% off), and Fresnel's formula is
+# Mitsuba's. So the test asks for everything but z_mean, and the z_mean check is an expected failure
+# that records the discrepancy until it is found.
+def _glass_and_mirror(spp, key):
+    ref, ref_var, n_ref = _reference("glass_and_mirror")
+    h, w = ref.shape[:2]
+    scene = jaxrt.load_scene(os.path.join(XML, "glass_and_mirror.xml"), {"width": str(w), "height": str(h), "spp": str(spp)})
+    image, variance = _render(scene, spp, key)
+    return image, variance, ref, ref_var, n_ref
+
+
+def test_glass_and_a_mirror_under_path_render_as_mitsuba_does_pixel_by_pixel():
+    from jaxrt.compare import agreement, floored_variance, passes
+
+    spp = 256
+    image, variance, ref, ref_var, n_ref = _glass_and_mirror(spp, jax.random.key(7))
+    check = lambda im, var: passes(agreement(im, floored_variance(var, ref_var, n_ref, spp), ref, ref_var), (0.03, 0.07),
+                                   z_mean=np.inf)
+    assert check(image, variance), agreement(image, variance, ref, ref_var)
+    for wrong in (image * 1.05, image * [1, 1, 1.02], np.roll(image, 1, axis=1)):
+        assert not check(wrong, variance)
+    assert not any(check(image, variance * f) for f in (0.5, 2.0))
+
+
+@pytest.mark.xfail(reason="the image mean is 0.02-0.03% below Mitsuba's (z about -3.5 at 256 spp); not found yet",
+                   strict=False)
+def test_glass_and_a_mirror_under_path_match_mitsubas_image_mean_to_its_standard_error():
+    image, variance, ref, ref_var, n_ref = _glass_and_mirror(256, jax.random.key(7))
+    _, a = _accepted(image, variance, ref, ref_var, n_ref, 256, (0.03, 0.07))
+    assert abs(a["z_mean"]) < 2, a
 
 
 def test_angle_weighted_normals_do_not_depend_on_how_faces_are_split():

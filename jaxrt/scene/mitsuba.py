@@ -426,7 +426,7 @@ class _Reader:
         key = (id(node), v_flip)
         if key in self.material_of:
             return self.material_of[key]
-        name = node.attrs.get("id", f"bsdf_line{node.line}") + ("_vflip" if v_flip else "")
+        name = _unused(self.materials, node.attrs.get("id", f"bsdf_line{node.line}") + ("_vflip" if v_flip else ""))
         self.materials[name] = self.bsdf(node, v_flip)
         self.material_of[key] = name
         return name
@@ -500,7 +500,7 @@ class _Reader:
             if value != allowed:
                 self.fail(node, f"{name} {value!r}: jaxrt's image textures are {allowed}")
         self.done(node, p)
-        name = node.attrs.get("id", f"texture_line{node.line}") + ("_vflip" if v_flip else "")
+        name = _unused(self.textures, node.attrs.get("id", f"texture_line{node.line}") + ("_vflip" if v_flip else ""))
         # Mitsuba looks up row 0 of a bitmap at v = 0 of its shape's uv; jaxrt at v = 1 (scale -1 flips v)
         self.textures[name] = {"type": "image", "file": path, "scale": (1.0, -1.0 if v_flip else 1.0)}
         return name
@@ -521,7 +521,7 @@ class _Reader:
             # Mitsuba flips an OBJ's v by default (flip_tex_coords) and a PLY's never
             flip_tex = self.scalar(p, "flip_tex_coords", "boolean", True) if kind == "obj" else False
             self.done(node, p)
-            name = f"mesh_line{node.line}"
+            name = _unused(self.meshes, f"mesh_line{node.line}")
             self.meshes[name] = {"file": path, "smooth": not face_normals, "normals": "angle"}  # Mitsuba's weighting
             self.shapes.append({"type": "mesh", "mesh": name, "material": self.material(bsdf, v_flip=not flip_tex),
                                 "transform": _matrix_step(m)})
@@ -546,7 +546,7 @@ class _Reader:
             return
         self.done(node, p)
         vertices, faces = _cube() if kind == "cube" else _disk()
-        name = f"{kind}_line{node.line}"
+        name = _unused(self.meshes, f"{kind}_line{node.line}")
         self.meshes[name] = {"vertices": vertices, "faces": faces, "smooth": False}
         self.shapes.append({"type": "mesh", "mesh": name, "material": self.material(bsdf, v_flip=False),
                             "transform": _matrix_step(m)})
@@ -606,6 +606,14 @@ class _Reader:
         self.done(node, p)
         self.lights.append({"type": "point", "position": tuple(position),
                             "intensity": (1.0, 1.0, 1.0) if c is None else self.color(c)})
+
+
+def _unused(table: dict, name: str) -> str:
+    """`name`, or with a suffix where another element of the same line took it."""
+    found, k = name, 2
+    while found in table:
+        found, k = f"{name}_{k}", k + 1
+    return found
 
 
 def _textured(bsdf: Node, reader: _Reader) -> bool:
