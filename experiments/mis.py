@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 import os
 import sys
-import time
 
 import numpy as np
 

@@ -32,6 +32,7 @@ class Features:
     has_glossy: bool = False
     has_motion: bool = False
     has_environment: bool = False
+    has_environment_map: bool = False  # the environment light is a map (`shading.environment`), not uniform
     area_light_kinds: tuple = ()  # which of `shading.lights.AREA_LIGHT_KINDS` the scene has
     texture_kinds: tuple = ()  # which of `shading.textures.TEXTURE_KINDS` its materials use
 
@@ -92,5 +93,6 @@ class SceneArrays(eqx.Module):
     texture_rows: jax.Array = None  # (X, textures.ROW)
     images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
     image_size: jax.Array = None  # (I, 2) rows, columns of each
-    environment: jax.Array = None  # (3,) the environment light's radiance (zeros without one)
+    environment: jax.Array = None  # (3,) the uniform environment light's radiance (zeros without one, or with a map)
+    environment_map: object = None  # `shading.environment.EnvironmentMap` (None without a map)
     features: Features = eqx.field(static=True, default=None)

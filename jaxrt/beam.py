@@ -599,6 +599,8 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
     if scene.features.has_motion:
         raise JaxrtError("beam tracing renders static scenes: this scene has moving primitives "
                          "(motion blur needs time samples; render with rays instead)")
+    if scene.features.has_environment_map:
+        raise JaxrtError("beam tracing shows missed pixels the background: an environment map is not supported with beams")
     if options.integrator != "cook":
         raise JaxrtError("beam tracing shades what it sees with the cook integrator's ray trees: "
                          f"RenderOptions.integrator must be 'cook', got {options.integrator!r}")

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrt.geometry.ray import offset_origin, safe_sqrt
+from jaxrt.shading import environment
 from jaxrt.shading.lights import sample_area_light
 from jaxrt.shading.materials import brdf_times_cos, glossy_child, reflectance, specular_children
 from jaxrt.options import RenderOptions
@@ -173,27 +174,35 @@ def area_light_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Nod
 def environment_query(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, options: RenderOptions, j,
                       lobe: Lobe | None = None) -> ShadowQuery:
     """Sample `j` of `options.light_samples` of the environment light reflected at hit `s` towards
-    `wo`: a direction drawn cosine-weighted about the shading normal (pdf cos / pi, so a Lambertian
-    sample carries exactly albedo * radiance), and its shadow ray to infinity."""
+    `wo`, and its shadow ray to infinity: a uniform sky's direction drawn cosine-weighted about the
+    shading normal (pdf cos / pi, so a Lambertian sample carries exactly albedo * radiance), a
+    map's by its luminance (`shading.environment.sample`)."""
     combined = lobe is not None
     lobe = cook_lobe(scene, s, wo) if lobe is None else lobe
     n_samples = options.light_samples
     u = sample_2d_seeded(options.sampler, ctx.seed, node.point * n_samples + j, node.count * n_samples,
                          combine(node.dim, _ENVIRONMENT))
-    wi = sample_phong_direction(u, s.n_shade, 1.0)
-    cos_t = jnp.dot(s.n_shade, wi)
+    if scene.features.has_environment_map:
+        wi, density = environment.sample(scene.environment_map, u)
+        factor = jnp.where(density > 0, 1.0 / jnp.where(density > 0, density, 1.0), 0.0)
+        sky, above = environment.radiance(scene.environment_map, wi), density > 0
+    else:
+        wi = sample_phong_direction(u, s.n_shade, 1.0)
+        cos_t = jnp.dot(s.n_shade, wi)
+        factor, sky, above = jnp.pi / jnp.where(cos_t > 0, cos_t, 1.0), scene.environment, cos_t > 0
     fcos, bsdf_pdf = lobe.evaluate(wi)
-    lit = lobe.reflects & (cos_t > 0) & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
-    factor = jnp.pi / jnp.where(cos_t > 0, cos_t, 1.0)
-    value = fcos * factor * scene.environment
+    lit = lobe.reflects & above & (jnp.dot(s.n_geom, wi) > 0) & (jnp.max(fcos) > 0)
+    value = fcos * factor * sky
     if combined:
         value = value * light_sample_weight(factor, n_samples, bsdf_pdf)
     origin = offset_origin(s.p, s.n_geom, wi, s.extent)
     return ShadowQuery(value, lit, origin, wi, jnp.where(lit, jnp.inf, -1.0))
 
 
-def environment_pdf(s_n_shade, wi):
+def environment_pdf(scene: SceneArrays, s_n_shade, wi):
     """The density with which `environment_query` at a hit of shading normal `s_n_shade` draws `wi`."""
+    if scene.features.has_environment_map:
+        return environment.pdf(scene.environment_map, wi)
     return jnp.maximum(jnp.dot(s_n_shade, wi), 0.0) / jnp.pi
 
 
@@ -268,9 +277,12 @@ def direct_light(scene: SceneArrays, s: Surface, wo, ctx: Context, node: Node, o
     return total
 
 
-def emitted(scene: SceneArrays, s: Surface):
-    """What the ray sees without any light sample: the background on a miss, an emitter's front."""
+def emitted(scene: SceneArrays, s: Surface, d):
+    """What the ray of direction `d` sees without any light sample: the background (and the
+    environment) on a miss, an emitter's front."""
     radiance = jnp.where(s.hit, 0.0, scene.background)
+    if scene.features.has_environment_map:
+        radiance = radiance + jnp.where(s.hit, 0.0, environment.radiance(scene.environment_map, d))
     if scene.features.has_emission:
         radiance = radiance + jnp.where(s.hit & s.entering, scene.materials.emission[s.material], 0.0)
     return radiance
@@ -285,7 +297,7 @@ def shade(scene: SceneArrays, o, d, ctx: Context, node: Node, options: RenderOpt
     else:
         t_search = jnp.float32(0.0)
     s = evaluate_hit(scene, o, d, prim, t_search, ctx.time)
-    radiance = emitted(scene, s)
+    radiance = emitted(scene, s, d)
     if scene.features.has_lights:
         radiance = radiance + direct_light(scene, s, -d, ctx, node, options)
     return radiance, s

@@ -122,7 +122,7 @@ def _interaction(scene: SceneArrays, ctx: Context, point, count, p: _Paths, vali
     hit = scene.accel.closest_hit_batch(p.origin, p.direction, jnp.where(valid, jnp.inf, -1.0), ctx.time)
     s = jax.vmap(lambda o, d, prim, t, tm: evaluate_hit(scene, o, d, prim, t, tm))(
         p.origin, p.direction, hit.prim, hit.t, ctx.time)
-    value = jax.vmap(lambda s_: emitted(scene, s_))(s) * _emitter_weight(scene, s, p, options)[:, None]
+    value = jax.vmap(lambda s_, d: emitted(scene, s_, d))(s, p.direction) * _emitter_weight(scene, s, p, options)[:, None]
     goes_on = valid & s.hit & (p.depth < options.max_depth)
     s = s._replace(hit=goes_on)  # no light samples and no lobes where the path ends here
     node = Node(p.depth.astype(jnp.uint32), point, count, p.dim)
@@ -143,7 +143,7 @@ def _interaction(scene: SceneArrays, ctx: Context, point, count, p: _Paths, vali
     throughput = jnp.where(roulette[:, None], throughput / jnp.where(survival > 0, survival, 1.0)[:, None], throughput)
     goes_on = goes_on & (~roulette | (u[:, 1] < survival)) & (jnp.max(throughput, axis=-1) > 0)
     next_dim = jax.vmap(combine)(p.dim, jnp.full_like(p.dim, _NEXT))
-    env_pdf = jax.vmap(environment_pdf)(s.n_shade, wi) if feats.has_environment else p.prev_env_pdf
+    env_pdf = jax.vmap(lambda n, w: environment_pdf(scene, n, w))(s.n_shade, wi) if feats.has_environment else p.prev_env_pdf
     origin = jax.vmap(offset_origin)(s.p, s.n_geom, wi, s.extent)
     added = jnp.where(valid[:, None], p.throughput * value, 0.0)
     return added, _Paths(origin, wi, throughput, next_dim, p.depth + 1, s.p, pdf, env_pdf, p.sample), goes_on

@@ -131,7 +131,7 @@ def _wave(scene: SceneArrays, ctx: Context, options: RenderOptions, q: _Queue, w
     node = Node(*(nodes[:, k] for k in range(4)))
     hit = scene.accel.closest_hit_batch(o, d, jnp.where(valid, jnp.inf, -1.0), sample_ctx.time)
     s = jax.vmap(lambda o_, d_, p, t, tm: evaluate_hit(scene, o_, d_, p, t, tm))(o, d, hit.prim, hit.t, sample_ctx.time)
-    value = jax.vmap(lambda s_: emitted(scene, s_))(s)
+    value = jax.vmap(lambda s_, d_: emitted(scene, s_, d_))(s, d)
     if scene.features.has_lights:
         value = value + direct_batch(scene, s, -d, sample_ctx, node, options)
     radiance = q.radiance.at[jnp.where(valid, sample, n_samples)].add(thr * value)

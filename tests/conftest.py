@@ -180,6 +180,7 @@ SLOW = {
     ],
     "test_path.py": [
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
+        "test_the_image_does_not_depend_on_tiles_batches_or_calls",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[small light, diffuse]",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[big light, sharp highlight]",
     ],

@@ -28,7 +28,8 @@ def _inside_a_box(emission=(1.0, 1.0, 1.0), albedo=tuple(ALBEDO), side=16, light
                        shapes=(jaxrt.MeshInstance(mesh="box", material="wall"),), lights=lights)
 
 
-def _render(scene, key=jax.random.key(3), **options):
+def _render(scene, key=None, **options):
+    key = jax.random.key(3) if key is None else key
     c = jaxrt.compile_scene(scene)
     o = jaxrt.RenderOptions(**{"integrator": "path", "sampler": "independent", "batch": 64, **options})
     return jaxrt.render_tiles(c.arrays, c.camera, key, o)
@@ -64,7 +65,7 @@ def test_a_furnace_with_roulette_converges_to_the_series():
     assert np.all(stderr > 1e-3 * expected)  # paths do end early: roulette is on
 
 
-LIGHT = dict(corner=(-0.25, 1.5, -0.2), edge_u=(0.5, 0.0, 0.0), edge_v=(0.0, 0.0, 0.4))
+LIGHT = {"corner": (-0.25, 1.5, -0.2), "edge_u": (0.5, 0.0, 0.0), "edge_v": (0.0, 0.0, 0.4)}
 
 
 def _floor_under_a_light(material, light):
@@ -148,12 +149,14 @@ def test_reverse_and_forward_mode_match_each_other_and_central_differences():
     plain = dataclasses.replace(options, reverse_mode=False)
     grad = jax.jit(jax.grad(lambda xs: loss(xs, options)))(x0)
     value = jax.jit(lambda xs: loss(xs, plain))
+    tangent = jax.jit(lambda xs, ts: jax.jvp(lambda x: loss(x, plain), (xs,), (ts,))[1])
+    h = 1e-2
+    moved = lambda t, s: tuple(x + s * u for x, u in zip(x0, t))
     for i, g in enumerate(grad):
         for k in range(3):
             t = tuple(jnp.zeros_like(x).at[k].set(1.0) if j == i else jnp.zeros_like(x) for j, x in enumerate(x0))
-            forward = float(jax.jit(lambda xs, ts: jax.jvp(lambda x: loss(x, plain), (xs,), (ts,))[1])(x0, t))
-            h = 1e-2
-            fd = (float(value(tuple(x + h * u for x, u in zip(x0, t)))) - float(value(tuple(x - h * u for x, u in zip(x0, t))))) / (2 * h)
+            forward = float(tangent(x0, t))
+            fd = (float(value(moved(t, h))) - float(value(moved(t, -h)))) / (2 * h)
             assert abs(forward) > 0 and abs(float(g[k]) - forward) <= 1e-5 * abs(forward), (i, k, g, forward)
             assert abs(forward - fd) <= 2e-3 * abs(fd), (i, k, forward, fd)
 

@@ -58,3 +58,22 @@ def similarity_scale(m: np.ndarray, tol: float = 1e-6) -> float | None:
     if s2 <= 0 or not np.allclose(g, s2 * np.eye(3), rtol=tol, atol=tol * s2):
         return None
     return float(np.sqrt(s2))
+
+
+def step_matrix(step: dict) -> np.ndarray:
+    """The 4x4 matrix of one validated transform step (`scene.description.transform_list`)."""
+    (kind, value), = step.items()
+    if kind == "translate":
+        return translate(value)
+    if kind == "scale":
+        return scale(value)
+    if kind == "rotate":
+        return rotate(value["axis"], value["degrees"])
+    m = np.eye(4)
+    m[:3, :] = np.asarray(value, np.float64)
+    return m
+
+
+def local_matrix(steps) -> np.ndarray:
+    """The matrix of a list of validated transform steps, applied in order."""
+    return compose([step_matrix(s) for s in steps])

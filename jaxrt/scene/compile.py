@@ -25,7 +25,9 @@ from jaxrt.errors import JaxrtError, SceneError
 from jaxrt.options import accel_spec
 from jaxrt.scene.description import EnvironmentLight, PointLight, Scene, area_lights, check_accel_params
 from jaxrt.scene.flatten import FlatScene, flatten
+from jaxrt.geometry.transform import local_matrix
 from jaxrt.io.image import read_linear_image
+from jaxrt.shading import environment
 from jaxrt.shading.lights import AREA_LIGHT_KINDS, ROW as LIGHT_ROW, area_light_rows
 from jaxrt.shading.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
 
@@ -120,8 +122,13 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     tex_index = np.array([tex_names.index(m.texture) if m.texture is not None else -1 for m in mats], np.int32)
     materials = Materials(**{f: arr(f, width) for f, width in MATERIAL_FIELDS.items()}, texture=jnp.asarray(tex_index))
     point_lights = [l for l in scene.lights if isinstance(l, PointLight)]
-    skies = [l.radiance for l in scene.lights if isinstance(l, EnvironmentLight)]
-    sky = np.asarray(skies[0] if skies else (0.0, 0.0, 0.0), np.float32)
+    skies = [l for l in scene.lights if isinstance(l, EnvironmentLight)]
+    sky_map = None
+    if skies and skies[0].file is not None:
+        where = f"{scene.source}: lights[{scene.lights.index(skies[0])}].file"
+        sky_map = environment.build(read_linear_image(skies[0].file, where), skies[0].radiance,
+                                    local_matrix(skies[0].transform)[:3, :3])
+    sky = np.asarray(skies[0].radiance if skies and sky_map is None else (0.0, 0.0, 0.0), np.float32)
     area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
     used = (set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
             | {i.material for i in flat.instances})
@@ -133,6 +140,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         **{flag: any(np.max(getattr(m, f)) > 0 for m in used_mats) for f, flag in MATERIAL_FEATURE.items()},
         has_motion=moving,
         has_environment=bool(skies),
+        has_environment_map=sky_map is not None,
         area_light_kinds=tuple(k for i, k in enumerate(AREA_LIGHT_KINDS) if i in set(area_kinds.tolist())),
         texture_kinds=tuple(k for k in TEXTURE_KINDS if any(m.texture is not None and scene.textures[m.texture].type == k
                                                             for m in used_mats)),
@@ -161,6 +169,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         images=jnp.asarray(images),
         image_size=jnp.asarray(image_size),
         environment=jnp.asarray(sky),
+        environment_map=sky_map,
         features=features,
     )
     return CompiledScene(arrays, make_camera(scene, width, height), scene, time.perf_counter() - start, name,

@@ -12,7 +12,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
 
+import numpy as np
+
 from jaxrt.errors import SceneError
+from jaxrt.geometry import transform as tf
 from jaxrt.accel import accel_parameters
 from jaxrt.options import BVH_SPLITS, RENDER_TABLE, checker, implied_accel, table_setting
 from jaxrt.geometry.volumes import VOLUME_KINDS
@@ -273,12 +276,24 @@ class SphereLight(_Validated):
 @dataclass(frozen=True)
 class EnvironmentLight(_Validated):
     """Light from every direction at infinity: `radiance` (W/(sr m^2) per channel), uniform over the
-    sphere. It lights the scene (sampled over each shading point's hemisphere, cosine-weighted,
-    `light_samples` shadow rays to infinity) and is what missed rays see. At most one per scene, and
-    the scene's `background` (which lights nothing) must then be black."""
+    sphere, or an equirectangular map (`file`: EXR linear, PNG / JPEG decoded from sRGB; relative
+    to the scene file) times `radiance`, its frame turned by `transform` (rotations only; y is the
+    map's up, as in Mitsuba 3: `jaxrt.shading.environment`). It lights the scene (`light_samples`
+    shadow rays to infinity per shading point: a uniform sky cosine-weighted over the hemisphere,
+    a map by its luminance) and is what missed rays see. At most one per scene, and the scene's
+    `background` (which lights nothing) must then be black."""
 
     radiance: tuple = (1.0, 1.0, 1.0)
-    _SPEC: ClassVar = dict(radiance=v.color)
+    file: str | None = None
+    transform: tuple = ()
+    _SPEC: ClassVar = dict(radiance=v.color, file=v.optional(v.string), transform=lambda x, w: transform_list(x, w))
+
+    def _check(self, where):
+        if self.transform and self.file is None:
+            raise SceneError(f"{where}.transform", "only an environment map (with `file`) can be turned")
+        lin = tf.local_matrix(self.transform)[:3, :3]
+        if not (np.allclose(lin.T @ lin, np.eye(3), atol=1e-6) and np.linalg.det(lin) > 0):
+            raise SceneError(f"{where}.transform", "must be rotations only (no scale, mirror or shear)")
 
 
 LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight,

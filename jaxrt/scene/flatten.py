@@ -14,6 +14,7 @@ import numpy as np
 
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
+from jaxrt.geometry.transform import local_matrix
 from jaxrt.io.mesh import face_normals, load_mesh, load_mesh_uvs, vertex_normals
 from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, Sphere, area_lights
 from jaxrt.accel.instances import Instance, Mesh
@@ -48,23 +49,6 @@ class FlatScene:
     def instanced_triangles(self) -> int:
         """Triangles of the shared instances, as many as flattening them would make."""
         return sum(len(self.instance_meshes[i.mesh].triangles) for i in self.instances)
-
-
-def step_matrix(step: dict) -> np.ndarray:
-    (kind, value), = step.items()
-    if kind == "translate":
-        return tf.translate(value)
-    if kind == "scale":
-        return tf.scale(value)
-    if kind == "rotate":
-        return tf.rotate(value["axis"], value["degrees"])
-    m = np.eye(4)
-    m[:3, :] = np.asarray(value, np.float64)
-    return m
-
-
-def local_matrix(steps) -> np.ndarray:
-    return tf.compose([step_matrix(s) for s in steps])
 
 
 # instancing "auto" shares a scene's mesh placements when flattening them would make more than

@@ -83,22 +83,24 @@ def scene_from_dict(data: dict, source: str) -> Scene:
         raise SceneError(f"{source}: {unknown[0]}", f"unknown key; expected one of {', '.join(TOP_LEVEL_KEYS)}")
     base = os.path.dirname(os.path.abspath(source))
 
+    def with_file(m, where: str, what: str):
+        """Entry `m` with its `file` made relative to the scene file's folder, and checked to exist."""
+        if isinstance(m, dict) and isinstance(m.get("file"), str):
+            m = dict(m, file=os.path.normpath(os.path.join(base, os.path.expanduser(m["file"]))))
+            if not os.path.isfile(m["file"]):
+                raise SceneError(f"{source}: {where}.file", f"{what} file not found: {m['file']}")
+        return m
+
     def with_files(table: str, what: str):
-        """Table entries with `file` made relative to the scene file's folder, and checked to exist."""
         entries = data.get(table, {})
         if not isinstance(entries, dict):
             return entries
-        resolved = {}
-        for name, m in entries.items():
-            if isinstance(m, dict) and isinstance(m.get("file"), str):
-                m = dict(m, file=os.path.normpath(os.path.join(base, os.path.expanduser(m["file"]))))
-                if not os.path.isfile(m["file"]):
-                    raise SceneError(f"{source}: {table}.{name}.file", f"{what} file not found: {m['file']}")
-            resolved[name] = m
-        return resolved
+        return {name: with_file(m, f"{table}.{name}", what) for name, m in entries.items()}
 
     meshes = with_files("meshes", "mesh")
     kwargs = {k: data[k] for k in TOP_LEVEL_KEYS if k in data and k != "meshes"}
     if "textures" in data:
         kwargs["textures"] = with_files("textures", "texture")
+    if isinstance(data.get("lights"), list):
+        kwargs["lights"] = [with_file(m, f"lights[{i}]", "environment map") for i, m in enumerate(data["lights"])]
     return Scene(meshes=meshes, source=source, **kwargs)

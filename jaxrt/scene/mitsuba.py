@@ -589,12 +589,21 @@ class _Reader:
 
     def emitter(self, node: Node):
         kind = self.attr(node, "type")
-        if kind == "envmap":
-            self.fail(node, "an environment map is not implemented yet; a constant environment is (<emitter type=\"constant\">)")
-        if kind not in ("point", "constant"):
-            self.fail(node, f"emitter type {kind!r} is not supported at the top level; supported: point, constant "
-                      "(and area on a shape)")
+        if kind not in ("point", "constant", "envmap"):
+            self.fail(node, f"emitter type {kind!r} is not supported at the top level; supported: point, constant, "
+                      "envmap (and area on a shape)")
         p = self.props(node)
+        if kind == "envmap":
+            path = self.file(node, p, "environment map")
+            scale = self.scalar(p, "scale", "float", 1.0)
+            m = self.to_world(p)
+            self.done(node, p)
+            lin = m[:3, :3]
+            if not (np.allclose(lin.T @ lin, np.eye(3), atol=1e-5) and np.linalg.det(lin) > 0):
+                self.fail(node, "an envmap's to_world must be a rotation")
+            self.lights.append({"type": "environment", "file": path, "radiance": (scale, scale, scale),
+                                "transform": _matrix_step(m)})
+            return
         if kind == "constant":
             c = p.pop("radiance", None)
             self.done(node, p)

@@ -166,9 +166,13 @@ def _by_kind(kinds: tuple, kind, results: list):
     """The result of the kind with index `kind` among the compiled `kinds`' `results`."""
     out = results[0]
     for name, other in zip(kinds[1:], results[1:]):
-        sel = kind == AREA_LIGHT_KINDS.index(name)
-        out = jax.tree.map(lambda a, b: jnp.where(sel, b, a), out, other)
+        out = _select(kind == AREA_LIGHT_KINDS.index(name), other, out)
     return out
+
+
+def _select(cond, a, b):
+    """`a` where `cond`, else `b`, leaf by leaf."""
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
 def sample_area_light(kinds: tuple, row, kind, x, u):
