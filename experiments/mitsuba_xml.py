@@ -40,7 +40,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # None for the file's), as in tests/test_mitsuba_xml.py
 SCENES = {"cornell_box": (2048, (0.03, 0.07), None), "textured_thinlens": (256, (0.045, 0.09), None),
           "sky": (128, (0.03, 0.07), 8), "cornell_box_path": (512, (0.03, 0.07), None),
-          "glass_and_mirror": (256, (0.03, 0.07), None)}
+          "glass_and_mirror": (256, (0.03, 0.07), None), "envmap": (256, (0.02, 0.055), None)}
 
 
 def reference(name):
@@ -68,6 +68,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=4, help="renders per renderer and spp (their squared errors averaged)")
     p.add_argument("--variant", default="scalar_rgb", help="Mitsuba variant (llvm_ad_rgb needs libLLVM 19: with LLVM 15 it aborted on these scenes)")
     p.add_argument("--replot", action="store_true")
+    p.add_argument("--scenes", help="comma-separated names: render only these and merge them into the results file "
+                   "(the others' entries, from an earlier run, stay)")
     args = p.parse_args(argv)
     if args.replot:
         with open(os.path.join(RESULTS, "mitsuba_xml.json")) as f:
@@ -86,7 +88,18 @@ def main(argv=None) -> int:
     mi.set_variant(args.variant)
     spps = [s for s in (4, 16, 64, 256, 1024) if s <= args.max_spp]
     record = {**machine_record(), "mitsuba": mi.__version__, "mitsuba_variant": args.variant, "spp": spps, "scenes": {}}
-    for name, (agree_spp, window, light_samples) in SCENES.items():
+    names = list(SCENES)
+    if args.scenes:
+        names = args.scenes.split(",")
+        unknown = [n for n in names if n not in SCENES]
+        if unknown:
+            p.error(f"--scenes: unknown {unknown}; expected some of {', '.join(SCENES)}")
+        with open(os.path.join(RESULTS, "mitsuba_xml.json")) as f:
+            earlier = json.load(f)
+        record["scenes"] = earlier["scenes"]
+        record["merged"] = {"earlier_command": earlier["command"], "earlier_date": earlier["date"], "scenes": names}
+    for name in names:
+        agree_spp, window, light_samples = SCENES[name]
         path = os.path.join(REPO, "scenes", "mitsuba", f"{name}.xml")
         ref, ref_var, ref_spp = reference(name)
         h, w = ref.shape[:2]

@@ -23,16 +23,20 @@ def _sphere_under_sky(material, radiance=(1.0, 2.0, 0.5), **settings):
                        render=jaxrt.RenderSettings(spp=4, max_depth=1, sampler="independent", **settings))
 
 
-@pytest.mark.parametrize("schedule", ["per_sample", "wavefront"])
+@pytest.mark.parametrize("schedule", ["per_sample", "wavefront", "path"])
 def test_a_diffuse_sphere_under_a_uniform_sky_reflects_albedo_times_radiance(key, schedule):
     """A convex object sees the whole sky over each point's hemisphere, so direct light is exactly
     albedo * radiance, and a cosine-weighted sample carries exactly that: zero variance. A sky
     sampled uniformly over the hemisphere (pdf 1 / 2 pi) would be right on average but noisy; one
-    missing its cosine or pi is off by 2x or more. Missed rays see the radiance itself."""
+    missing its cosine or pi is off by 2x or more. Missed rays see the radiance itself. The path
+    integrator (any depth: the sphere's reflected rays all escape) adds a light sample and a BSDF
+    sample of the same density, so the power heuristic weighs each exactly 1/2: zero variance too,
+    where weights that do not sum to 1 would be off by their excess."""
     scene = _sphere_under_sky(jaxrt.Material(diffuse=(0.5, 0.3, 0.8)))
     c = jaxrt.compile_scene(scene)
     options, _ = jaxrt.options_from_settings(scene.render, "test")
-    r = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(options, schedule=schedule))
+    change = dict(integrator="path", max_depth=3) if schedule == "path" else dict(schedule=schedule)
+    r = jaxrt.render_tiles(c.arrays, c.camera, key, dataclasses.replace(options, **change))
     image = np.asarray(r.image)
     centre = image[5:11, 5:11]  # inside the sphere's silhouette (radius about 7.5 pixels)
     np.testing.assert_allclose(centre, np.broadcast_to([0.5, 0.6, 0.4], centre.shape), rtol=1e-5)

@@ -81,6 +81,15 @@ def test_integrators_and_smooth_bsdfs_map_as_documented(tmp_path):
     assert math.isclose(glass.ior, 1.5046 / 1.00028)  # the defaults: bk7 inside, air outside
 
 
+def test_an_envmap_maps_to_an_environment_light_with_its_file_scale_and_turn():
+    scene = jaxrt.load_scene(os.path.join(XML, "envmap.xml"))
+    sky, = scene.lights
+    assert sky.file == os.path.join(XML, "sky_map.exr") and sky.radiance == (1.5, 1.5, 1.5)
+    from jaxrt.geometry.transform import local_matrix, rotate
+
+    np.testing.assert_allclose(local_matrix(sky.transform), rotate((0, 1, 0), 30), atol=1e-12)
+
+
 def test_defaults_and_defines_substitute_names(tmp_path):
     path = os.path.join(XML, "cornell_box.xml")
     scene = jaxrt.load_scene(path, {"spp": "8", "width": "20"})
@@ -109,9 +118,12 @@ REFUSED = {
                                                                              "supported: direct, path"]),
     "a path of emitters only": (SPHERE, '<integrator type="path"><integer name="max_depth" value="1"/></integrator>',
                                 None, 3, ["max_depth 1", "at least one surface interaction"]),
-    "an environment map": ('<emitter type="envmap"/>', None, None, 8, ["an environment map is not implemented yet"]),
+    "a missing envmap": ('<emitter type="envmap"><string name="filename" value="nowhere.exr"/></emitter>', None, None, 8,
+                         ["environment map file not found", "nowhere.exr"]),
+    "a stretched envmap": ('<emitter type="envmap"><string name="filename" value="s.xml"/><transform name="to_world">'
+                           '<scale y="2"/></transform></emitter>', None, None, 8, ["envmap's to_world must be a rotation"]),
     "a spot light": ('<emitter type="spot"/>' + SPHERE, None, None, 8, ["emitter type 'spot' is not supported",
-                                                                        "supported: point, constant"]),
+                                                                        "supported: point, constant, envmap"]),
     "rough plastic": ('<shape type="sphere"><bsdf type="roughplastic"/></shape>', None, None, 8, ["bsdf type 'roughplastic'"]),
     "a metal's Fresnel": ('<shape type="sphere"><bsdf type="conductor"><string name="material" value="Au"/></bsdf>'
                           '</shape>', None, None, 8, ["material 'Au'", "mirror of specular_reflectance"]),
@@ -223,6 +235,11 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
 # 71-255), +2% in blue only (ratio; beyond2 0.20-0.23), a 1-pixel shift (beyond2 0.69-0.87), the
 # variance doubled (beyond2 0.030 textured, about 0.01 Cornell) or halved (0.13 textured), the
 # texture's v flipped (below), the thin lens read as a pinhole (beyond2 0.19, beyond4 0.06).
+#   cornell_box_path at 512 spp (under path; the other three now map Mitsuba's direct to jaxrt's
+#     path integrator at one interaction): ratios 0.9984-1.0016, z_mean -1.05..1.07, beyond2
+#     0.046-0.054, beyond4 0.0003-0.0008;
+#   envmap at 256 spp, 4 keys: ratios within 0.05%, z_mean -0.45..1.77, beyond2 0.033-0.0385 (sd
+#     about 0.0023; its window is set 5 sd from these), beyond4 0.0002-0.0003;
 #   sky at 128 spp with 8 light samples (the file says 1): ratios within 0.03%, beyond2 0.041-0.051,
 #     beyond4 0.0003-0.001. With 1 light sample per spp many pixels' samples never met the few
 #     directions the sphere and block hide near the horizon, and reported a variance far too small
@@ -231,7 +248,8 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
 @pytest.mark.parametrize("name,spp,beyond2,light_samples", [("cornell_box", 2048, (0.03, 0.07), None),
                                                              ("textured_thinlens", 256, (0.045, 0.09), None),
                                                              ("sky", 128, (0.03, 0.07), 8),
-                                                             ("cornell_box_path", 512, (0.03, 0.07), None)])
+                                                             ("cornell_box_path", 512, (0.03, 0.07), None),
+                                                             ("envmap", 256, (0.02, 0.055), None)])
 def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples):
     import dataclasses
 
