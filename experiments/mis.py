@@ -6,8 +6,9 @@ the same image.
     python experiments/mis.py [--spp 16] [--reference-spp 2048] [--size 160x100] [--keys 3]
 
 For each strategy (`RenderOptions.direct_sampling`: light, bsdf, mis): the RMSE against a
-reference (mis at --reference-spp, another key) over the whole image and per plate/light region
-(the variance is what differs; the means agree), the render time (compile apart), and the image.
+reference (mis at --reference-spp, another key) over the whole image, the squared error averaged
+over --keys renders (the strategies' means agree: tests/test_path.py; what differs is the
+variance), the render time (compile apart), and the first render's image and mean ratio.
 Writes experiments/results/mis.json and mis.png.
 """
 
@@ -86,7 +87,8 @@ def main(argv=None) -> int:
             squared.append((image - reference) ** 2)
             images.setdefault(strategy, image)
         mse = np.mean(squared, axis=0)
-        results[strategy] = {"rmse": float(np.sqrt(mse.mean())), "mean_ratio": float(images[strategy].mean() / reference.mean()),
+        results[strategy] = {"rmse": float(np.sqrt(mse.mean())),
+                             "first_render_mean_ratio": float(images[strategy].mean() / reference.mean()),
                              "render_seconds": float(np.median(seconds)), "compile_seconds": compile_seconds}
         print(strategy, results[strategy])
     best = min(results[s]["rmse"] for s in ("light", "bsdf"))
