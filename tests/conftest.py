@@ -179,6 +179,10 @@ SLOW = {
         "test_glass_and_a_mirror_under_path_render_as_mitsuba_does_pixel_by_pixel",
         "test_glass_and_a_mirror_under_path_match_mitsubas_image_mean_to_its_standard_error",
     ],
+    "test_environment.py": [  # an environment map's lookup (a render at 64 spp) and 2^23 sampled directions
+        "test_missed_rays_see_the_map_as_mitsuba_looks_it_up",
+        "test_the_maps_samples_have_the_density_they_report_and_integrate_its_light",
+    ],
     "test_path.py": [
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
         "test_the_image_does_not_depend_on_tiles_batches_or_calls",
