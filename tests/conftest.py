@@ -176,8 +176,7 @@ SLOW = {
         "test_jaxrt_renders_the_xml_as_mitsuba_does[sky-128-beyond22-8]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box_path-512-beyond23-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[envmap-256-beyond24-None]",
-        "test_glass_and_a_mirror_under_path_render_as_mitsuba_does_pixel_by_pixel",
-        "test_glass_and_a_mirror_under_path_match_mitsubas_image_mean_to_its_standard_error",
+        "test_jaxrt_renders_the_xml_as_mitsuba_does[glass_and_mirror-256-beyond25-None]",
     ],
     "test_environment.py": [  # an environment map's lookup (a render at 64 spp) and 2^23 sampled directions
         "test_missed_rays_see_the_map_as_mitsuba_looks_it_up",

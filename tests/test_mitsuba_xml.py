@@ -238,6 +238,10 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
 #   cornell_box_path at 512 spp (under path; the other three now map Mitsuba's direct to jaxrt's
 #     path integrator at one interaction): ratios 0.9984-1.0016, z_mean -1.05..1.07, beyond2
 #     0.046-0.054, beyond4 0.0003-0.0008;
+#   glass_and_mirror at 256 spp, 4 keys: ratios 0.9999-1.0003, z_mean -0.59..2.66, beyond2
+#     0.041-0.048, beyond4 0.0004-0.0016. Before the sphere's normal was normalized its image mean
+#     was 0.02-0.03% low at every key (z_mean -3.2..-4.1): rays reflected inside the glass hit the
+#     surface they left, which a glass sphere in a white furnace showed as 1.01 (tests/test_path.py);
 #   envmap at 256 spp, 4 keys: ratios within 0.05%, z_mean -0.45..1.77, beyond2 0.033-0.0385 (sd
 #     about 0.0023; its window is set 5 sd from these), beyond4 0.0002-0.0003;
 #   sky at 128 spp with 8 light samples (the file says 1): ratios within 0.03%, beyond2 0.041-0.051,
@@ -249,7 +253,8 @@ def _accepted(image, variance, ref, ref_var, n_ref, spp, beyond2):
                                                              ("textured_thinlens", 256, (0.045, 0.09), None),
                                                              ("sky", 128, (0.03, 0.07), 8),
                                                              ("cornell_box_path", 512, (0.03, 0.07), None),
-                                                             ("envmap", 256, (0.02, 0.055), None)])
+                                                             ("envmap", 256, (0.02, 0.055), None),
+                                                             ("glass_and_mirror", 256, (0.03, 0.07), None)])
 def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples):
     import dataclasses
 
@@ -269,44 +274,6 @@ def test_jaxrt_renders_the_xml_as_mitsuba_does(name, spp, beyond2, light_samples
         flipped = scene.replace(textures={k: dataclasses.replace(t, scale=(t.scale[0], -t.scale[1]))
                                           for k, t in scene.textures.items()})
         assert not _accepted(*_render(flipped, spp, jax.random.key(7)), ref, ref_var, n_ref, spp, beyond2)[0]
-
-
-# glass_and_mirror.xml at 256 spp, measured over 3 keys: channel means 0.9996-0.9997 of Mitsuba's,
-# beyond2 0.043-0.044, beyond4 0.0003-0.0005: the pixels agree. But the image mean is 0.02-0.03%
-# low, the same for every key and strategy (mis, light, bsdf): z_mean -3.2 to -4.1 at 256 spp, -11
-# at 4 x 2048 spp on the glass sphere alone under the sky (scenes/mitsuba/glass_and_mirror.xml
-# without the point light, the block and the diffuse sphere), concentrated in the pixels near the
-# sphere's rim (grazing Fresnel, long chains of internal reflections). Not found yet: the mapping of
-# max_depth was checked (one interaction more or less is 0.7-9% off), and Fresnel's formula is
-# Mitsuba's. So the test asks for everything but z_mean, and the z_mean check is an expected failure
-# that records the discrepancy until it is found.
-def _glass_and_mirror(spp, key):
-    ref, ref_var, n_ref = _reference("glass_and_mirror")
-    h, w = ref.shape[:2]
-    scene = jaxrt.load_scene(os.path.join(XML, "glass_and_mirror.xml"), {"width": str(w), "height": str(h), "spp": str(spp)})
-    image, variance = _render(scene, spp, key)
-    return image, variance, ref, ref_var, n_ref
-
-
-def test_glass_and_a_mirror_under_path_render_as_mitsuba_does_pixel_by_pixel():
-    from jaxrt.compare import agreement, floored_variance, passes
-
-    spp = 256
-    image, variance, ref, ref_var, n_ref = _glass_and_mirror(spp, jax.random.key(7))
-    check = lambda im, var: passes(agreement(im, floored_variance(var, ref_var, n_ref, spp), ref, ref_var), (0.03, 0.07),
-                                   z_mean=np.inf)
-    assert check(image, variance), agreement(image, variance, ref, ref_var)
-    for wrong in (image * 1.05, image * [1, 1, 1.02], np.roll(image, 1, axis=1)):
-        assert not check(wrong, variance)
-    assert not any(check(image, variance * f) for f in (0.5, 2.0))
-
-
-@pytest.mark.xfail(reason="the image mean is 0.02-0.03% below Mitsuba's (z about -3.5 at 256 spp); not found yet",
-                   strict=False)
-def test_glass_and_a_mirror_under_path_match_mitsubas_image_mean_to_its_standard_error():
-    image, variance, ref, ref_var, n_ref = _glass_and_mirror(256, jax.random.key(7))
-    _, a = _accepted(image, variance, ref, ref_var, n_ref, 256, (0.03, 0.07))
-    assert abs(a["z_mean"]) < 2, a
 
 
 def test_angle_weighted_normals_do_not_depend_on_how_faces_are_split():

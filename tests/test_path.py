@@ -65,6 +65,28 @@ def test_a_furnace_with_roulette_converges_to_the_series():
     assert np.all(stderr > 1e-3 * expected)  # paths do end early: roulette is on
 
 
+def test_a_glass_sphere_in_a_white_furnace_disappears():
+    """A lossless dielectric under a uniform sky of radiance 1 sends back exactly what it receives,
+    so every pixel is 1 (minus what max_depth and roulette leave out, far below the noise here),
+    in both integrators: the cook integrator's ray tree is deterministic (no sampled decision),
+    so it is 1 to float32 rounding. Before the sphere's normal was normalized, rays reflected
+    inside the glass hit the surface they had left: the cook image came out 1.007-1.010 (the
+    check below fails it), the path image 1.0106 (8 standard errors at 256 spp x 32 x 32; the
+    statistical check here is weaker). A radiance scaling that forgets 1/eta^2 on one crossing
+    is off by 2x."""
+    scene = jaxrt.Scene(camera=jaxrt.Camera(position=(0, 0, 3), look_at=(0, 0, 0), fov=25, width=16, height=16),
+                        materials={"glass": jaxrt.Material(diffuse=0.0, transmission=1.0, ior=1.5)},
+                        lights=(jaxrt.EnvironmentLight(radiance=(1.0, 1.0, 1.0)),),
+                        shapes=(jaxrt.Sphere(radius=1.0, material="glass"),))
+    path = _render(scene, spp=64, max_depth=32)
+    image = np.asarray(path.image)[..., 0]
+    stderr = np.sqrt(np.asarray(path.variance)[..., 0].sum()) / image.size
+    # measured 0.9997-1.0004 of 1 at 256 spp (1.2 standard errors at most)
+    assert abs(image.mean() - 1.0) < 5 * stderr and stderr < 0.003, (image.mean(), stderr)
+    cook = _render(scene, integrator="cook", spp=1, max_depth=12, min_throughput=0.0)
+    np.testing.assert_allclose(np.asarray(cook.image), 1.0, atol=2e-3)
+
+
 LIGHT = {"corner": (-0.25, 1.5, -0.2), "edge_u": (0.5, 0.0, 0.0), "edge_v": (0.0, 0.0, 0.4)}
 
 

@@ -95,7 +95,7 @@ def specular_children(d, n, entering, mirror, transmission, ior):
     glass = jnp.max(transmission)
     w_reflect = mirror + f * glass
     w_refract = jnp.where(glass > 0, (1.0 - f) * transmission / (eta * eta), 0.0)
-    d_reflect = reflect(d, n)
+    d_reflect = normalize(reflect(d, n))  # unit: a longer one moves the next hit point off the surface
     d_refract = normalize(d / eta + (cos_i / eta - cos_t) * n)
     return d_reflect, w_reflect, d_refract, w_refract
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.geometry.ray import safe_sqrt
+from jaxrt.geometry.ray import normalize, safe_sqrt
 from jaxrt.shapes.motion import pose_at
 
 
@@ -71,7 +71,12 @@ def evaluate_sphere(o, d, center, radius, t_search):
     ok, t_near, t_far = _roots(o, d, center, radius)
     t = jnp.where(jnp.abs(t_near - t_search) <= jnp.abs(t_far - t_search), t_near, t_far)
     p = o + t * d
-    n = (p - center) / radius
+    # normalized, not divided by the radius: o + t d is off the sphere by float32's rounding of t
+    # (and of a direction's length), and a normal of length 1 + 1.3e-6 put hit points (c + r n)
+    # outside the sphere by more than the ray offset, so a ray reflected inside glass hit the
+    # surface it left and was taken for one entering (measured: a glass sphere in a white furnace
+    # came out 1.01, where it must be at most 1)
+    n = normalize(p - center)
     return t, n
 
 
