@@ -35,8 +35,9 @@ dimension seed mixed anew per interaction, so paths are stratified across a pixe
 decision. A path's arithmetic depends on nothing but its own inputs (whichever lane it takes),
 and a sample's additions to its radiance come in the order of its path: the image does not
 depend on tiles, batches, calls or devices (tested). Derivatives: searches are not differentiated (search,
-then evaluate); with `RenderOptions.reverse_mode` the loop has a fixed trip count (`max_depth`),
-so `jax.grad` works through it; forward mode needs nothing.
+then evaluate); with `RenderOptions.reverse_mode` the loop has a fixed trip count (the waves that
+the call's paths need at most: samples x (max_depth + 1) / WAVE_RAYS), so `jax.grad` works
+through it; forward mode needs nothing.
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ def _interaction(scene: SceneArrays, ctx: Context, point, count, p: _Paths, vali
     roulette = p.depth + 1 >= options.rr_depth
     throughput = jnp.where(roulette[:, None], throughput / jnp.where(survival > 0, survival, 1.0)[:, None], throughput)
     goes_on = goes_on & (~roulette | (u[:, 1] < survival)) & (jnp.max(throughput, axis=-1) > 0)
-    next_dim = jax.vmap(combine)(p.dim, jnp.full_like(p.dim, _NEXT))
+    next_dim = combine(p.dim, _NEXT)
     env_pdf = jax.vmap(lambda n, w: environment_pdf(scene, n, w))(s.n_shade, wi) if feats.has_environment else p.prev_env_pdf
     origin = jax.vmap(offset_origin)(s.p, s.n_geom, wi, s.extent)
     added = jnp.where(valid[:, None], p.throughput * value, 0.0)

@@ -555,8 +555,7 @@ class _Reader:
         if self.attr(emitter, "type") != "area":
             self.fail(emitter, "a shape's emitter must be of type \"area\"")
         ep = self.props(emitter)
-        c = ep.pop("radiance", None)
-        radiance = (1.0, 1.0, 1.0) if c is None else self.color(c)
+        radiance = self._color_or(ep, "radiance", (1.0, 1.0, 1.0))
         self.done(emitter, ep)
         normal_sign = -1.0 if flip else 1.0
         if kind == "rectangle":

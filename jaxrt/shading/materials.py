@@ -131,17 +131,22 @@ def scatter(scene: SceneArrays, s, d) -> Scatter:
     if feats.has_mirror or feats.has_dielectric:
         _, w_reflect, d_refract, w_refract = specular_children(
             d, s.n_shade, s.entering, m.mirror[s.material], m.transmission[s.material], m.ior[s.material])
-        w_refract = jnp.broadcast_to(w_refract, (3,))
     weights = jnp.stack([jnp.max(kd), jnp.max(ks) + jnp.max(glossy), jnp.max(w_reflect), jnp.max(w_refract)])
     total = jnp.sum(weights)
     p = jnp.where(s.hit & (total > 0), weights / jnp.where(total > 0, total, 1.0), 0.0)
     return Scatter(kd, ks, exponent, glossy, w_reflect, w_refract, d_refract, *p)
 
 
+def _mirror_direction(s, wo):
+    """`wo` mirrored about the shading normal, of unit length (a longer one, used as a ray's
+    direction, moves the next hit point off the surface: `specular_children`)."""
+    return normalize(2.0 * jnp.dot(s.n_shade, wo) * s.n_shade - wo)
+
+
 def evaluate_scatter(b: Scatter, s, wo, wi):
     """(f cos_i (3,), the density of `sample_scatter` picking `wi` through a continuous lobe) at
     hit `s` (shading and geometric normals) from `wo`; nothing below the geometric surface."""
-    mirror_dir = 2.0 * jnp.dot(s.n_shade, wo) * s.n_shade - wo
+    mirror_dir = _mirror_direction(s, wo)
     lobe_pdf = phong_lobe_pdf(jnp.dot(mirror_dir, wi), b.exponent)
     above = jnp.dot(wi, s.n_geom) > 0
     fcos = brdf_times_cos(b.diffuse, b.specular, b.exponent, s.n_shade, wo, wi) + b.glossy * lobe_pdf
@@ -152,7 +157,7 @@ def evaluate_scatter(b: Scatter, s, wo, wi):
 def sample_scatter(b: Scatter, s, wo, u_lobe, u_direction):
     """A direction from the BSDF: (wi, weight f cos / pdf (3,), continuous density; 0 for a delta
     lobe). `u_lobe` picks the lobe, `u_direction` (2,) the direction within it."""
-    mirror_dir = 2.0 * jnp.dot(s.n_shade, wo) * s.n_shade - wo
+    mirror_dir = _mirror_direction(s, wo)
     edges = jnp.cumsum(jnp.stack([b.p_diffuse, b.p_lobe, b.p_reflect]))
     lobe = jnp.sum((u_lobe >= edges).astype(jnp.int32))  # 0 diffuse, 1 Phong lobe, 2 reflect, 3 refract
     wi = jnp.where(lobe == 0, sample_phong_direction(u_direction, s.n_shade, 1.0),
