@@ -69,8 +69,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="range of the multi-start grid (default: init / 3 .. init * 3)")
     f.add_argument("--multistart", type=int, default=5, help="starts per parameter, rendered as one sweep (default 5)")
     f.add_argument("--max-steps", type=int, default=40, help="most Levenberg-Marquardt steps (default 40)")
-    f.add_argument("--pool", type=int, default=1, help="compare means of POOL x POOL pixel blocks (default 1): 2 "
-                   "averages away a target's own noise (measured: less bias), at the cost of detail")
+    f.add_argument("--pool", type=int, default=1, help="compare means of POOL x POOL pixel blocks (default 1)")
+    f.add_argument("--objective", choices=("cross", "squared"), default="cross",
+                   help="cross (default): independent renders' residuals multiplied, unbiased by the fit's own "
+                   "noise; squared: one render's squared residual, exact only for a target of the fit's own seed")
+    f.add_argument("--mask", metavar="IMAGE", help="compare only the pixels where this image (EXR, PNG or JPEG at "
+                   "the target's size) is above 0.5 in any channel")
+    f.add_argument("--fit-exposure", action="store_true", help="fit a scale factor of the render too (a photograph "
+                   "or another renderer's image is rarely at the same exposure)")
     f.add_argument("-o", "--output", default="fit.exr", help="the render at the fitted values (EXR; a JSON "
                    "of the result goes beside it)")
     _add_scene_options(f)
@@ -653,12 +659,14 @@ def _fit(args) -> int:
     compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
     params = [p.strip() for p in args.params.split(",") if p.strip()]
 
+    fitted = params + (["exposure"] if args.fit_exposure else [])
+
     def pairs(items, flag, parse):
         out = {}
         for item in items:
             path, sep, text = item.partition("=")
-            if not sep or path.strip() not in params:
-                raise JaxrtError(f"{flag}: expected PATH=VALUE with PATH one of {', '.join(params)}, got {item!r}")
+            if not sep or path.strip() not in fitted:
+                raise JaxrtError(f"{flag}: expected PATH=VALUE with PATH one of {', '.join(fitted)}, got {item!r}")
             try:
                 out[path.strip()] = parse(text)
             except ValueError:
@@ -667,12 +675,22 @@ def _fit(args) -> int:
 
     init = pairs(args.init, "--init", float)
     bounds = pairs(args.bounds, "--bounds", lambda t: tuple(float(x) for x in t.split(":")))
+    mask = None
+    if args.mask:
+        mask = read_linear_image(args.mask, "--mask").max(axis=2) > 0.5
+        if mask.shape != target.shape[:2]:
+            raise JaxrtError(f"--mask {args.mask}: the mask is {mask.shape[1]}x{mask.shape[0]}, the target "
+                             f"{target.shape[1]}x{target.shape[0]}; expected the same size")
+        if not mask.any():
+            raise JaxrtError(f"--mask {args.mask}: no pixel is above 0.5, so nothing would be compared")
     result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
                              options=options, multistart=args.multistart, max_steps=args.max_steps,
-                             pool=args.pool)
+                             pool=args.pool, objective=args.objective, mask=mask, fit_exposure=args.fit_exposure)
     record = {"scene": os.path.abspath(args.scene), **({"defines": args.defines} if args.defines else {}),
               "target": os.path.abspath(args.target), "seed": args.seed,
-              "values": result.values, "stderr": result.stderr, "start": result.start, "rmse": result.rmse,
+              **({"mask": os.path.abspath(args.mask)} if args.mask else {}), "objective": result.objective,
+              "values": result.values, "stderr": result.stderr, "interval_95": result.interval,
+              "start": result.start, "rmse": result.rmse,
               "warnings": result.warnings,
               "method": result.method, "steps": result.steps, "seconds": result.seconds,
               "history": [{"step": s, "rmse": r, "values": v} for s, r, v in result.history]}
@@ -680,9 +698,9 @@ def _fit(args) -> int:
                                              where=args.output)),
                     (record_path, text_writer(json.dumps(record, indent=2)))])
     print(f"fit ({result.method}, {result.steps} steps, {result.seconds:.1f} s, rmse {result.rmse:.3g}):")
-    for p in params:
-        se = result.stderr[p]
-        print(f"  {p} = {result.values[p]:.6g} +- {se:.2g}" if np.isfinite(se) else
+    for p in result.values:
+        se, (lo, hi) = result.stderr[p], result.interval[p]
+        print(f"  {p} = {result.values[p]:.6g} +- {se:.2g}  (95%: {lo:.6g} .. {hi:.6g})" if np.isfinite(se) else
               f"  {p} = {result.values[p]:.6g} (not determined by the image)")
     print(f"-> {args.output} and {record_path}")
     return 0

@@ -5,18 +5,37 @@
 1. **Multi-start.** A grid of starting points (log-spaced within `bounds`) is rendered as one
    sweep (`jaxrt.sweep`, one compiled program), and the one closest to the target is kept: a far
    initial guess does not trap the local solver.
-2. **Levenberg-Marquardt** (optimistix) on the per-pixel residuals, with forward-mode Jacobians
-   through the whole renderer (the traversal finds each hit, a loop-free re-evaluation carries
-   the derivatives). Positive parameters are fitted as logarithms, so steps are relative and
-   they stay positive. The key is fixed during the fit (common random numbers): the objective
-   is a smooth function of the parameters, not a new noise draw at every step.
+2. **Levenberg-Marquardt**, stepped from the host, on per-pixel residuals with forward-mode
+   Jacobians through the whole renderer (the traversal finds each hit, a loop-free re-evaluation
+   carries the derivatives). Positive parameters are fitted as logarithms, so steps are relative
+   and they stay positive. The keys are fixed during the fit (common random numbers): the
+   objective is a smooth function of the parameters, not a new noise draw at every step.
 3. **Derivative-free fallback.** Where the Jacobian carries no information about a parameter
-   (e.g. the focus distance of a pinhole image) or the solver fails, Nelder-Mead on the same
-   objective takes over.
+   (e.g. the focus distance of a pinhole image) or the solver does not converge, Nelder-Mead
+   (optimistix) on the same objective takes over.
 
-The result has the fitted values, standard errors from the Gauss-Newton covariance
-``s^2 (J^T J)^-1`` with ``s^2`` = residual variance (they measure how well the image pins the
-parameters down, not the renderer's bias), the steps taken, and the fitted render.
+**The objective** (``objective=``):
+
+* ``"cross"`` (the default): the fit renders its samples as `CROSS_RENDERS` images with
+  independent keys, and minimises the mean over pairs of them of the sum of the products of their
+  residuals, ``sum (I_i - T) (I_j - T)``, i != j. Its expectation is ``sum (E[I] - T)^2`` plus a
+  constant: the squared error of the noise-free image. The squared residual of one render also
+  pays for that render's own variance, which depends on the parameters (a larger aperture
+  spreads each pixel's samples over more texture), so its minimum moves with the fit's noise.
+  Likewise the gradient pairs each render's Jacobian with the other renders' residuals, so the
+  Jacobian's noise does not correlate with the residual it multiplies.
+* ``"squared"``: one render with `key`, ``sum (I - T)^2``. Exact for a target that the fit's
+  own key rendered (its noise is then common to both), biased by the fit's noise otherwise.
+
+**Error bars** are the sandwich (robust) covariance of the estimating equation g(y) = 0,
+``H^-1 M H^-1``: H the Gauss-Newton matrix, M the sum over blocks of pixels of the outer products
+of each block's share of g. Each block's share carries the fit's own noise (both renders and
+their Jacobians) and the target's, so the interval covers the truth at its stated rate where the
+scene is right (measured over 20 keys in experiments/fit.py) instead of measuring only how well
+a noise-free image would pin the parameters down.
+
+**Stopping.** Levenberg-Marquardt stops when a step moves every parameter by less than `stop`
+times its standard error: further steps only dither at the noise scale.
 """
 
 from __future__ import annotations
@@ -43,249 +62,403 @@ from jaxrt.sweep import sweep
 _log = logging.getLogger(__name__)
 
 POSITIVE = ("camera.focus_distance", "camera.aperture", "camera.fov")
-NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the summed squared residual
 DEFAULT_PARAMS = ("camera.focus_distance", "camera.aperture")
+EXPOSURE = "exposure"  # the image scale fitted with `fit_exposure=True` (a name in the result, not a scene path)
+OBJECTIVES = ("cross", "squared")
+NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the objective
+Z95 = 1.959964  # the two-sided 95% normal quantile: `FitResult.interval`
+CROSS_RENDERS = 2  # the "cross" objective's independent renders (spp // 2 samples each; measured: 4 and 8 were no better)
+BLOCK = 4  # the sandwich's blocks are BLOCK x BLOCK compared pixels: a tent or gaussian filter correlates neighbours
 
 
 @dataclass
 class FitResult:
-    values: dict  # path -> fitted value
+    values: dict  # path -> fitted value (and "exposure" with fit_exposure=True)
     stderr: dict  # path -> standard error (nan where the image does not determine it)
     start: dict  # path -> the start the local solver used (best of the multi-start grid)
-    rmse: float  # per-pixel-channel residual at the fit
+    rmse: float  # per-pixel-channel residual at the fit (the first render's)
     method: str  # "levenberg-marquardt" or "nelder-mead"
-    steps: int
+    steps: int  # renders with derivatives the local solver asked for (each costs one)
     seconds: float
-    image: np.ndarray  # the render at the fitted values
-    history: list  # (step, rmse, {path: value}) per solver step
+    image: np.ndarray  # the render at the fitted values (the mean of the fit's renders, times the exposure)
+    history: list  # (step, rmse, {path: value}) per accepted solver step
     warnings: list = dataclasses.field(default_factory=list)  # why the values may not be the truth (see `_diagnose`)
+    interval: dict = dataclasses.field(default_factory=dict)  # path -> (lo, hi): 95% (log scale for positive ones)
+    objective: str = "cross"
 
 
-def _check_target(target, camera, where: str) -> np.ndarray:
-    t = np.asarray(target, np.float32)
-    if t.ndim != 3 or t.shape[2] != 3:
-        raise JaxrtError(f"{where}: expected an (H, W, 3) image, got shape {t.shape}")
+def _check_image(image, size, where: str, channels: int | None = 3) -> np.ndarray:
+    """An (H, W, 3) image (channels=None: (H, W)) at the camera's size (H, W), finite."""
+    t = np.asarray(image, np.float32)
+    form = "(H, W, 3) image" if channels else "(H, W) array"
+    if t.ndim != (3 if channels else 2) or (channels and t.shape[2] != channels):
+        raise JaxrtError(f"{where}: expected an {form}, got shape {t.shape}")
+    if t.shape[:2] != size:
+        raise JaxrtError(f"{where}: the image is {t.shape[1]}x{t.shape[0]} but the camera renders {size[1]}x{size[0]}; "
+                         "compile the scene at the target's size")
     if not np.all(np.isfinite(t)):
-        raise JaxrtError(f"{where}: the target has non-finite pixels")
+        raise JaxrtError(f"{where}: the image has non-finite pixels")
     return t
 
 
 def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None, params=DEFAULT_PARAMS,
               bounds: dict | None = None, options: RenderOptions = RenderOptions(spp=4), multistart: int = 5,
-              max_steps: int = 40, rtol: float = 1e-4, atol: float = 1e-4, pool: int = 1,
-              verbose: bool = True) -> FitResult:
+              max_steps: int = 30, objective: str = "cross", mask=None, fit_exposure: bool = False,
+              stop: float = 0.1, rtol: float = 1e-5, pool: int = 1, verbose: bool = True) -> FitResult:
     """Fit `params` (parameter paths, see `jaxrt.params`) so that the render matches `target`
     ((H, W, 3) linear radiance at the camera's resolution; compile the scene at that size).
 
     `init` {path: value} defaults to the scene's values; `bounds` {path: (lo, hi)} to
     (init / 3, init * 3) (an aperture of 0 uses 0.04 as init for the bounds). `multistart` starting
-    values per parameter (their grid is rendered as one sweep; 1 = start at `init`). `pool` > 1
-    compares pool x pool block means instead of pixels: against a target rendered with other
-    samples, it averages away noise that otherwise biases the fit (toward less blur).
+    values per parameter (their grid is rendered as one sweep; 1 = start at `init`).
 
-    Levenberg-Marquardt stops when a step changes every (log) parameter by less than
-    ``atol + rtol * |y|`` and every residual by less than ``atol + rtol * |r|`` (radiance units).
-    Against a target with other noise, the objective ripples at the noise scale near its minimum;
-    an `atol` of 1e-4 stops there (measured: after 19-24 steps from starts off by 2x, where 1e-6
-    dithered on to 28-31 steps without moving the result by more than 0.01%).
+    `objective` "cross" renders `options.spp` as `CROSS_RENDERS` independent renders of
+    spp // CROSS_RENDERS samples (at least 1) and is unbiased by the fit's own noise; "squared"
+    renders once with `key` (see the module docstring). `mask` (H, W) weights in [0, 1] (0: the pixel is not compared).
+    `fit_exposure` fits a scale factor of the render too (result path "exposure"; a photograph
+    or another renderer's image is rarely at jaxrt's exposure), started at its least-squares
+    value. `pool` > 1 compares pool x pool block means instead of pixels.
+
+    Levenberg-Marquardt stops when a step moves every (log) parameter by less than `stop` times
+    its standard error or `rtol` (relative), or after `max_steps` renders with derivatives.
 
     Progress (the multi-start's best, each step's RMSE and values) is logged at INFO and the
     result's warnings at WARNING on the `jaxrt.fit` logger (the CLI shows them; `verbose=False`
     logs neither); nothing is printed."""
     if not isinstance(pool, int) or pool < 1:
         raise JaxrtError(f"fit pool: expected an integer >= 1, got {pool!r}")
+    if objective not in OBJECTIVES:
+        raise JaxrtError(f"fit objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    if not isinstance(max_steps, int) or max_steps < 1:
+        raise JaxrtError(f"fit max_steps: expected an integer >= 1, got {max_steps!r}")
+    if not (stop >= 0 and rtol >= 0):
+        raise JaxrtError(f"fit stop and rtol: expected values >= 0, got {stop!r} and {rtol!r}")
     t0 = time.perf_counter()
     camera = compiled.camera
-    target = _check_target(target, camera, "fit target")
-    if target.shape[:2] != (camera.height, camera.width):
-        raise JaxrtError(f"fit target: the image is {target.shape[1]}x{target.shape[0]} but the camera renders "
-                         f"{camera.width}x{camera.height}; compile the scene at the target's size")
+    size = (camera.height, camera.width)
+    target = _check_image(target, size, "fit target")
+    weight = np.ones(size, np.float32) if mask is None else _check_image(mask, size, "fit mask", channels=None)
+    if not (np.all((weight >= 0) & (weight <= 1)) and weight.any()):
+        raise JaxrtError("fit mask: expected weights in [0, 1], not all 0")
     resolved = [parameter(compiled, p) for p in params]
     if any(p.shape for p in resolved):
         raise JaxrtError("fit_focus fits scalar parameters (focus distance, aperture, field of view)")
-    init = {p.path: float((init or {}).get(p.path, p.get(compiled.arrays, compiled.camera))) for p in resolved}
-    bounds = {p.path: _bounds(p.path, init[p.path], (bounds or {}).get(p.path)) for p in resolved}
+    init = dict(init or {})
+    if EXPOSURE in init and not fit_exposure:
+        raise JaxrtError("fit init: 'exposure' is fitted only with fit_exposure=True")
+    given_bounds = dict(bounds or {})
+    init_values = {p.path: float(init.get(p.path, p.get(compiled.arrays, compiled.camera))) for p in resolved}
+    bounds = {p.path: _bounds(p.path, init_values[p.path], given_bounds.get(p.path)) for p in resolved}
     for p in resolved:  # the scene file's rules hold for every value the fit may visit
-        p.check(init[p.path], f"fit init {p.path} ({init[p.path]:.6g})")
+        p.check(init_values[p.path], f"fit init {p.path} ({init_values[p.path]:.6g})")
         for end, value in zip(("lower", "upper"), bounds[p.path]):
             p.check(value, f"fit bounds {p.path}: the {end} bound ({value:.6g})")
-    positive = [p.path in POSITIVE for p in resolved]
 
     # a lens (and whatever else the values need) is compiled whatever value the fit visits
     hi_values = [np.array([bounds[p.path][1]], np.float32) for p in resolved]
     arrays, cam = prepare(compiled, resolved, hi_values)
     compiled_fit = dataclasses.replace(compiled, arrays=arrays, camera=cam)
-    options = dataclasses.replace(options, tile_size=min(options.tile_size, max(camera.width, camera.height)))
+    renders = CROSS_RENDERS if objective == "cross" else 1
+    each = dataclasses.replace(options, spp=max(1, options.spp // renders),
+                               tile_size=min(options.tile_size, max(camera.width, camera.height)))
+    keys = jax.random.split(key, renders) if renders > 1 else key[None]
+    programs = _fit_programs(resolved, each, pool, renders)
+    problem = _Problem(resolved, [p.path in POSITIVE for p in resolved], fit_exposure, programs,
+                       (arrays, cam, keys, jnp.asarray(weight)), _pool(target * weight[..., None], pool).astype(np.float64),
+                       verbose)
 
-    target_j = _pool(jnp.asarray(target), pool)
-    programs = _fit_programs(resolved, tuple(positive), options, pool, rtol, atol, max_steps)
-    problem = _Problem(resolved, positive, bounds, programs, (arrays, cam, key, target_j), pool, verbose)
-    start = [init[p.path] for p in resolved]
+    start = [init_values[p.path] for p in resolved]
     if multistart > 1:
-        start = _multistart(problem, compiled_fit, options, multistart)
-    _STEP_RECORDERS.append(problem.record)
-    try:
-        y, jac, r, image, steps, converged = _solve(problem, start, max_steps)
-        informative = _informative(jac)
-        method = "levenberg-marquardt"
-        if not informative.all() or not converged:
-            why = "the image does not depend on " + ", ".join(p.path for p, ok in zip(resolved, informative) if not ok) \
-                if not informative.all() else "Levenberg-Marquardt did not converge"
-            y, jac, r, image, steps = _fallback(problem, start, y, r, why)
-            method = "nelder-mead"
-    finally:
-        _STEP_RECORDERS.pop()
+        start = _multistart(problem, compiled_fit, each, keys[0], [bounds[p.path] for p in resolved], multistart)
+    if fit_exposure:
+        exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(problem.to_y(start + [1.0]))
+        if not exposure > 0:
+            raise JaxrtError(f"fit exposure: expected a start > 0, got {exposure!r} (is the render black?)")
+        start.append(exposure)
+        bounds[EXPOSURE] = _bounds(EXPOSURE, exposure, given_bounds.get(EXPOSURE))
+    paths = problem.paths
+    point, converged = _levenberg_marquardt(problem, problem.evaluate(problem.to_y(start)), max_steps, stop, rtol)
+    method, steps = "levenberg-marquardt", problem.steps
+    informative = _informative(point.mean_jacobian)
+    if not informative.all() or not converged:
+        why = ("the image does not depend on " + ", ".join(p for p, ok in zip(paths, informative) if not ok)
+               if not informative.all() else f"Levenberg-Marquardt did not converge in {max_steps} steps")
+        point, nm_steps = _fallback(problem, problem.evaluate(problem.to_y(start)), point, [bounds[p] for p in paths], why)
+        method, steps = "nelder-mead", steps + nm_steps
 
-    values = problem.to_values(y)
-    stderr, corr = _stderr(jac, r, y, positive)
-    warnings = _diagnose([p.path for p in resolved], values, stderr, corr, [bounds[p.path] for p in resolved])
+    values = problem.to_values(point.y)
+    se_y, corr = point.covariance()
+    stderr = [float(np.exp(v) * s) if pos else float(s) for v, s, pos in zip(point.y, se_y, problem.positive)]
+    with np.errstate(over="ignore"):  # an undetermined parameter's interval is (0, inf)
+        interval = [tuple(float(np.exp(v + z * s)) if pos else float(v + z * s) for z in (-Z95, Z95))
+                    for v, s, pos in zip(point.y, se_y, problem.positive)]
+    warnings = _diagnose(paths, values, stderr, corr, [bounds[p] for p in paths])
     if verbose:
         for w in warnings:
             _log.warning("fit: %s", w)
-    return FitResult({p.path: v for p, v in zip(resolved, values)}, {p.path: s for p, s in zip(resolved, stderr)},
-                     {p.path: v for p, v in zip(resolved, start)}, float(np.sqrt(np.mean(r**2))), method, steps,
-                     time.perf_counter() - t0, image, problem.history, warnings)
+    named = lambda xs: dict(zip(paths, xs))
+    return FitResult(named(values), named(stderr), named(start), point.rmse, method, steps, time.perf_counter() - t0,
+                     point.image, problem.history, warnings, named(interval), objective)
+
+
+@dataclass
+class _Point:
+    """The fit's renders at y: residuals r (k, n) and Jacobians J (k, n, p) of its k renders (1 or
+    2, with independent keys) over the n compared pixel channels, (h, w) compared pixels."""
+
+    y: np.ndarray
+    r: np.ndarray
+    jac: np.ndarray
+    image: np.ndarray
+    shape: tuple
+
+    @property
+    def loss(self) -> float:  # the mean over pairs of renders of r_i . r_j ("cross"), r . r ("squared")
+        return float(_pairs(self.r[..., None], self.r[..., None])[0, 0])
+
+    @property
+    def rmse(self) -> float:
+        return float(np.sqrt(np.mean(self.r[0] ** 2)))
+
+    @property
+    def mean_jacobian(self):
+        return self.jac.mean(axis=0)
+
+    @property
+    def gradient(self):  # half the loss's gradient: each Jacobian meets the other renders' residuals
+        return _pairs(self.jac, self.r[..., None])[:, 0]
+
+    @property
+    def hessian(self):
+        """The Gauss-Newton matrix, from the renders' Jacobians crossed (its expectation is the
+        noise-free one); the mean Jacobian's where that is not positive definite."""
+        h = _pairs(self.jac, self.jac)
+        if np.linalg.eigvalsh(h)[0] > 1e-12 * max(np.trace(h), 1e-300):
+            return h
+        j = self.mean_jacobian
+        return j.T @ j
+
+    def covariance(self):
+        """Standard errors of y and the estimates' correlations: the sandwich H^-1 M H^-1, M from
+        BLOCK x BLOCK blocks of compared pixels (nan where the image does not determine y)."""
+        p = self.y.size
+        if not _informative(self.mean_jacobian).all():
+            return np.full(p, np.nan), np.full((p, p), np.nan)
+        h, w = self.shape
+        share = _pairs(self.jac, self.r[..., None], per_row=True)[..., 0]  # each pixel channel's share of g: (n, p)
+        share = share.reshape(h, w, 3, p).sum(axis=2)
+        b = BLOCK if (h // BLOCK) * (w // BLOCK) >= 10 * p else 1
+        hb, wb = -(-h // b) * b, -(-w // b) * b
+        padded = np.zeros((hb, wb, p))
+        padded[:h, :w] = share
+        blocks = padded.reshape(hb // b, b, wb // b, b, p).sum(axis=(1, 3)).reshape(-1, p)
+        m = blocks.T @ blocks * len(blocks) / max(len(blocks) - p, 1)
+        try:
+            h_inv = np.linalg.inv(self.hessian)
+        except np.linalg.LinAlgError:
+            return np.full(p, np.nan), np.full((p, p), np.nan)
+        cov = h_inv @ m @ h_inv
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        return se, cov / np.maximum(np.outer(se, se), 1e-300)
+
+
+def _pairs(a, b, per_row: bool = False):
+    """The mean over ordered pairs i != j of the k renders of a_i^T b_j ((k, n, p) and (k, n, q)
+    -> (p, q)), or with `per_row` of the rows' products ((n, p, q)); a_0^T b_0 for one render.
+    Each factor then comes from a render independent of the other's."""
+    k = a.shape[0]
+    if per_row:
+        both, same = np.einsum("np,nq->npq", a.sum(0), b.sum(0)), np.einsum("knp,knq->npq", a, b)
+    else:
+        both, same = a.sum(0).T @ b.sum(0), np.einsum("knp,knq->pq", a, b)
+    return same if k == 1 else (both - same) / (k * (k - 1))
 
 
 @dataclass
 class _Problem:
-    """One fit: its parameters (fitted as y: logarithms of the positive ones), bounds, compiled
-    programs and their arguments, and the history of solver steps."""
+    """One fit: its parameters (fitted as y: logarithms of the positive ones, then the exposure's),
+    compiled programs and their arguments, the target, and the history of solver steps."""
 
     resolved: list
-    positive: list
-    bounds: dict
+    scene_positive: list
+    exposure: bool
     programs: "_FitPrograms"
-    args: tuple  # (arrays, camera, key, pooled target)
-    pool: int
+    args: tuple  # (arrays, camera, keys (k,), mask)
+    target: np.ndarray  # (h, w, 3) compared target (masked, pooled), float64
     verbose: bool
     history: list = dataclasses.field(default_factory=list)
+    steps: int = 0
+
+    @property
+    def paths(self) -> list:
+        return [p.path for p in self.resolved] + ([EXPOSURE] if self.exposure else [])
+
+    @property
+    def positive(self) -> list:
+        return self.scene_positive + ([True] if self.exposure else [])
 
     def to_y(self, values):
-        return np.array([np.log(x) if pos else x for x, pos in zip(values, self.positive)], np.float32)
+        return np.array([np.log(x) if pos else x for x, pos in zip(values, self.positive)], np.float64)
 
     def to_values(self, y):
         return [float(np.exp(v)) if pos else float(v) for v, pos in zip(np.asarray(y), self.positive)]
 
-    def jacobian(self, y):
-        """(J, residuals, image) at y: one program renders and differentiates."""
-        jac, (r, image) = self.programs.jacobian(jnp.asarray(y), self.args)
-        return np.asarray(jac), np.asarray(r), np.asarray(image)
+    def renders(self, y):
+        """(compared renders (k, n), their Jacobians (k, n, p_scene), mean full image) at y."""
+        n = len(self.resolved)
+        jac, (compared, image) = self.programs.jacobian(jnp.asarray(y[:n], jnp.float32), self.args)
+        k = compared.shape[0]
+        return (np.asarray(compared, np.float64).reshape(k, -1), np.asarray(jac, np.float64).reshape(k, -1, n),
+                np.asarray(image))
 
-    def record(self, step, loss, y):
-        values = self.to_values(y)
-        rmse = float(np.sqrt(2 * loss / self.args[3].size))
-        self.history.append((int(step), rmse, {p.path: v for p, v in zip(self.resolved, values)}))
+    def evaluate(self, y) -> _Point:
+        y = np.asarray(y, np.float64)
+        compared, jac, image = self.renders(y)
+        scale = float(np.exp(y[-1])) if self.exposure else 1.0
+        r = scale * compared - self.target.ravel()
+        jac = scale * jac
+        if self.exposure:  # d(s I) / d(log s) = s I
+            jac = np.concatenate([jac, scale * compared[..., None]], axis=-1)
+        return _Point(y, r, jac, image * scale, self.target.shape[:2])
+
+    def best_exposure(self, y) -> float:
+        """The least-squares scale of the render at y against the target."""
+        compared = self.renders(y)[0].mean(axis=0)
+        return float(compared @ self.target.ravel() / max(compared @ compared, 1e-300))
+
+    def record(self, point: _Point):
+        values = self.to_values(point.y)
+        self.history.append((self.steps, point.rmse, dict(zip(self.paths, values))))
         if self.verbose:
-            _log.info("fit step %3d  rmse %.5g  %s", int(step), rmse, _fmt(self.resolved, values))
+            _log.info("fit step %3d  rmse %.5g  %s", self.steps, point.rmse, _fmt(self.paths, values))
 
 
-def _multistart(problem: _Problem, compiled_fit, options, n: int) -> list:
+def _multistart(problem: _Problem, compiled_fit, options, key, bounds, n: int) -> list:
     """The best of a grid of n starts per parameter (log-spaced for positive ones) within the
-    bounds, rendered as one sweep (one compiled program)."""
+    bounds, rendered as one sweep (one compiled program) with the first render's key and samples;
+    with `fit_exposure`, each compared at its best scale."""
     axes = [np.exp(np.linspace(np.log(lo), np.log(hi), n)) if pos else np.linspace(lo, hi, n)
-            for (lo, hi), pos in zip((problem.bounds[p.path] for p in problem.resolved), problem.positive)]
-    _, _, key, target = problem.args
+            for (lo, hi), pos in zip(bounds, problem.scene_positive)]
     swept = sweep(compiled_fit, {p.path: a for p, a in zip(problem.resolved, axes)}, key, options, grid=True)
     nothing_to_keep()  # under the CLI, a signal now ends the fit at once (jaxrt.signals): it writes only at the end
-    errors = np.array([float(jnp.mean((_pool(jnp.asarray(im), problem.pool) - target) ** 2)) for im in swept.images])
+    target = problem.target.ravel()
+    weight = np.asarray(problem.args[3])[..., None]
+    errors = []
+    for image in swept.images:
+        compared = _pool(np.asarray(image, np.float64) * weight, problem.programs.pool).ravel()
+        scale = compared @ target / max(compared @ compared, 1e-300) if problem.exposure else 1.0
+        errors.append(float(np.mean((scale * compared - target) ** 2)))
     best = int(np.argmin(errors))
     start = [float(swept.values[p.path][best]) for p in problem.resolved]
     if problem.verbose:
-        _log.info("fit multi-start: %d starts, best %s (rmse %.4g)", len(errors), _fmt(problem.resolved, start),
+        _log.info("fit multi-start: %d starts, best %s (rmse %.4g)", len(errors), _fmt(problem.paths, start),
                   np.sqrt(errors[best]))
     return start
 
 
-def _solve(problem: _Problem, start, max_steps: int):
-    """Levenberg-Marquardt with forward-mode Jacobians from `start`, where they say something
-    there; once more from where it stopped (with fresh damping) if it does not converge. Returns
-    (y, J, residuals, image, steps, converged)."""
-    y0 = jnp.asarray(problem.to_y(start))
-    jac, r, image = problem.jacobian(y0)
-    y, steps, converged = np.asarray(y0), 0, False
-    if _informative(jac).all():
-        y, converged, steps = problem.programs.least_squares(y0, problem.args)
-        y, steps = np.asarray(y), int(steps)
-        jac, r, image = problem.jacobian(y)
-    if _informative(jac).all() and not bool(converged):
-        if problem.verbose:
-            _log.info("fit: Levenberg-Marquardt did not converge in %d steps: continuing from its last point", max_steps)
-        y, converged, more = problem.programs.least_squares(jnp.asarray(y), problem.args)
-        y, steps = np.asarray(y), steps + int(more)
-        jac, r, image = problem.jacobian(y)
-    return y, jac, r, image, steps, bool(converged)
+def _levenberg_marquardt(problem: _Problem, point: _Point, max_steps: int, stop: float, rtol: float):
+    """Damped Gauss-Newton steps (Marquardt's diagonal scaling, Nielsen's damping update) on the
+    loss, from the host: each trial is one render with derivatives; a trial that lowers the loss
+    is taken. Returns (the last point taken, converged)."""
+    damping, growth = 1e-3, 2.0
+    problem.record(point)
+    if not _informative(point.mean_jacobian).all():  # no Gauss-Newton step exists: the fallback's case
+        return point, False
+    limit = _step_limit(point, stop, rtol)
+    while problem.steps < max_steps:
+        g, h = point.gradient, point.hessian
+        step = -np.linalg.solve(h + damping * np.diag(np.diag(h)), g)
+        if np.all(np.abs(step) <= limit):  # the step is below the noise: taking it would only dither
+            return point, True
+        predicted = -(2 * g @ step + step @ h @ step)  # the loss's decrease that the quadratic model predicts
+        trial = problem.evaluate(point.y + step)
+        problem.steps += 1
+        decrease = point.loss - trial.loss
+        if decrease > 0 and predicted > 0:
+            damping *= max(1 / 3, 1 - (2 * decrease / predicted - 1) ** 3)
+            growth = 2.0
+            point = trial
+            problem.record(point)
+            limit = _step_limit(point, stop, rtol)
+            if np.all(np.abs(step) <= limit):
+                return point, True
+        else:
+            damping *= growth
+            growth *= 2
+            if damping > 1e8:  # no step along the Gauss-Newton direction lowers the loss: a minimum at this resolution
+                return point, True
+    return point, False
 
 
-def _fallback(problem: _Problem, start, y_lm, r_lm, why: str):
+def _step_limit(point: _Point, stop: float, rtol: float):
+    """Per (log) parameter: the step below which Levenberg-Marquardt stops."""
+    return np.maximum(stop * np.nan_to_num(point.covariance()[0]), rtol * (1 + np.abs(point.y)))
+
+
+def _fallback(problem: _Problem, start: _Point, lm: _Point, bounds, why: str):
     """Nelder-Mead on the same objective within the search bounds (unbounded, it was measured to
     run the focus distance off to 2.9e4 with bounds 0.87..7.8 on a noisy objective), from the
-    start or where Levenberg-Marquardt stopped, whichever is better. Returns (y, J, residuals,
-    image, steps)."""
+    start or where Levenberg-Marquardt stopped, whichever is better. Returns (point, steps)."""
     if problem.verbose:
         _log.info("fit: derivative-free fallback (Nelder-Mead): %s", why)
-    box = tuple(jnp.asarray(problem.to_y([problem.bounds[p.path][k] for p in problem.resolved])) for k in (0, 1))
-    inside = lambda y: np.clip(np.asarray(y), *map(np.asarray, box))
-    y0 = problem.to_y(start)
-    y_nm = inside(y_lm) if np.sum(r_lm**2) < np.sum(problem.jacobian(y0)[1] ** 2) else inside(y0)
-    y, _, steps = problem.programs.nelder_mead(jnp.asarray(y_nm), (problem.args, box))
-    y = inside(y)
-    jac, r, image = problem.jacobian(y)
-    problem.record(steps, 0.5 * float(np.sum(r.astype(np.float64) ** 2)), y)
-    return y, jac, r, image, int(steps)
-
-
-# Where the solver's per-step callback reports: the innermost running fit's recorder. The compiled
-# solver programs are shared between fits, so the callback cannot close over one fit, and it runs
-# on XLA's callback thread, so a context variable would not reach it: a process-wide stack. (A
-# solver stepped from the host would need neither.)
-_STEP_RECORDERS: list = []
-
-
-def _record_step(step, loss, y):
-    if _STEP_RECORDERS:
-        _STEP_RECORDERS[-1](step, loss, y)
-
-
-def _on_solver_step(**kw):
-    jax.debug.callback(_record_step, kw["num_steps"][1], kw["loss_this_step"][1], kw["y"][1])
+    box = tuple(jnp.asarray(problem.to_y([b[k] for b in bounds]), jnp.float32) for k in (0, 1))
+    inside = lambda y: np.clip(np.asarray(y, np.float64), *map(np.asarray, box))
+    y0 = inside(lm.y if lm.loss < start.loss else start.y)
+    args = (problem.args, jnp.asarray(problem.target, jnp.float32), box)
+    y, _, steps = problem.programs.nelder_mead(jnp.asarray(y0, jnp.float32), args, problem.exposure)
+    point = problem.evaluate(inside(y))
+    problem.steps += int(steps)
+    problem.record(point)
+    return point, int(steps)
 
 
 @dataclass(frozen=True)
 class _FitPrograms:
-    jacobian: Callable  # (y, args) -> (J, (residuals, image))
-    least_squares: Callable  # (y0, args) -> (y, converged, steps)
-    nelder_mead: Callable  # (y0, (args, box)) -> (y, converged, steps)
+    jacobian: Callable  # (y_scene, args) -> (J, (compared renders, mean image))
+    nelder_mead: Callable  # (y0, (args, target, box), exposure) -> (y, converged, steps)
+    pool: int
 
 
 _FIT_PROGRAMS: dict = {}
 
 
-def _fit_programs(resolved, positive, options, pool, rtol, atol, max_steps) -> _FitPrograms:
-    """The fit's jitted programs, shared by every fit of the same parameters, options and solver
-    settings: the scene's arrays, camera, key and target are arguments, so a second fit of a scene
-    with the same structure and sizes (another target, start or key) compiles nothing."""
-    cache_key = (tuple((p.path, p.ident) for p in resolved), positive, options, pool, rtol, atol, max_steps)
+def _fit_programs(resolved, options, pool, renders) -> _FitPrograms:
+    """The fit's jitted programs, shared by every fit of the same parameters, options, pooling and
+    number of renders: the scene's arrays, camera, keys, mask and target are arguments, so every
+    step and start, and a second fit of a scene with the same structure and sizes (another
+    target, start or key), compiles nothing."""
+    cache_key = (tuple((p.path, p.ident) for p in resolved), options, pool, renders)
     if cache_key in _FIT_PROGRAMS:
         return _FIT_PROGRAMS[cache_key]
+    positive = [p.path in POSITIVE for p in resolved]
     from_y = lambda y: [jnp.exp(y[i]) if pos else y[i] for i, pos in enumerate(positive)]
 
-    def with_image(y, args):
-        arrays, cam, key, target = args
-        image = render(*apply(resolved, arrays, cam, from_y(y)), key, options)
-        r = (_pool(image, pool) - target).ravel()
-        return r, (r, image)
+    def compared(y, args):
+        arrays, cam, keys, weight = args
+        scene = apply(resolved, arrays, cam, from_y(y))
+        images = jax.lax.map(lambda k: render(*scene, k, options), keys)  # one traced render for both keys
+        pooled = jax.vmap(lambda im: _pool(im * weight[..., None], pool))(images)
+        return pooled, (pooled, images.mean(axis=0))
 
-    residuals = lambda y, args: with_image(y, args)[0]
-    bounded_loss = lambda y, a: 0.5 * jnp.sum(residuals(jnp.clip(y, *a[1]), a[0]) ** 2)
+    def loss(y, a, exposure):
+        (args, target, (lo, hi)) = a
+        y = jnp.clip(y, lo, hi)
+        n = len(resolved)
+        pooled = compared(y[:n], args)[0]
+        r = ((jnp.exp(y[n]) if exposure else 1.0) * pooled - target[None]).reshape(pooled.shape[0], -1)
+        if r.shape[0] == 1:
+            return jnp.sum(r * r)
+        total = jnp.sum(r, axis=0)
+        return (jnp.sum(total * total) - jnp.sum(r * r)) / (r.shape[0] * (r.shape[0] - 1))
+
     # (the solver state holds a jaxpr, which jit cannot return: keep what is needed)
     summary = lambda sol: (sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"])
-    lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=_on_solver_step)
-    nm = optx.NelderMead(rtol=rtol, atol=NELDER_MEAD_ATOL)
+    nm = optx.NelderMead(rtol=1e-4, atol=NELDER_MEAD_ATOL)
     programs = _FitPrograms(
-        jax.jit(jax.jacfwd(with_image, has_aux=True)),  # one program: Jacobian, residuals and render
-        jax.jit(lambda y, a: summary(optx.least_squares(residuals, lm, y, a, max_steps=max_steps, throw=False))),
-        jax.jit(lambda y, a: summary(optx.minimise(bounded_loss, nm, y, a, max_steps=20 * max_steps, throw=False))))
+        jax.jit(jax.jacfwd(compared, has_aux=True)),  # one program: Jacobians, compared renders and the image
+        jax.jit(lambda y, a, exposure: summary(optx.minimise(lambda y, a: loss(y, a, exposure), nm, y, a,
+                                                             max_steps=600, throw=False)), static_argnums=2),
+        pool)
     _FIT_PROGRAMS[cache_key] = programs
     while len(_FIT_PROGRAMS) > 4:
         _FIT_PROGRAMS.pop(next(iter(_FIT_PROGRAMS)))
@@ -338,13 +511,14 @@ def _pool(image, k: int):
 
 
 def _bounds(path, value, given):
+    positive = path in POSITIVE or path == EXPOSURE
     if given is not None:
         lo, hi = float(given[0]), float(given[1])
-        if not (lo < hi) or (path in POSITIVE and lo <= 0):
-            raise JaxrtError(f"fit bounds for {path}: expected lo < hi{' and lo > 0' if path in POSITIVE else ''}, "
+        if not (lo < hi) or (positive and lo <= 0):
+            raise JaxrtError(f"fit bounds for {path}: expected lo < hi{' and lo > 0' if positive else ''}, "
                              f"got {given!r}")
         return lo, hi
-    if path in POSITIVE:
+    if positive:
         base = value if value > 0 else 0.04
         return base / 3, base * 3  # with 5 starts: x1/3, x0.58, x1, x1.7, x3 (a start off by 2x does not land on the truth)
     return value - 1.0, value + 1.0
@@ -355,23 +529,5 @@ def _informative(jac):
     return np.linalg.norm(jac, axis=0) > 1e-6 * max(1.0, np.linalg.norm(jac))
 
 
-def _stderr(jac, r, y, positive):
-    """Gauss-Newton standard errors (mapped from log space for positive parameters) and the
-    correlation matrix of the estimates; nan where the Jacobian does not determine them."""
-    n, p = jac.shape
-    s2 = float(r @ r) / max(n - p, 1)
-    jtj = jac.T.astype(np.float64) @ jac.astype(np.float64)
-    informative = _informative(jac)
-    try:
-        if not informative.all():
-            raise np.linalg.LinAlgError
-        cov = s2 * np.linalg.inv(jtj)
-        se_y = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        corr = cov / np.maximum(np.outer(se_y, se_y), 1e-300)
-    except np.linalg.LinAlgError:
-        se_y, corr = np.full(p, np.nan), np.full((p, p), np.nan)
-    return [float(np.exp(v) * s) if pos else float(s) for v, s, pos in zip(y, se_y, positive)], corr
-
-
-def _fmt(resolved, values) -> str:
-    return "  ".join(f"{p.path.split('.')[-1]} {v:.5g}" for p, v in zip(resolved, values))
+def _fmt(paths, values) -> str:
+    return "  ".join(f"{p.split('.')[-1]} {v:.5g}" for p, v in zip(paths, values))

@@ -153,7 +153,7 @@ def test_fit_recovers_focus_distance_and_aperture_from_a_far_start(textured_48x3
     c = textured_48x36
     key = jax.random.key(3)
     target = _target(c, key, 2.6, 0.15, FIT16)
-    result = jaxrt.fit_focus(c, target, key=key, options=FIT16, multistart=1, verbose=False)
+    result = jaxrt.fit_focus(c, target, key=key, options=FIT16, multistart=1, objective="squared", verbose=False)
     assert result.method == "levenberg-marquardt"
     np.testing.assert_allclose(result.values["camera.focus_distance"], 2.6, rtol=1e-3)
     np.testing.assert_allclose(result.values["camera.aperture"], 0.15, rtol=1e-3)
@@ -212,7 +212,7 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys
     jaxrt.write_exr(str(target), _target(textured_48x36, jax.random.key(5), 2.8, 0.12, FIT16))
     out = tmp_path / "fit.exr"
     fit = ["fit", TEXTURED, str(target), "--spp", "16", "--seed", "5",
-           "--init", "camera.focus_distance=3.3", "--multistart", "1", "-o", str(out)]
+           "--init", "camera.focus_distance=3.3", "--multistart", "1", "--objective", "squared", "-o", str(out)]
     r = run_cli(fit, tmp_path, capsys)
     assert r.returncode == 0, r.stderr
     record = json.loads((tmp_path / "fit.json").read_text())
@@ -220,7 +220,9 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys
     values, stderr = record["values"], record["stderr"]
     assert abs(values["camera.focus_distance"] / 2.8 - 1) < 1e-3 and abs(values["camera.aperture"] / 0.12 - 1) < 1e-3
     for path in ("camera.focus_distance", "camera.aperture"):
-        assert f"  {path} = {values[path]:.6g} +- {stderr[path]:.2g}" in r.stdout.splitlines(), r.stdout
+        lo, hi = record["interval_95"][path]
+        line = f"  {path} = {values[path]:.6g} +- {stderr[path]:.2g}  (95%: {lo:.6g} .. {hi:.6g})"
+        assert line in r.stdout.splitlines(), r.stdout
     assert record["history"] and "step" in r.stdout
     assert jaxrt.read_exr(str(out))[0].shape == (36, 48, 3)
     bad = run_cli(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], tmp_path, capsys)

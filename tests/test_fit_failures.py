@@ -15,10 +15,13 @@ from test_fit import FIT_OPTS, REPO, TEXTURED, _target
 
 FAILURES = {
     # case: (scene (None: textured_focus.toml without its textures), size, (focus, aperture) of the target,
-    #        target key, target spp, noise, expect a warning, multi-start (textureless: from a single
-    #        start at the scene's values it lands on the truth, as the key is the fit's own)
-    "textureless": (None, (24, 18), (2.6, 0.15), 3, 4, 0.0, True, 3),
-    "noisy target": ("textured_focus.toml", (16, 12), (2.6, 0.15), 3, 4, 0.05, False, 1),
+    #        target key, target spp, noise, expect a warning, multi-start, objective).
+    # textureless: a target of another key, as a real one is (probed at 24x18 and 48x36 over two
+    # target keys, both objectives: every fit wrong, by 70% to 1e4x in focus, and every one warned);
+    # noisy target: the target's own key and the "squared" objective, so that only the added
+    # Gaussian noise stands between the fit and the truth.
+    "textureless": (None, (24, 18), (2.6, 0.15), 5, 16, 0.0, True, 3, "cross"),
+    "noisy target": ("textured_focus.toml", (16, 12), (2.6, 0.15), 3, 4, 0.05, False, 1, "squared"),
 }
 
 
@@ -27,7 +30,7 @@ def test_where_the_fit_fails_it_says_so(case):
     """Never a silent wrong answer: a textureless scene (blur only at silhouettes, which forward
     derivatives do not see) is reported as poorly determined; a noisy target is recovered within
     its standard errors. (A target with other samples: test_fit.py asserts the accuracy.)"""
-    name, (w, h), (focus, aperture), key, spp, noise, warn, multistart = FAILURES[case]
+    name, (w, h), (focus, aperture), key, spp, noise, warn, multistart, objective = FAILURES[case]
     scene = jaxrt.load_scene(TEXTURED if name is None else os.path.join(REPO, "scenes", name))
     if name is None:
         scene = scene.replace(materials={k: dataclasses.replace(m, texture=None) for k, m in scene.materials.items()})
@@ -37,7 +40,7 @@ def test_where_the_fit_fails_it_says_so(case):
     target = _target(c, jax.random.key(key), focus, aperture, dataclasses.replace(FIT_OPTS, spp=spp))
     target = target + np.random.default_rng(0).normal(scale=noise * target.mean(), size=target.shape).astype(np.float32)
     r = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT_OPTS, multistart=multistart, max_steps=30,
-                        verbose=False)
+                        objective=objective, verbose=False)
     err_f = abs(r.values["camera.focus_distance"] / focus - 1)
     err_a = abs(r.values["camera.aperture"] / aperture - 1)
     correct = err_f < 0.01 and err_a < 0.05
