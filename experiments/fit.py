@@ -1,18 +1,29 @@
-"""Success rate of `jaxrt.fit_focus` over a grid of initial guesses, against a target rendered with
-another key and 4x the samples (the noise a real target has relative to the fit's own renders).
+"""`jaxrt.fit_focus` against targets rendered with other keys at 4x the fit's samples: the bias of
+the two objectives against spp, and issue 21's targets over 20 keys (accuracy, interval coverage,
+steps, time); then the time of one fit at 192x128 with a 69k-triangle mesh in the scene.
 
-    python experiments/fit.py             # ~15 minutes on 2 cores
+    python experiments/fit.py             # ~25 minutes on 2 cores
     python experiments/fit.py --replot
 
-Scene scenes/textured_focus.toml at 48x36; truth focus 2.6, aperture 0.15; target at 128 spp,
-fit at 32 spp, pool 2, each with its own key. Initial guesses: focus and aperture each x0.5, x1,
-x2 of the truth (9 pairs): from single starts and with the multi-start sweep for one pair of
-keys, from single starts for a second pair. Success = focus within 1%, aperture within 5%, at
-most 30 steps. Writes experiments/results/fit.json and fit.png.
+Scene scenes/textured_focus.toml at 96x72, truth focus 2.6, aperture 0.15, each target and fit
+with its own key.
+
+1. Bias: fits at 4, 8, 16 and 32 spp with the "squared" and the "cross" objective from the
+   scene's start (focus 3.5, aperture 0.08; multistart 1), 10 target keys each: the mean error with its
+   standard error, the mean reported standard error against the spread, and how often the 95%
+   interval covers the truth.
+2. Targets: 20 keys at 16 spp (the defaults: objective "cross", multistart 5), each from one
+   of the 9 starts (focus, aperture) x (0.5, 1, 2) of the truth in turn. Success = focus within 0.5%, aperture
+   within 2%, at most 20 steps; and the 95% intervals' coverage.
+3. Time: the same scene at 192x128 with the Stanford bunny (69,451 triangles, ../shared/meshes)
+   on the floor, 16 spp, the default multi-start: the first fit (with compiling) and a second one
+   with another key (compiled programs reused).
+Writes experiments/results/fit.json and fit.png.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -21,88 +32,144 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from experiments.common import save_figure, study_main  # noqa: E402
+from experiments.common import MESHES, panels, save_figure, study_main  # noqa: E402
 
 SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes", "textured_focus.toml")
 TRUTH = {"camera.focus_distance": 2.6, "camera.aperture": 0.15}
+SIZE = (96, 72)
+BIAS_SPP, BIAS_KEYS = (4, 8, 16, 32), 10
+TARGET_KEYS, FIT_SPP = 20, 16
 FACTORS = (0.5, 1.0, 2.0)
-TARGET_SPP, FIT_SPP, POOL = 128, 32, 2
-RUNS = ((11, 3, 1), (11, 3, 5), (12, 4, 1))  # (target key, fit key, multistart)
+MULTISTART = 5  # the default: from one start 2x the truth, the focus ran off to a local minimum beyond the objects
+FOCUS_LIMIT, APERTURE_LIMIT, STEP_LIMIT = 0.005, 0.02, 20
+BUNNY = os.path.join(MESHES, "stanford-bunny.obj")
 
 
-def run_label(run) -> str:
-    return f"target key {run[0]}, fit key {run[1]}, multistart {run[2]}"
+def _fits(jaxrt, compiled, spp: int, objective: str, keys, starts, multistart: int = 1):
+    """One fit per (target key, start): errors, standard errors and coverage (relative units)."""
+    import jax
+    import jax.numpy as jnp
+
+    options, _ = jaxrt.options_from_settings(dataclasses.replace(compiled.scene.render, spp=spp))
+    pf, pa = (jaxrt.parameter(compiled, p) for p in TRUTH)
+    arrays, camera = pa.set(*pf.set(compiled.arrays, compiled.camera, jnp.float32(2.6)), jnp.float32(0.15))
+    render = jax.jit(jaxrt.render, static_argnums=3)
+    rows = []
+    for key, start in zip(keys, starts):
+        target = np.asarray(render(arrays, camera, jax.random.key(1000 + key), dataclasses.replace(options, spp=4 * spp)))
+        t0 = time.perf_counter()
+        r = jaxrt.fit_focus(compiled, target, key=jax.random.key(key), init=start, options=options,
+                            multistart=multistart, objective=objective, verbose=False)
+        row = {"spp": spp, "objective": objective, "key": key, "start": start, "steps": r.steps, "method": r.method,
+               "seconds": time.perf_counter() - t0, "warnings": r.warnings}
+        for path, truth in TRUTH.items():
+            name = path.split(".")[1]
+            lo, hi = r.interval[path]
+            row.update({f"{name}_error": r.values[path] / truth - 1, f"{name}_stderr": r.stderr[path] / truth,
+                        f"{name}_covered": bool(lo <= truth <= hi)})
+        rows.append(row)
+        print({k: v for k, v in row.items() if k != "warnings"}, flush=True)
+    return rows
+
+
+def summary(rows) -> dict:
+    out = {"fits": len(rows), "max_steps": max(r["steps"] for r in rows),
+           "mean_seconds": float(np.mean([r["seconds"] for r in rows[1:] or rows]))}  # the first fit compiles
+    for name in ("focus_distance", "aperture"):
+        err = np.array([r[f"{name}_error"] for r in rows])
+        out[name] = {"mean_error": float(err.mean()), "sem": float(err.std(ddof=1) / np.sqrt(len(err))),
+                     "spread": float(err.std(ddof=1)), "mean_stderr": float(np.mean([r[f"{name}_stderr"] for r in rows])),
+                     "coverage": float(np.mean([r[f"{name}_covered"] for r in rows]))}
+    return out
 
 
 def run(record):
     import jax
-    import jax.numpy as jnp
 
     import jaxrt
 
-    c = jaxrt.compile_scene(jaxrt.load_scene(SCENE), width=48, height=36)
-    pf, pa = jaxrt.parameter(c, "camera.focus_distance"), jaxrt.parameter(c, "camera.aperture")
-    a, cam = pa.set(*pf.set(c.arrays, c.camera, jnp.float32(2.6)), jnp.float32(0.15))
-    render = jax.jit(jaxrt.render, static_argnums=3)
-    targets = {k: np.asarray(render(a, cam, jax.random.key(k), jaxrt.RenderOptions(spp=TARGET_SPP, tile_size=8, batch=64)))
-               for k in sorted({r[0] for r in RUNS})}
-    opts = jaxrt.RenderOptions(spp=FIT_SPP, tile_size=8, batch=64)
-    rows = []
-    for target_key, fit_key, multistart in RUNS:
-        for ff in FACTORS:
-            for fa in FACTORS:
-                init = {"camera.focus_distance": 2.6 * ff, "camera.aperture": 0.15 * fa}
-                t0 = time.perf_counter()
-                r = jaxrt.fit_focus(c, targets[target_key], key=jax.random.key(fit_key), init=init, options=opts,
-                                    multistart=multistart, pool=POOL, verbose=False)
-                err_f = r.values["camera.focus_distance"] / 2.6 - 1
-                err_a = r.values["camera.aperture"] / 0.15 - 1
-                row = {"target_key": target_key, "fit_key": fit_key, "multistart": multistart, "focus_factor": ff,
-                       "aperture_factor": fa, "focus_error": err_f, "aperture_error": err_a,
-                       "focus_stderr": r.stderr["camera.focus_distance"] / 2.6,
-                       "aperture_stderr": r.stderr["camera.aperture"] / 0.15, "steps": r.steps, "method": r.method,
-                       "warnings": r.warnings, "seconds": time.perf_counter() - t0,
-                       "success": bool(abs(err_f) <= 0.01 and abs(err_a) <= 0.05 and r.steps <= 30)}
-                rows.append(row)
-                print(row, flush=True)
-    record["fits"] = rows
-    record["success_rate"] = {run_label(run): sum(r["success"] for r in _rows(rows, run)) / len(FACTORS) ** 2
-                              for run in RUNS}
+    scene = jaxrt.load_scene(SCENE)
+    compiled = jaxrt.compile_scene(scene, width=SIZE[0], height=SIZE[1])
+    far = {"camera.focus_distance": scene.camera.focus_distance, "camera.aperture": scene.camera.aperture}
+    record["bias"] = []
+    for spp in BIAS_SPP:
+        for objective in ("squared", "cross"):
+            rows = _fits(jaxrt, compiled, spp, objective, range(BIAS_KEYS), [far] * BIAS_KEYS)
+            record["bias"].append({"spp": spp, "objective": objective, **summary(rows), "rows": rows})
+    starts = [{"camera.focus_distance": 2.6 * ff, "camera.aperture": 0.15 * fa} for ff in FACTORS for fa in FACTORS]
+    rows = _fits(jaxrt, compiled, FIT_SPP, "cross", range(100, 100 + TARGET_KEYS),
+                 [starts[i % len(starts)] for i in range(TARGET_KEYS)], multistart=MULTISTART)
+    for r in rows:
+        r["success"] = bool(abs(r["focus_distance_error"]) <= FOCUS_LIMIT and abs(r["aperture_error"]) <= APERTURE_LIMIT
+                            and r["steps"] <= STEP_LIMIT)
+    record["targets"] = {**summary(rows), "success_rate": float(np.mean([r["success"] for r in rows])), "rows": rows}
+    if os.path.exists(BUNNY):
+        record["time"] = _time_with_a_mesh(jax, jaxrt, scene)
 
 
-def _rows(rows, run):
-    return [r for r in rows if (r["target_key"], r["fit_key"], r["multistart"]) == tuple(run)]
+def _time_with_a_mesh(jax, jaxrt, scene):
+    """Seconds of a fit at 192x128, 16 spp, with the bunny on the floor: compile apart."""
+    import jax.numpy as jnp
+
+    bunny = jaxrt.MeshInstance(mesh="bunny", material="bunny", transform=({"scale": 6.0}, {"translate": [-0.7, -0.2, -0.4]}))
+    scene = scene.replace(materials={**scene.materials, "bunny": jaxrt.Material(diffuse=[0.75, 0.72, 0.65])},
+                          meshes={"bunny": jaxrt.MeshAsset(file=BUNNY, smooth=True)}, shapes=list(scene.shapes) + [bunny])
+    compiled = jaxrt.compile_scene(scene, width=192, height=128)
+    options, _ = jaxrt.options_from_settings(dataclasses.replace(scene.render, spp=16))
+    pf, pa = (jaxrt.parameter(compiled, p) for p in TRUTH)
+    arrays, camera = pa.set(*pf.set(compiled.arrays, compiled.camera, jnp.float32(2.6)), jnp.float32(0.15))
+    target = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(arrays, camera, jax.random.key(2000),
+                                                                 dataclasses.replace(options, spp=64)))
+    out = {"size": [192, 128], "spp": 16, "triangles": int(compiled.arrays.triangles.shape[0]), "fits": []}
+    for key in (1, 2):
+        t0 = time.perf_counter()
+        r = jaxrt.fit_focus(compiled, target, key=jax.random.key(key), options=options, verbose=False)
+        out["fits"].append({"key": key, "seconds": time.perf_counter() - t0, "steps": r.steps,
+                            "focus_error": r.values["camera.focus_distance"] / 2.6 - 1,
+                            "aperture_error": r.values["camera.aperture"] / 0.15 - 1,
+                            "focus_stderr": r.stderr["camera.focus_distance"] / 2.6,
+                            "aperture_stderr": r.stderr["camera.aperture"] / 0.15})
+        print(out["fits"][-1], flush=True)
+    return out
 
 
 def plot(record, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(RUNS), figsize=(5 * len(RUNS), 4.4))
-    for ax, run in zip(axes, RUNS):
-        rows = _rows(record["fits"], run)
-        success = np.zeros((len(FACTORS), len(FACTORS)))
-        for r in rows:
-            i, j = FACTORS.index(r["aperture_factor"]), FACTORS.index(r["focus_factor"])
-            success[i, j] = r["success"]
-            ax.text(j, i, f"f {r['focus_error'] * 100:+.2f}%\na {r['aperture_error'] * 100:+.1f}%\n{r['steps']} st",
-                    ha="center", va="center", fontsize=8, color="black" if r["success"] else "white")
-        ax.imshow(success, cmap="RdYlGn", vmin=0, vmax=1)
-        ax.set_xticks(range(3), [f"x{f:g}" for f in FACTORS])
-        ax.set_yticks(range(3), [f"x{f:g}" for f in FACTORS])
-        ax.set_xlabel("initial focus distance / truth")
-        ax.set_ylabel("initial aperture / truth")
-        ax.set_title(f"{run_label(run)}\nsuccess {record['success_rate'][run_label(run)] * 100:.0f}%", fontsize=9)
-    fig.suptitle(f"fit_focus against a target with another key ({record['target_spp']} spp; fit {record['fit_spp']} spp, "
-                 f"pool {record['pool']}); green = focus within 1%, aperture within 5%, at most 30 steps", fontsize=9)
+    fig, axes = panels(3, 5, 4)
+    for ax, name in zip(axes[:2], ("focus_distance", "aperture")):
+        for objective, color in (("squared", "tab:red"), ("cross", "tab:blue")):
+            rows = [b for b in record["bias"] if b["objective"] == objective]
+            spp = [b["spp"] for b in rows]
+            mean = np.array([b[name]["mean_error"] for b in rows]) * 100
+            sem = np.array([b[name]["sem"] for b in rows]) * 100
+            ax.errorbar(spp, mean, yerr=2 * sem, color=color, marker="o", capsize=3, label=f"{objective} (mean, 2 s.e.)")
+            ax.plot(spp, np.array([b[name]["spread"] for b in rows]) * 100, color=color, ls=":", label=f"{objective}: spread")
+        ax.axhline(0, color="gray", lw=0.8)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("fit spp (target 4x)")
+        ax.set_ylabel(f"{name.replace('_', ' ')} error (%)")
+        ax.set_title(f"{name.replace('_', ' ')}: bias over {BIAS_KEYS} keys", fontsize=9)
+        ax.legend(fontsize=7)
+    t = record["targets"]
+    ax = axes[2]
+    for k, name in enumerate(("focus_distance", "aperture")):
+        err = np.array([r[f"{name}_error"] for r in t["rows"]]) * 100
+        se = np.array([r[f"{name}_stderr"] for r in t["rows"]]) * 100
+        ax.errorbar(np.arange(len(err)) + 0.2 * k, err, yerr=1.96 * se, fmt="o", capsize=2,
+                    label=f"{name.replace('_', ' ')} (95% interval), covered {t[name]['coverage'] * 100:.0f}%")
+    for lim in (FOCUS_LIMIT, APERTURE_LIMIT):
+        ax.axhspan(-lim * 100, lim * 100, color="green", alpha=0.08)
+    ax.axhline(0, color="gray", lw=0.8)
+    ax.set_xlabel("target key (starts 0.5x-2x in turn)")
+    ax.set_ylabel("error (%)")
+    ax.set_title(f"{len(t['rows'])} targets at {FIT_SPP} spp: success {t['success_rate'] * 100:.0f}%, "
+                 f"at most {t['max_steps']} steps", fontsize=9)
+    ax.legend(fontsize=7)
     save_figure(fig, path)
 
 
 def fill(record, args):
-    record.update(scene="scenes/textured_focus.toml", truth=TRUTH, size=[48, 36], target_spp=TARGET_SPP,
-                  fit_spp=FIT_SPP, pool=POOL)
+    record.update(scene="scenes/textured_focus.toml", truth=TRUTH, size=list(SIZE), fit_spp=FIT_SPP,
+                  limits={"focus": FOCUS_LIMIT, "aperture": APERTURE_LIMIT, "steps": STEP_LIMIT})
     run(record)
 
 

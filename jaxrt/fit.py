@@ -169,7 +169,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     start = [init_values[p.path] for p in resolved]
     if multistart > 1:
-        start = _multistart(problem, compiled_fit, each, keys[0], [bounds[p.path] for p in resolved], multistart)
+        start = _multistart(problem, compiled_fit, each, keys, [bounds[p.path] for p in resolved], multistart)
     if fit_exposure:
         exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(problem.to_y(start + [1.0]))
         if not exposure > 0:
@@ -177,13 +177,14 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         start.append(exposure)
         bounds[EXPOSURE] = _bounds(EXPOSURE, exposure, given_bounds.get(EXPOSURE))
     paths = problem.paths
-    point, converged = _levenberg_marquardt(problem, problem.evaluate(problem.to_y(start)), max_steps, stop, rtol)
+    box = tuple(problem.to_y([bounds[p][k] for p in paths]) for k in (0, 1))
+    point, converged = _levenberg_marquardt(problem, problem.evaluate(problem.to_y(start)), max_steps, stop, rtol, box)
     method, steps = "levenberg-marquardt", problem.steps
     informative = _informative(point.mean_jacobian)
     if not informative.all() or not converged:
         why = ("the image does not depend on " + ", ".join(p for p, ok in zip(paths, informative) if not ok)
                if not informative.all() else f"Levenberg-Marquardt did not converge in {max_steps} steps")
-        point, nm_steps = _fallback(problem, problem.evaluate(problem.to_y(start)), point, [bounds[p] for p in paths], why)
+        point, nm_steps = _fallback(problem, problem.evaluate(problem.to_y(start)), point, box, why)
         method, steps = "nelder-mead", steps + nm_steps
 
     values = problem.to_values(point.y)
@@ -333,42 +334,51 @@ class _Problem:
             _log.info("fit step %3d  rmse %.5g  %s", self.steps, point.rmse, _fmt(self.paths, values))
 
 
-def _multistart(problem: _Problem, compiled_fit, options, key, bounds, n: int) -> list:
+def _multistart(problem: _Problem, compiled_fit, options, keys, bounds, n: int) -> list:
     """The best of a grid of n starts per parameter (log-spaced for positive ones) within the
-    bounds, rendered as one sweep (one compiled program) with the first render's key and samples;
-    with `fit_exposure`, each compared at its best scale."""
+    bounds, by the fit's own objective: each of its renders is one sweep (one compiled program)
+    with that render's key and samples; with `fit_exposure`, each start at its best scale."""
     axes = [np.exp(np.linspace(np.log(lo), np.log(hi), n)) if pos else np.linspace(lo, hi, n)
             for (lo, hi), pos in zip(bounds, problem.scene_positive)]
-    swept = sweep(compiled_fit, {p.path: a for p, a in zip(problem.resolved, axes)}, key, options, grid=True)
+    grid = {p.path: a for p, a in zip(problem.resolved, axes)}
+    sweeps = [sweep(compiled_fit, grid, key, options, grid=True) for key in keys]
     nothing_to_keep()  # under the CLI, a signal now ends the fit at once (jaxrt.signals): it writes only at the end
     target = problem.target.ravel()
     weight = np.asarray(problem.args[3])[..., None]
     errors = []
-    for image in swept.images:
-        compared = _pool(np.asarray(image, np.float64) * weight, problem.programs.pool).ravel()
-        scale = compared @ target / max(compared @ compared, 1e-300) if problem.exposure else 1.0
-        errors.append(float(np.mean((scale * compared - target) ** 2)))
+    for images in zip(*(s.images for s in sweeps)):
+        compared = np.stack([_pool(np.asarray(im, np.float64) * weight, problem.programs.pool).ravel() for im in images])
+        mean = compared.mean(axis=0)
+        scale = mean @ target / max(mean @ mean, 1e-300) if problem.exposure else 1.0
+        r = (scale * compared - target)[..., None]
+        errors.append(float(_pairs(r, r)[0, 0]) / target.size)
     best = int(np.argmin(errors))
-    start = [float(swept.values[p.path][best]) for p in problem.resolved]
+    start = [float(sweeps[0].values[p.path][best]) for p in problem.resolved]
     if problem.verbose:
-        _log.info("fit multi-start: %d starts, best %s (rmse %.4g)", len(errors), _fmt(problem.paths, start),
-                  np.sqrt(errors[best]))
+        _log.info("fit multi-start: %d starts, best %s (loss %.4g per compared value)", len(errors),
+                  _fmt(problem.paths, start), errors[best])
     return start
 
 
-def _levenberg_marquardt(problem: _Problem, point: _Point, max_steps: int, stop: float, rtol: float):
+def _levenberg_marquardt(problem: _Problem, point: _Point, max_steps: int, stop: float, rtol: float, box):
     """Damped Gauss-Newton steps (Marquardt's diagonal scaling, Nielsen's damping update) on the
     loss, from the host: each trial is one render with derivatives; a trial that lowers the loss
-    is taken. Returns (the last point taken, converged)."""
-    damping, growth = 1e-3, 2.0
+    is taken. Converged when a step, taken or proposed, moves every parameter by less than the
+    noise (`_step_limit`: near the minimum the loss is rough at that scale, as the derivatives
+    leave out visibility, and the Gauss-Newton model's own minimum need not exist); not when the
+    damping runs away or `max_steps` is spent. Steps
+    are clipped to `box` ((lo, hi) in y: the search bounds), so that a far start cannot run a
+    focus distance off toward infinity (measured: from 2x the truth, it did). Returns (the last
+    point taken, converged)."""
     problem.record(point)
     if not _informative(point.mean_jacobian).all():  # no Gauss-Newton step exists: the fallback's case
         return point, False
+    damping, growth = 1e-3, 2.0
     limit = _step_limit(point, stop, rtol)
-    while problem.steps < max_steps:
+    while problem.steps < max_steps and damping <= 1e8:
         g, h = point.gradient, point.hessian
-        step = -np.linalg.solve(h + damping * np.diag(np.diag(h)), g)
-        if np.all(np.abs(step) <= limit):  # the step is below the noise: taking it would only dither
+        step = np.clip(point.y - np.linalg.solve(h + damping * np.diag(np.diag(h)), g), *box) - point.y
+        if np.all(np.abs(step) <= limit):  # a step below the noise, taken or not, would only dither
             return point, True
         predicted = -(2 * g @ step + step @ h @ step)  # the loss's decrease that the quadratic model predicts
         trial = problem.evaluate(point.y + step)
@@ -385,8 +395,6 @@ def _levenberg_marquardt(problem: _Problem, point: _Point, max_steps: int, stop:
         else:
             damping *= growth
             growth *= 2
-            if damping > 1e8:  # no step along the Gauss-Newton direction lowers the loss: a minimum at this resolution
-                return point, True
     return point, False
 
 
@@ -395,16 +403,15 @@ def _step_limit(point: _Point, stop: float, rtol: float):
     return np.maximum(stop * np.nan_to_num(point.covariance()[0]), rtol * (1 + np.abs(point.y)))
 
 
-def _fallback(problem: _Problem, start: _Point, lm: _Point, bounds, why: str):
+def _fallback(problem: _Problem, start: _Point, lm: _Point, box, why: str):
     """Nelder-Mead on the same objective within the search bounds (unbounded, it was measured to
     run the focus distance off to 2.9e4 with bounds 0.87..7.8 on a noisy objective), from the
     start or where Levenberg-Marquardt stopped, whichever is better. Returns (point, steps)."""
     if problem.verbose:
         _log.info("fit: derivative-free fallback (Nelder-Mead): %s", why)
-    box = tuple(jnp.asarray(problem.to_y([b[k] for b in bounds]), jnp.float32) for k in (0, 1))
-    inside = lambda y: np.clip(np.asarray(y, np.float64), *map(np.asarray, box))
+    inside = lambda y: np.clip(np.asarray(y, np.float64), *box)
     y0 = inside(lm.y if lm.loss < start.loss else start.y)
-    args = (problem.args, jnp.asarray(problem.target, jnp.float32), box)
+    args = (problem.args, jnp.asarray(problem.target, jnp.float32), tuple(jnp.asarray(b, jnp.float32) for b in box))
     y, _, steps = problem.programs.nelder_mead(jnp.asarray(y0, jnp.float32), args, problem.exposure)
     point = problem.evaluate(inside(y))
     problem.steps += int(steps)

@@ -162,19 +162,55 @@ def test_fit_recovers_focus_distance_and_aperture_from_a_far_start(textured_48x3
     assert result.image.shape == (36, 48, 3)
 
 
+@pytest.fixture(scope="module")
+def textured_96x72():
+    return jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=96, height=72)
+
+
 @pytest.mark.parametrize("target_key", [7, 11])
-def test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start(textured_48x36, target_key):
-    """The README's claim: against a target rendered with another key (64 spp), a 16-spp fit from
-    the scene's start (focus 35% long, aperture half the truth) lands within 1% in focus and 5% in
-    aperture. Measured over target keys 7, 11, 13, 17, 19, 23: focus +0.5..+0.8%, aperture
-    -3.7..+0.2%. The focus bias is systematic (the fit's own noise; issue 21), so an unlucky key
-    could cross 1% (about 2 sd away); the keys here are fixed, the result deterministic. The same
-    fit at 16 x 12 pixels and 16 spp was +16% / -82%, which these limits reject."""
-    c = textured_48x36
+def test_fit_to_a_target_with_other_samples_is_accurate_from_a_far_start(textured_96x72, target_key):
+    """Issue 21's target on one small case: against a target rendered with another key at 4x the
+    fit's samples (64 spp), a 16-spp fit (the default "cross" objective) from the scene's start
+    (focus 35% long, aperture half the truth) lands within 0.5% in focus and 2% in aperture, in
+    at most 20 renders, and its 95% intervals cover the truth. At this size the spread over 12
+    keys was 0.18% (focus) and 1.0% (aperture), so each limit is 2-3 sd: a random key fails one
+    about 1 time in 20 (the keys here are fixed, the result deterministic). The "squared"
+    objective's aperture bias at this size, -1.6% (its intervals covered the truth 3 times in
+    12), is what the interval check rejects."""
+    c = textured_96x72
     target = _target(c, jax.random.key(target_key), 2.6, 0.15, dataclasses.replace(FIT16, spp=64))
     result = jaxrt.fit_focus(c, target, key=jax.random.key(3), options=FIT16, multistart=1, verbose=False)
-    assert abs(result.values["camera.focus_distance"] / 2.6 - 1) < 0.01, result
-    assert abs(result.values["camera.aperture"] / 0.15 - 1) < 0.05, result
+    assert result.objective == "cross" and result.method == "levenberg-marquardt" and result.steps <= 20, result
+    assert abs(result.values["camera.focus_distance"] / 2.6 - 1) < 0.005, result
+    assert abs(result.values["camera.aperture"] / 0.15 - 1) < 0.02, result
+    for path, truth in (("camera.focus_distance", 2.6), ("camera.aperture", 0.15)):
+        lo, hi = result.interval[path]
+        assert lo < truth < hi, (path, lo, hi)
+
+
+def test_a_mask_hides_pixels_and_the_exposure_is_fitted(textured_48x36):
+    """The target is the fit's own render (same key, "squared": the truth is an exact zero) at
+    0.6x the exposure, with a corner overwritten: masked out, the corner changes nothing, and
+    focus, aperture and exposure come back to 1e-3 from a far start. The same fit without the mask
+    is pulled off by the corner (checked: more than 1% in some value), so the mask is what works."""
+    c = textured_48x36
+    key = jax.random.key(3)
+    target = 0.6 * _target(c, key, 2.6, 0.15, FIT16)
+    target[-12:, :16] = 5.0  # on the floor's texture (the top rows are black sky, which no parameter changes)
+    mask = np.ones(target.shape[:2], bool)
+    mask[-12:, :16] = False
+    fit = lambda m: jaxrt.fit_focus(c, target, key=key, options=FIT16, multistart=1, objective="squared", mask=m,
+                                    fit_exposure=True, verbose=False)
+    result = fit(mask)
+    want = {"camera.focus_distance": 2.6, "camera.aperture": 0.15, "exposure": 0.6}
+    for path, truth in want.items():
+        np.testing.assert_allclose(result.values[path], truth, rtol=1e-3, err_msg=path)
+    unmasked = fit(None).values
+    assert max(abs(unmasked[p] / truth - 1) for p, truth in want.items()) > 0.01, unmasked
+    with pytest.raises(jaxrt.JaxrtError, match="fit mask"):
+        jaxrt.fit_focus(c, target, key=key, mask=np.zeros(target.shape[:2]))
+    with pytest.raises(jaxrt.JaxrtError, match="fit mask"):
+        jaxrt.fit_focus(c, target, key=key, mask=np.ones((4, 4)))
 
 
 def test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative():
@@ -203,6 +239,10 @@ def test_fit_refuses_bad_input():
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, bounds={"camera.aperture": (0.2, 0.1)})
     with pytest.raises(jaxrt.JaxrtError, match="scalar parameters"):
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, params=("camera.position",))
+    with pytest.raises(jaxrt.JaxrtError, match="objective"):
+        jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, objective="l1")
+    with pytest.raises(jaxrt.JaxrtError, match="exposure"):
+        jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, init={"exposure": 2.0})
 
 
 def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys, textured_48x36):
@@ -227,6 +267,22 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys
     assert jaxrt.read_exr(str(out))[0].shape == (36, 48, 3)
     bad = run_cli(fit[:-2] + ["--init", "camera.fov=30", "-o", str(out)], tmp_path, capsys)
     assert bad.returncode == 2 and "--init" in bad.stderr and "Traceback" not in bad.stderr
+    # a darker target with a spoiled corner, a PNG mask that hides it, and the exposure fitted
+    image = 0.5 * _target(textured_48x36, jax.random.key(5), 2.8, 0.12, FIT16)
+    image[-12:, :16] = 5.0
+    jaxrt.write_exr(str(target), image)
+    mask = np.full((36, 48, 3), 255, np.uint8)
+    mask[-12:, :16] = 0
+    from PIL import Image
+    Image.fromarray(mask).save(tmp_path / "mask.png")
+    r = run_cli(fit[:-2] + ["--mask", str(tmp_path / "mask.png"), "--fit-exposure", "-o", str(out)], tmp_path, capsys)
+    assert r.returncode == 0, r.stderr
+    record = json.loads((tmp_path / "fit.json").read_text())
+    assert abs(record["values"]["exposure"] / 0.5 - 1) < 1e-3 and record["mask"].endswith("mask.png"), record
+    assert abs(record["values"]["camera.aperture"] / 0.12 - 1) < 1e-3, record
+    Image.fromarray(mask[:30]).save(tmp_path / "small.png")
+    bad = run_cli(fit[:-2] + ["--mask", str(tmp_path / "small.png"), "-o", str(out)], tmp_path, capsys)
+    assert bad.returncode == 2 and "--mask" in bad.stderr and "48x30" in bad.stderr, bad.stderr
 
 
 CENTRAL_DIFFERENCES = {"camera.fov": 0.05, "lights[0].position": 0.01, "materials.floor.diffuse": 0.01}  # path: step

@@ -41,7 +41,8 @@ class _Model:
 
 def _fit(seed: int, renders: int):
     model = _Model(np.random.default_rng(seed), renders)
-    point, converged = _levenberg_marquardt(model, model.evaluate(np.array([1.5 * TRUTH])), 30, 0.01, 1e-9)
+    point, converged = _levenberg_marquardt(model, model.evaluate(np.array([1.5 * TRUTH])), 30, 0.01, 1e-9,
+                                            (np.array([0.1]), np.array([10.0])))
     assert converged
     return point.y[0], point.covariance()[0][0]
 
