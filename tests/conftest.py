@@ -124,6 +124,7 @@ SLOW = {
         "test_shrinking_area_light_approaches_the_point_light",
     ],
     "test_fit.py": [
+        "test_a_mask_hides_pixels_and_the_exposure_is_fitted",
         "test_cli_fit_prints_the_result_and_writes_the_fitted_render",
         "test_fit_falls_back_to_nelder_mead_where_the_image_carries_no_derivative",
         "test_fit_recovers_focus_distance_and_aperture_from_a_far_start",
