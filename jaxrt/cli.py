@@ -101,7 +101,7 @@ BENCH_STUDIES = {
     "variance": "each sampler's per-pixel variance estimate against the spread across 256 keys; replicates' cost (~3 min)",
     "stability": "acne and leaks across scales, large coordinates, watertightness over 1e6 rays (~5 min)",
     "sweeps": "vmap sweeps against loops of renders, and their memory (~5 min)",
-    "fit": "focus and aperture recovery from 9 starts, other keys (~20 min)",
+    "fit": "focus and aperture against targets of other keys: bias against spp, interval coverage, speed (~10 min)",
     "profile": "where a sample's time goes in render: camera, hits, surface, direct light, ray tree, host loop (~4 min)",
     "schedules": "the wavefront against the per-sample schedule on every example scene, images compared (~10 min)",
     "instancing": "herds of 10-900 placements of a mesh, flattened against shared: build memory and time, render (~5 min)",

@@ -114,8 +114,8 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     `objective` "cross" renders `options.spp` as `CROSS_RENDERS` independent renders of
     spp // CROSS_RENDERS samples (at least 1) and is unbiased by the fit's own noise; "squared"
-    renders once with `key` (see the module docstring). `mask` (H, W) weights in [0, 1] (0: the pixel is not compared).
-    `fit_exposure` fits a scale factor of the render too (result path "exposure"; a photograph
+    renders once with `key` (see the module docstring). `mask`: (H, W) weights in [0, 1] (0: the
+    pixel is not compared). `fit_exposure` fits a scale factor of the render too (result path "exposure"; a photograph
     or another renderer's image is rarely at jaxrt's exposure), started at its least-squares
     value. `pool` > 1 compares pool x pool block means instead of pixels.
 
@@ -178,13 +178,14 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         bounds[EXPOSURE] = _bounds(EXPOSURE, exposure, given_bounds.get(EXPOSURE))
     paths = problem.paths
     box = tuple(problem.to_y([bounds[p][k] for p in paths]) for k in (0, 1))
-    point, converged = _levenberg_marquardt(problem, problem.evaluate(problem.to_y(start)), max_steps, stop, rtol, box)
+    first = problem.evaluate(problem.to_y(start))
+    point, converged = _levenberg_marquardt(problem, first, max_steps, stop, rtol, box)
     method, steps = "levenberg-marquardt", problem.steps
     informative = _informative(point.mean_jacobian)
     if not informative.all() or not converged:
         why = ("the image does not depend on " + ", ".join(p for p, ok in zip(paths, informative) if not ok)
                if not informative.all() else f"Levenberg-Marquardt did not converge in {max_steps} steps")
-        point, nm_steps = _fallback(problem, problem.evaluate(problem.to_y(start)), point, box, why)
+        point, nm_steps = _fallback(problem, first, point, box, why)
         method, steps = "nelder-mead", steps + nm_steps
 
     values = problem.to_values(point.y)
