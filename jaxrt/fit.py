@@ -68,6 +68,9 @@ OBJECTIVES = ("cross", "squared")
 NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the objective
 Z95 = 1.959964  # the two-sided 95% normal quantile: `FitResult.interval`
 CROSS_RENDERS = 2  # the "cross" objective's independent renders (spp // 2 samples each; measured: 4 and 8 were no better)
+# The multi-start only ranks a coarse grid (starts 1.7x apart), by an objective that noise does not
+# bias: it renders 1/MULTISTART_THINNING of the fit's samples. At 4 it was 3/4 of a fit's time.
+MULTISTART_THINNING = 4
 BLOCK = 4  # the sandwich's blocks are BLOCK x BLOCK compared pixels: a tent or gaussian filter correlates neighbours
 
 
@@ -169,7 +172,8 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
 
     start = [init_values[p.path] for p in resolved]
     if multistart > 1:
-        start = _multistart(problem, compiled_fit, each, keys, [bounds[p.path] for p in resolved], multistart)
+        coarse = dataclasses.replace(each, spp=max(1, each.spp // MULTISTART_THINNING))
+        start = _multistart(problem, compiled_fit, coarse, keys, [bounds[p.path] for p in resolved], multistart)
     if fit_exposure:
         exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(problem.to_y(start + [1.0]))
         if not exposure > 0:

@@ -29,8 +29,9 @@ from jaxrt.errors import JaxrtError
 from jaxrt.options import RenderOptions
 from jaxrt.params import apply, parameter, prepare
 from jaxrt.processes import current as current_group, group_stop, stop_slots, sum_over_processes
-from jaxrt.render import compile_program, pixel_moments, program_options, tile_layout
+from jaxrt.render import compile_program, default_batches_per_call, pixel_moments, program_options, tile_layout
 from jaxrt.scene.compile import CompiledScene
+from jaxrt.wavefront import uses_wavefront
 
 
 @dataclass
@@ -84,7 +85,13 @@ def sweep(compiled: CompiledScene, params: Mapping, key, options: RenderOptions 
     n_calls = -(-k_total // per_call)
     # pad with copies of the last variant so every call has the same shape (one program)
     pick = np.minimum(np.arange(n_calls * per_call), k_total - 1).reshape(n_calls, per_call)
-    batches = tile_layout(camera.width, camera.height, options.tile_size, options.batch)
+    batch = options.batch
+    if uses_wavefront(arrays, options):
+        # one queue per call of up to CALL_SAMPLES samples, as `render_tiles` runs it (the same bits
+        # for any grouping): a batch's few rays would leave most of a wave's lanes idle (measured
+        # on a 69k-triangle mesh at 192x128, 2 spp: 1 s per variant whatever its samples)
+        batch *= default_batches_per_call(options, -(-camera.width * camera.height // batch))
+    batches = tile_layout(camera.width, camera.height, options.tile_size, batch)
     n_pix = camera.width * camera.height
 
     def program(a, c, k, ids, vals):

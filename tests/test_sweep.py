@@ -57,6 +57,30 @@ def test_sweep_equals_single_renders_and_does_not_depend_on_its_size(lens_scene,
     assert focus_sweep.complete and focus_sweep.values["camera.focus_distance"].shape == (5,)
 
 
+def test_a_sweep_through_the_wavefront_equals_single_renders():
+    """A mesh's BVH runs as the wavefront, whose sweep calls take whole queues of up to
+    CALL_SAMPLES samples (not one 64-pixel batch: its 128 rays filled 1/64 of a wave). The
+    variants match single renders as above, and the bits do not depend on the other variants."""
+    from jaxrt.wavefront import uses_wavefront
+
+    scene = jaxrt.load_scene(os.path.join(REPO, "scenes", "textured_focus.toml"))
+    spot = jaxrt.MeshInstance(mesh="spot", material="plain", transform=({"translate": [-0.8, 0.5, 0.0]},))
+    scene = scene.replace(materials={**scene.materials, "plain": jaxrt.Material(diffuse=0.7)},
+                          meshes={"spot": jaxrt.MeshAsset(file=os.path.join(REPO, "jaxrt", "data", "spot.obj"))},
+                          shapes=list(scene.shapes) + [spot])
+    c = jaxrt.compile_scene(scene, width=24, height=16)
+    assert uses_wavefront(c.arrays, OPTS)
+    key, focus = jax.random.key(4), FOCUS[:3]
+    swept = jaxrt.sweep(c, {"camera.focus_distance": focus}, key, OPTS)
+    p = jaxrt.parameter(c, "camera.focus_distance")
+    for k, v in enumerate(focus):
+        single = jaxrt.render_tiles(*p.set(c.arrays, c.camera, jnp.float32(v)), key, OPTS).image
+        rel = np.abs(swept.images[k] - single) / np.maximum(np.abs(single), 1e-6)
+        assert rel.max() <= 1e-4 and np.mean(swept.images[k] == single) > 0.9, (k, rel.max())
+    alone = jaxrt.sweep(c, {"camera.focus_distance": focus[1:2]}, key, OPTS)
+    np.testing.assert_array_equal(alone.images[0], swept.images[1])
+
+
 @pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices (tests/conftest.py forces them)")
 def test_two_devices_give_the_same_bits_as_one(lens_scene, focus_sweep):
     key = jax.random.key(3)
