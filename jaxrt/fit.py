@@ -69,7 +69,9 @@ NELDER_MEAD_ATOL = 1e-6  # on the simplex's (log) parameters and on the objectiv
 Z95 = 1.959964  # the two-sided 95% normal quantile: `FitResult.interval`
 CROSS_RENDERS = 2  # the "cross" objective's independent renders (spp // 2 samples each; measured: 4 and 8 were no better)
 # The multi-start only ranks a coarse grid (starts 1.7x apart), by an objective that noise does not
-# bias: it renders 1/MULTISTART_THINNING of the fit's samples. At 4 it was 3/4 of a fit's time.
+# bias: it renders 1/MULTISTART_THINNING of the fit's samples (measured at 192x128, 16 spp, a
+# 69k-triangle mesh: 25 starts took 15.9 s of a 29 s fit at full samples, 6.5 s of 21 s at 1/4,
+# and picked the same start).
 MULTISTART_THINNING = 4
 BLOCK = 4  # the sandwich's blocks are BLOCK x BLOCK compared pixels: a tent or gaussian filter correlates neighbours
 
