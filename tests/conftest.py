@@ -219,6 +219,7 @@ SLOW = {
         "test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it[kdtree-100000]",
     ],
     "test_sweep.py": [
+        "test_a_sweep_through_the_wavefront_equals_single_renders",
         "test_cli_sweep_writes_every_variant_a_contact_sheet_and_a_manifest",
         "test_light_and_albedo_sweep_match_the_closed_form",
         "test_sweep_equals_single_renders_and_does_not_depend_on_its_size",
