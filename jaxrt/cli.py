@@ -654,6 +654,14 @@ def _fit(args) -> int:
     check_output_path(args.output, "-o/--output")
     check_output_path(record_path, "the fit's record")
     target = read_linear_image(args.target, "target")
+    mask = None
+    if args.mask:
+        mask = read_linear_image(args.mask, "--mask").max(axis=2) > 0.5
+        if mask.shape != target.shape[:2]:
+            raise JaxrtError(f"--mask {args.mask}: the mask is {mask.shape[1]}x{mask.shape[0]}, the target "
+                             f"{target.shape[1]}x{target.shape[0]}; expected the same size")
+        if not mask.any():
+            raise JaxrtError(f"--mask {args.mask}: no pixel is above 0.5, so nothing would be compared")
     scene = _with_overrides(_load_scene(args), args)
     options, _ = jaxrt.options_from_settings(scene.render, _render_where(args))
     compiled = jaxrt.compile_scene(scene, width=target.shape[1], height=target.shape[0])
@@ -665,6 +673,8 @@ def _fit(args) -> int:
         out = {}
         for item in items:
             path, sep, text = item.partition("=")
+            if sep and path.strip() == "exposure" and not args.fit_exposure:
+                raise JaxrtError(f"{flag} exposure: the exposure is fitted only with --fit-exposure")
             if not sep or path.strip() not in fitted:
                 raise JaxrtError(f"{flag}: expected PATH=VALUE with PATH one of {', '.join(fitted)}, got {item!r}")
             try:
@@ -675,14 +685,6 @@ def _fit(args) -> int:
 
     init = pairs(args.init, "--init", float)
     bounds = pairs(args.bounds, "--bounds", lambda t: tuple(float(x) for x in t.split(":")))
-    mask = None
-    if args.mask:
-        mask = read_linear_image(args.mask, "--mask").max(axis=2) > 0.5
-        if mask.shape != target.shape[:2]:
-            raise JaxrtError(f"--mask {args.mask}: the mask is {mask.shape[1]}x{mask.shape[0]}, the target "
-                             f"{target.shape[1]}x{target.shape[0]}; expected the same size")
-        if not mask.any():
-            raise JaxrtError(f"--mask {args.mask}: no pixel is above 0.5, so nothing would be compared")
     result = jaxrt.fit_focus(compiled, target, key=jax.random.key(args.seed), init=init, params=params, bounds=bounds,
                              options=options, multistart=args.multistart, max_steps=args.max_steps,
                              pool=args.pool, objective=args.objective, mask=mask, fit_exposure=args.fit_exposure)

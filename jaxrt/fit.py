@@ -179,7 +179,9 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     if fit_exposure:
         exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(problem.to_y(start + [1.0]))
         if not exposure > 0:
-            raise JaxrtError(f"fit exposure: expected a start > 0, got {exposure!r} (is the render black?)")
+            raise JaxrtError(f"fit init exposure: expected a value > 0, got {exposure!r}" if EXPOSURE in init else
+                             f"fit exposure: the least-squares start is {exposure:.4g}, not > 0 (is the render "
+                             "black where the target is not, or the mask empty of both?)")
         start.append(exposure)
         bounds[EXPOSURE] = _bounds(EXPOSURE, exposure, given_bounds.get(EXPOSURE))
     paths = problem.paths

@@ -243,6 +243,8 @@ def test_fit_refuses_bad_input():
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, objective="l1")
     with pytest.raises(jaxrt.JaxrtError, match="exposure"):
         jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, init={"exposure": 2.0})
+    with pytest.raises(jaxrt.JaxrtError, match="init exposure: expected a value > 0"):
+        jaxrt.fit_focus(c, np.zeros((12, 16, 3)), key=key, init={"exposure": -1.0}, fit_exposure=True, multistart=1)
 
 
 def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys, textured_48x36):
@@ -283,6 +285,8 @@ def test_cli_fit_prints_the_result_and_writes_the_fitted_render(tmp_path, capsys
     Image.fromarray(mask[:30]).save(tmp_path / "small.png")
     bad = run_cli(fit[:-2] + ["--mask", str(tmp_path / "small.png"), "-o", str(out)], tmp_path, capsys)
     assert bad.returncode == 2 and "--mask" in bad.stderr and "48x30" in bad.stderr, bad.stderr
+    bad = run_cli(fit[:-2] + ["--init", "exposure=2", "-o", str(out)], tmp_path, capsys)
+    assert bad.returncode == 2 and "--fit-exposure" in bad.stderr, bad.stderr
 
 
 CENTRAL_DIFFERENCES = {"camera.fov": 0.05, "lights[0].position": 0.01, "materials.floor.diffuse": 0.01}  # path: step
