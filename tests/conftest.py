@@ -105,6 +105,7 @@ SLOW = {
         "test_the_geometric_terms_are_the_expected_tests_of_random_lines",
     ],
     "test_beam.py": [
+        "test_a_panel_standing_on_a_floor_is_resolved_where_their_depth_order_flips",
         "test_a_floor_reaching_behind_the_camera_and_shading_match_supersampling",
         "test_cli_beams_writes_outputs_replays_its_manifest_and_keeps_finished_batches",
         "test_coverage_of_a_sphere_in_front_of_a_quad_is_exact",
@@ -113,6 +114,7 @@ SLOW = {
         "test_small_off_axis_spheres_cover_their_exact_area",
     ],
     "test_distributed.py": [
+        "test_area_light_irradiance_matches_closed_form[disk]",
         "test_absent_features_are_not_compiled",
         "test_every_feature_is_bitwise_deterministic_across_tiles[sobol]",
         "test_every_feature_is_bitwise_deterministic_across_tiles[stratified]",
@@ -140,6 +142,7 @@ SLOW = {
     "test_pins.py": [f"test_example_scene_renders_its_pinned_bits[{os.path.basename(p)}]"
                      for p in glob.glob(os.path.join(REPO, "scenes", "*.toml"))],
     "test_render.py": [
+        "test_cli_adaptive_render_writes_sample_count_and_variance_channels",
         "test_the_wavefront_traces_the_ray_trees_of_the_stack_path_and_a_split_queue_gives_its_bits",
         "test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing",
         "test_diffuse_quad_under_point_light_matches_closed_form",
@@ -153,6 +156,7 @@ SLOW = {
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
     ],
     "test_spatial.py": [
+        "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[nested_grid-True-1.0]",
         "test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them",
         "test_deep_trees_never_overflow_their_stack",
         "test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes",
@@ -172,6 +176,7 @@ SLOW = {
         "test_cli_writes_the_aovs_asked_for_and_the_manifest_replays_them",
     ],
     "test_mitsuba_xml.py": [
+        "test_cli_renders_an_xml_with_defines_and_its_manifest_replays_them",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[cornell_box-2048-beyond20-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[textured_thinlens-256-beyond21-None]",
         "test_jaxrt_renders_the_xml_as_mitsuba_does[sky-128-beyond22-8]",
@@ -184,12 +189,14 @@ SLOW = {
         "test_the_maps_samples_have_the_density_they_report_and_integrate_its_light",
     ],
     "test_path.py": [
+        "test_a_glass_sphere_in_a_white_furnace_disappears",
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
         "test_the_image_does_not_depend_on_tiles_batches_or_calls",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[small light, diffuse]",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[big light, sharp highlight]",
     ],
     "test_instancing.py": [
+        "test_two_level_search_matches_brute_force_over_flattened_instances[static]",
         "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",
         "test_shared_instances_render_the_flattened_image",
         "test_reverse_mode_gradients_through_shared_instances_are_the_flattened_ones",
@@ -210,6 +217,7 @@ SLOW = {
         "test_a_signal_while_python_imports_jax_exits_with_its_status[SIGINT]",
     ],
     "test_stability.py": [
+        "test_degenerate_shapes_render_finite_or_are_refused_by_name",
         "test_degenerate_triangles_are_never_hit_and_needles_are_hit_where_float64_says",
         "test_grazing_rays_over_a_tessellated_floor_find_the_brute_force_hits",
         "test_median_splits_cost_more_on_a_skewed_distribution_and_every_split_stays_exact",
