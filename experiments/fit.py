@@ -45,18 +45,26 @@ FOCUS_LIMIT, APERTURE_LIMIT, STEP_LIMIT = 0.005, 0.02, 20
 BUNNY = os.path.join(MESHES, "stanford-bunny.obj")
 
 
-def _fits(jaxrt, compiled, spp: int, objective: str, keys, starts, multistart: int = 1):
-    """One fit per (target key, start): errors, standard errors and coverage (relative units)."""
+def _truth_renderer(jaxrt, compiled):
+    """(key, options) -> the scene's image at the true focus and aperture."""
     import jax
     import jax.numpy as jnp
 
-    options, _ = jaxrt.options_from_settings(dataclasses.replace(compiled.scene.render, spp=spp))
     pf, pa = (jaxrt.parameter(compiled, p) for p in TRUTH)
     arrays, camera = pa.set(*pf.set(compiled.arrays, compiled.camera, jnp.float32(2.6)), jnp.float32(0.15))
     render = jax.jit(jaxrt.render, static_argnums=3)
+    return lambda key, options: np.asarray(render(arrays, camera, jax.random.key(key), options))
+
+
+def _fits(jaxrt, compiled, spp: int, objective: str, keys, starts, multistart: int = 1):
+    """One fit per (target key, start): errors, standard errors and coverage (relative units)."""
+    import jax
+
+    options, _ = jaxrt.options_from_settings(dataclasses.replace(compiled.scene.render, spp=spp))
+    truth = _truth_renderer(jaxrt, compiled)
     rows = []
     for key, start in zip(keys, starts):
-        target = np.asarray(render(arrays, camera, jax.random.key(1000 + key), dataclasses.replace(options, spp=4 * spp)))
+        target = truth(1000 + key, dataclasses.replace(options, spp=4 * spp))
         t0 = time.perf_counter()
         r = jaxrt.fit_focus(compiled, target, key=jax.random.key(key), init=start, options=options,
                             multistart=multistart, objective=objective, verbose=False)
@@ -109,17 +117,12 @@ def run(record):
 
 def _time_with_a_mesh(jax, jaxrt, scene):
     """Seconds of a fit at 192x128, 16 spp, with the bunny on the floor: compile apart."""
-    import jax.numpy as jnp
-
     bunny = jaxrt.MeshInstance(mesh="bunny", material="bunny", transform=({"scale": 6.0}, {"translate": [-0.7, -0.2, -0.4]}))
     scene = scene.replace(materials={**scene.materials, "bunny": jaxrt.Material(diffuse=[0.75, 0.72, 0.65])},
                           meshes={"bunny": jaxrt.MeshAsset(file=BUNNY, smooth=True)}, shapes=list(scene.shapes) + [bunny])
     compiled = jaxrt.compile_scene(scene, width=192, height=128)
     options, _ = jaxrt.options_from_settings(dataclasses.replace(scene.render, spp=16))
-    pf, pa = (jaxrt.parameter(compiled, p) for p in TRUTH)
-    arrays, camera = pa.set(*pf.set(compiled.arrays, compiled.camera, jnp.float32(2.6)), jnp.float32(0.15))
-    target = np.asarray(jax.jit(jaxrt.render, static_argnums=3)(arrays, camera, jax.random.key(2000),
-                                                                 dataclasses.replace(options, spp=64)))
+    target = _truth_renderer(jaxrt, compiled)(2000, dataclasses.replace(options, spp=64))
     out = {"size": [192, 128], "spp": 16, "triangles": int(compiled.arrays.triangles.shape[0]), "fits": []}
     for key in (1, 2):
         t0 = time.perf_counter()
@@ -131,8 +134,6 @@ def _time_with_a_mesh(jax, jaxrt, scene):
                             "aperture_stderr": r.stderr["camera.aperture"] / 0.15})
         print(out["fits"][-1], flush=True)
     return out
-
-
 def plot(record, path):
     fig, axes = panels(3, 5, 4)
     for ax, name in zip(axes[:2], ("focus_distance", "aperture")):
@@ -165,13 +166,9 @@ def plot(record, path):
                  f"at most {t['max_steps']} steps", fontsize=9)
     ax.legend(fontsize=7)
     save_figure(fig, path)
-
-
 def fill(record, args):
     record.update(scene="scenes/textured_focus.toml", truth=TRUTH, size=list(SIZE), fit_spp=FIT_SPP,
                   limits={"focus": FOCUS_LIMIT, "aperture": APERTURE_LIMIT, "steps": STEP_LIMIT})
     run(record)
-
-
 if __name__ == "__main__":
     study_main("fit", fill, plot)

@@ -176,8 +176,11 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
     if multistart > 1:
         coarse = dataclasses.replace(each, spp=max(1, each.spp // MULTISTART_THINNING))
         start = _multistart(problem, compiled_fit, coarse, keys, [bounds[p.path] for p in resolved], multistart)
+    rendered = None  # the start's renders, where the exposure's start needs them first
     if fit_exposure:
-        exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(problem.to_y(start + [1.0]))
+        if EXPOSURE not in init:
+            rendered = problem.renders(problem.to_y(start + [1.0]))
+        exposure = float(init[EXPOSURE]) if EXPOSURE in init else problem.best_exposure(rendered[0])
         if not exposure > 0:
             raise JaxrtError(f"fit init exposure: expected a value > 0, got {exposure!r}" if EXPOSURE in init else
                              f"fit exposure: the least-squares start is {exposure:.4g}, not > 0 (is the render "
@@ -186,7 +189,7 @@ def fit_focus(compiled: CompiledScene, target, *, key, init: dict | None = None,
         bounds[EXPOSURE] = _bounds(EXPOSURE, exposure, given_bounds.get(EXPOSURE))
     paths = problem.paths
     box = tuple(problem.to_y([bounds[p][k] for p in paths]) for k in (0, 1))
-    first = problem.evaluate(problem.to_y(start))
+    first = problem.evaluate(problem.to_y(start), rendered)
     point, converged = _levenberg_marquardt(problem, first, max_steps, stop, rtol, box)
     method, steps = "levenberg-marquardt", problem.steps
     informative = _informative(point.mean_jacobian)
@@ -321,9 +324,10 @@ class _Problem:
         return (np.asarray(compared, np.float64).reshape(k, -1), np.asarray(jac, np.float64).reshape(k, -1, n),
                 np.asarray(image))
 
-    def evaluate(self, y) -> _Point:
+    def evaluate(self, y, rendered=None) -> _Point:
+        """The point at y, from `rendered` (what `renders` returned for y's scene values) if given."""
         y = np.asarray(y, np.float64)
-        compared, jac, image = self.renders(y)
+        compared, jac, image = self.renders(y) if rendered is None else rendered
         scale = float(np.exp(y[-1])) if self.exposure else 1.0
         r = scale * compared - self.target.ravel()
         jac = scale * jac
@@ -331,10 +335,10 @@ class _Problem:
             jac = np.concatenate([jac, scale * compared[..., None]], axis=-1)
         return _Point(y, r, jac, image * scale, self.target.shape[:2])
 
-    def best_exposure(self, y) -> float:
-        """The least-squares scale of the render at y against the target."""
-        compared = self.renders(y)[0].mean(axis=0)
-        return float(compared @ self.target.ravel() / max(compared @ compared, 1e-300))
+    def best_exposure(self, compared) -> float:
+        """The least-squares scale of the mean of compared renders (k, n) against the target."""
+        mean = compared.mean(axis=0)
+        return float(mean @ self.target.ravel() / max(mean @ mean, 1e-300))
 
     def record(self, point: _Point):
         values = self.to_values(point.y)
@@ -357,8 +361,7 @@ def _multistart(problem: _Problem, compiled_fit, options, keys, bounds, n: int) 
     errors = []
     for images in zip(*(s.images for s in sweeps)):
         compared = np.stack([_pool(np.asarray(im, np.float64) * weight, problem.programs.pool).ravel() for im in images])
-        mean = compared.mean(axis=0)
-        scale = mean @ target / max(mean @ mean, 1e-300) if problem.exposure else 1.0
+        scale = problem.best_exposure(compared) if problem.exposure else 1.0
         r = (scale * compared - target)[..., None]
         errors.append(float(_pairs(r, r)[0, 0]) / target.size)
     best = int(np.argmin(errors))
