@@ -102,12 +102,13 @@ def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, fi
         step = lambda acc, k: (_accumulate(acc, values[:, k], k, size), None)
         return jax.lax.scan(step, (zero, zero, zero), ks)[0][:2]
 
-    def pixel(pid, first):
-        seed = pixel_seed(key, pid)  # once per pixel, not per sample
-        one = lambda acc, k: (_accumulate(acc, camera_sample(scene, camera, seed, pid, first + k, options), k, size), None)
-        return jax.lax.scan(one, (zero[0], zero[0], zero[0]), ks)[0][:2]
-
-    return jax.vmap(pixel)(pids, first_sample)
+    # The loop over samples outside, vmap over the pixels inside: the same program as vmap of a
+    # per-pixel loop, but JAX batches the sample's ray tree once instead of inside the loop's
+    # batching rule (measured: the same bits; tracing and lowering 0-25% faster, by scene).
+    seeds = jax.vmap(lambda pid: pixel_seed(key, pid))(pids)  # once per pixel, not per sample
+    sample = jax.vmap(lambda seed, pid, s: camera_sample(scene, camera, seed, pid, s, options))
+    one = lambda acc, k: (_accumulate(acc, sample(seeds, pids, first_sample + k), k, size), None)
+    return jax.lax.scan(one, (zero, zero, zero), ks)[0][:2]
 
 
 def render_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, options: RenderOptions):

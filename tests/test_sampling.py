@@ -182,6 +182,28 @@ def test_sobol_matches_its_generator_matrices():
     np.testing.assert_array_equal(np.asarray(got), expect.astype(np.uint32))
 
 
+
+def test_scrambled_sobol_without_the_cancelling_reversals_is_the_written_out_composition():
+    """`shuffled_sobol` leaves out bit reversals that cancel; it must be, bit for bit, the
+    composition it stands for: Owen-scramble the index, take `sobol_2d` (checked above against
+    the generator matrices), Owen-scramble each dimension. Random indices and seeds cover every
+    bit; a wrong mask or shift direction changes about half the bits of most points."""
+    from jaxrt.sampling.samplers import shuffled_sobol
+
+    def composed(index, seed):
+        x, y = hashing.sobol_2d(hashing.owen_scramble(index, hashing.combine(seed, 1)))
+        return jnp.stack([hashing.to_unit(hashing.owen_scramble(x, hashing.combine(seed, 2))),
+                          hashing.to_unit(hashing.owen_scramble(y, hashing.combine(seed, 3)))])
+
+    rng = np.random.default_rng(3)
+    index, seed = (jnp.asarray(rng.integers(0, 2**32, 8192, dtype=np.uint64).astype(np.uint32)) for _ in range(2))
+    got = jax.jit(jax.vmap(shuffled_sobol))(index, seed)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jax.jit(jax.vmap(composed))(index, seed)))
+    x_reversed, y_reversed = jax.jit(jax.vmap(hashing.sobol_2d_reversed))(index)
+    x, y = jax.jit(jax.vmap(hashing.sobol_2d))(index)
+    np.testing.assert_array_equal(np.asarray(x_reversed), np.asarray(jax.vmap(hashing.reverse_bits)(x)))
+    np.testing.assert_array_equal(np.asarray(y_reversed), np.asarray(jax.vmap(hashing.reverse_bits)(y)))
+
 def _rmse_slope(sampler, key, f, exact, counts=(16, 64, 256), pixels=64):
     errors = []
     for n in counts:

@@ -111,3 +111,14 @@ def sobol_2d(index):
     for k, mask in enumerate((0xAAAAAAAA, 0xCCCCCCCC, 0xF0F0F0F0, 0xFF00FF00, 0xFFFF0000)):
         y = y ^ ((y << (1 << k)) & _C(mask))
     return x, y
+
+
+def sobol_2d_reversed(index):
+    """`sobol_2d` of `index` with both outputs bit-reversed, without a reversal: the first
+    dimension reversed is `index` itself, the second is the subset-sum transform conjugated by
+    the reversal (shifts right, masks reversed). Owen scrambling starts by reversing its input,
+    so a scrambled Sobol point starts here (`samplers.shuffled_sobol`)."""
+    y = _u32(index)
+    for k, mask in enumerate((0x55555555, 0x33333333, 0x0F0F0F0F, 0x00FF00FF, 0x0000FFFF)):
+        y = y ^ ((y >> (1 << k)) & _C(mask))
+    return _u32(index), y

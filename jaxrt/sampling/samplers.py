@@ -81,7 +81,12 @@ def multi_jittered(s, count, seed):
 
 
 def shuffled_sobol(index, seed):
-    """Owen-scrambled 2D Sobol point of a shuffled index (Burley 2020, "shuffled scrambled Sobol")."""
+    """Owen-scrambled 2D Sobol point of a shuffled index (Burley 2020, "shuffled scrambled Sobol"):
+    ``owen_scramble(d, seed 2, 3)`` of the dimensions d of ``sobol_2d(owen_scramble(index, seed 1))``.
+    Written with the bit reversals that cancel left out (`owen_scramble` is reverse, Laine-Karras,
+    reverse; `sobol_2d_reversed`): four reversals instead of seven, the same bits
+    (tests/test_sampling.py compares it with the composition)."""
     index = h.owen_scramble(index, h.combine(seed, 1))
-    x, y = h.sobol_2d(index)
-    return jnp.stack([h.to_unit(h.owen_scramble(x, h.combine(seed, 2))), h.to_unit(h.owen_scramble(y, h.combine(seed, 3)))])
+    x_reversed, y_reversed = h.sobol_2d_reversed(index)
+    scramble = lambda reversed_bits, k: h.to_unit(h.reverse_bits(h.laine_karras(reversed_bits, h.combine(seed, k))))
+    return jnp.stack([scramble(x_reversed, 2), scramble(y_reversed, 3)])
