@@ -76,6 +76,8 @@ def run_cli(args, cwd, capsys):
 # test is an error, so the list cannot go stale.
 SLOW = {
     "test_accel.py": [
+        "test_structure_matches_brute_on_random_soup[bvh-midpoint-1]",
+        "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[brute-params3]",
         "test_axis_parallel_rays_through_grid_aligned_vertices_and_edges",
         "test_bvh_from_the_modeling_hierarchy",
         "test_cost_counters_are_consistent[bvh]",
@@ -114,6 +116,8 @@ SLOW = {
         "test_small_off_axis_spheres_cover_their_exact_area",
     ],
     "test_distributed.py": [
+        "test_adaptive_sampling_spends_samples_where_the_variance_is",
+        "test_defocused_edge_matches_the_thin_lens_circle_of_confusion[4.0]",
         "test_area_light_irradiance_matches_closed_form[disk]",
         "test_absent_features_are_not_compiled",
         "test_every_feature_is_bitwise_deterministic_across_tiles[sobol]",
@@ -142,6 +146,8 @@ SLOW = {
     "test_pins.py": [f"test_example_scene_renders_its_pinned_bits[{os.path.basename(p)}]"
                      for p in glob.glob(os.path.join(REPO, "scenes", "*.toml"))],
     "test_render.py": [
+        "test_manifest_re_renders_the_same_image_and_refuses_a_changed_scene",
+        "test_interrupt_keeps_finished_tiles",
         "test_cli_adaptive_render_writes_sample_count_and_variance_channels",
         "test_the_wavefront_traces_the_ray_trees_of_the_stack_path_and_a_split_queue_gives_its_bits",
         "test_cli_default_scene_writes_finite_exr_and_png_and_a_second_run_compiles_nothing",
@@ -185,10 +191,13 @@ SLOW = {
         "test_jaxrt_renders_the_xml_as_mitsuba_does[glass_and_mirror-256-beyond25-None]",
     ],
     "test_environment.py": [  # an environment map's lookup (a render at 64 spp) and 2^23 sampled directions
+        "test_a_diffuse_sphere_under_a_uniform_sky_reflects_albedo_times_radiance[path]",
         "test_missed_rays_see_the_map_as_mitsuba_looks_it_up",
         "test_the_maps_samples_have_the_density_they_report_and_integrate_its_light",
     ],
     "test_path.py": [
+        "test_a_furnace_without_roulette_is_exact_at_every_depth[3]",
+        "test_a_furnace_with_roulette_converges_to_the_series",
         "test_a_glass_sphere_in_a_white_furnace_disappears",
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
         "test_the_image_does_not_depend_on_tiles_batches_or_calls",
@@ -196,6 +205,7 @@ SLOW = {
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[big light, sharp highlight]",
     ],
     "test_instancing.py": [
+        "test_shared_two_level_search_is_differentiable_through_the_surface",
         "test_two_level_search_matches_brute_force_over_flattened_instances[static]",
         "test_two_level_search_matches_brute_force_over_flattened_instances[moving]",
         "test_shared_instances_render_the_flattened_image",
@@ -233,6 +243,10 @@ SLOW = {
         "test_sweep_equals_single_renders_and_does_not_depend_on_its_size",
         "test_two_devices_give_the_same_bits_as_one",
         "test_without_fma_a_sweep_equals_single_renders_bit_for_bit",
+    ],
+    "test_variance.py": [  # the independent sampler's and the one-replicate check stay in the quick subset
+        "test_variance_estimate_matches_the_spread_across_keys[stratified]",
+        "test_variance_estimate_matches_the_spread_across_keys[sobol]",
     ],
     "test_volumes.py": [
         "test_bvh_volumes_on_a_real_mesh_axis_parallel_rays_in_vertex_planes_and_a_single_sphere_and_their_false_positives",
