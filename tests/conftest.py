@@ -76,6 +76,7 @@ def run_cli(args, cwd, capsys):
 # test is an error, so the list cannot go stale.
 SLOW = {
     "test_accel.py": [
+        "test_queue_handles_fewer_rays_than_lanes_and_no_rays",
         "test_structure_matches_brute_on_random_soup[bvh-midpoint-1]",
         "test_moving_primitives_match_brute_force_on_the_scene_at_that_time[brute-params3]",
         "test_axis_parallel_rays_through_grid_aligned_vertices_and_edges",
@@ -116,6 +117,8 @@ SLOW = {
         "test_small_off_axis_spheres_cover_their_exact_area",
     ],
     "test_distributed.py": [
+        "test_area_light_irradiance_matches_closed_form[sphere]",
+        "test_moving_sphere_shutter_interval_selects_the_pose",
         "test_adaptive_sampling_spends_samples_where_the_variance_is",
         "test_defocused_edge_matches_the_thin_lens_circle_of_confusion[4.0]",
         "test_area_light_irradiance_matches_closed_form[disk]",
@@ -161,6 +164,9 @@ SLOW = {
     "test_reverse.py": [
         "test_reverse_and_forward_mode_match_each_other_and_central_differences",
     ],
+    "test_sampling.py": [
+        "test_stratified_is_unbiased_for_any_point_count[3]",
+    ],
     "test_spatial.py": [
         "test_matches_brute_on_random_soup_closest_and_any_hit_with_consistent_counters[nested_grid-True-1.0]",
         "test_cli_selects_a_structure_and_its_parameters_and_the_manifest_records_them",
@@ -191,6 +197,7 @@ SLOW = {
         "test_jaxrt_renders_the_xml_as_mitsuba_does[glass_and_mirror-256-beyond25-None]",
     ],
     "test_environment.py": [  # an environment map's lookup (a render at 64 spp) and 2^23 sampled directions
+        "test_a_glossy_highlight_under_the_sky_converges_to_its_albedo",
         "test_a_diffuse_sphere_under_a_uniform_sky_reflects_albedo_times_radiance[path]",
         "test_missed_rays_see_the_map_as_mitsuba_looks_it_up",
         "test_the_maps_samples_have_the_density_they_report_and_integrate_its_light",
@@ -227,6 +234,7 @@ SLOW = {
         "test_a_signal_while_python_imports_jax_exits_with_its_status[SIGINT]",
     ],
     "test_stability.py": [
+        "test_rays_at_the_shared_edges_and_vertices_of_a_closed_mesh_all_hit_it[octree-100000]",
         "test_degenerate_shapes_render_finite_or_are_refused_by_name",
         "test_degenerate_triangles_are_never_hit_and_needles_are_hit_where_float64_says",
         "test_grazing_rays_over_a_tessellated_floor_find_the_brute_force_hits",
@@ -245,6 +253,7 @@ SLOW = {
         "test_without_fma_a_sweep_equals_single_renders_bit_for_bit",
     ],
     "test_variance.py": [  # the independent sampler's and the one-replicate check stay in the quick subset
+        "test_one_replicate_reports_no_variance",
         "test_variance_estimate_matches_the_spread_across_keys[stratified]",
         "test_variance_estimate_matches_the_spread_across_keys[sobol]",
     ],
