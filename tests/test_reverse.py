@@ -133,10 +133,11 @@ def test_reverse_and_forward_mode_match_each_other_and_central_differences(tmp_p
             arrays, cam = p.set(arrays, cam, x)
         return jaxrt.render(arrays, cam, key, options)
 
-    # three programs serve every check: the gradient (weights are an argument), one jvp, one image
+    # two programs serve every check: the gradient (weights are an argument) and one jvp, whose
+    # primal is the image the central differences take (the same program on both sides of a step)
     grad = jax.jit(jax.grad(lambda xs, w: (jnp.sum(w * (im := render_at(xs, options))), im), has_aux=True))
     jvp = jax.jit(lambda xs, ts: jax.jvp(lambda x: render_at(x, plain), (xs,), (ts,)))
-    image = jax.jit(lambda xs: render_at(xs, plain))
+    image = lambda xs: jvp(xs, jax.tree.map(jnp.zeros_like, xs))[0]
 
     def unit(i, k):  # the tangent of component k of parameter i
         return tuple((jnp.zeros_like(x).at[k].set(1.0) if x.ndim else jnp.float32(1.0)) if j == i else jnp.zeros_like(x)
