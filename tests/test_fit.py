@@ -294,8 +294,8 @@ CENTRAL_DIFFERENCES = {"camera.fov": 0.05, "lights[0].position": 0.01, "material
 
 def test_forward_mode_derivatives_match_central_differences():
     """Pixel derivatives by jax.jvp against central differences at the same key, for each path of
-    CENTRAL_DIFFERENCES (one image program and one jvp program serve them all: the tangent is
-    nonzero in one path's first component at a time). Visibility changes (a shadow edge or
+    CENTRAL_DIFFERENCES (one jvp program serves them all: the tangent is nonzero in one path's
+    first component at a time, and its primal is the image the differences take). Visibility changes (a shadow edge or
     silhouette crossing a pixel's samples) are discontinuities the derivative does not see, so
     pixels where the differences at h and h/2 disagree are left out; the rest are compared."""
     c = jaxrt.compile_scene(jaxrt.load_scene(TEXTURED), width=24, height=18)
@@ -308,9 +308,10 @@ def test_forward_mode_derivatives_match_central_differences():
             arrays, cam = p.set(arrays, cam, x)
         return jaxrt.render(arrays, cam, key, FIT_OPTS)
 
-    image = jax.jit(render_at)
-    jvp = jax.jit(lambda xs, ts: jax.jvp(render_at, (xs,), (ts,))[1])
+    both = jax.jit(lambda xs, ts: jax.jvp(render_at, (xs,), (ts,)))
+    jvp = lambda xs, ts: both(xs, ts)[1]
     x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
+    image = lambda xs: both(xs, jax.tree.map(jnp.zeros_like, x0))[0]
     for i, (path, h) in enumerate(CENTRAL_DIFFERENCES.items()):
         direction = tuple((jnp.zeros_like(x).at[0].set(1.0) if x.ndim else jnp.float32(1.0)) if j == i
                           else jnp.zeros_like(x) for j, x in enumerate(x0))

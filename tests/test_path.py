@@ -170,8 +170,9 @@ def test_reverse_and_forward_mode_match_each_other_and_central_differences():
 
     plain = dataclasses.replace(options, reverse_mode=False)
     grad = jax.jit(jax.grad(lambda xs: loss(xs, options)))(x0)
-    value = jax.jit(lambda xs: loss(xs, plain))
-    tangent = jax.jit(lambda xs, ts: jax.jvp(lambda x: loss(x, plain), (xs,), (ts,))[1])
+    both = jax.jit(lambda xs, ts: jax.jvp(lambda x: loss(x, plain), (xs,), (ts,)))  # one program: value and tangent
+    tangent = lambda xs, ts: both(xs, ts)[1]
+    value = lambda xs: both(xs, jax.tree.map(jnp.zeros_like, xs))[0]
     h = 1e-2
     moved = lambda t, s: tuple(x + s * u for x, u in zip(x0, t))
     for i, g in enumerate(grad):
