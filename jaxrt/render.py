@@ -104,7 +104,7 @@ def pixel_moments(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, fi
 
     # The loop over samples outside, vmap over the pixels inside: the same program as vmap of a
     # per-pixel loop, but JAX batches the sample's ray tree once instead of inside the loop's
-    # batching rule (measured: the same bits; tracing and lowering 0-25% faster, by scene).
+    # batching rule (measured: the same bits; tracing up to a quarter faster, within noise on some scenes).
     seeds = jax.vmap(lambda pid: pixel_seed(key, pid))(pids)  # once per pixel, not per sample
     sample = jax.vmap(lambda seed, pid, s: camera_sample(scene, camera, seed, pid, s, options))
     one = lambda acc, k: (_accumulate(acc, sample(seeds, pids, first_sample + k), k, size), None)
