@@ -182,7 +182,6 @@ def test_sobol_matches_its_generator_matrices():
     np.testing.assert_array_equal(np.asarray(got), expect.astype(np.uint32))
 
 
-
 def test_scrambled_sobol_without_the_cancelling_reversals_is_the_written_out_composition():
     """`shuffled_sobol` leaves out bit reversals that cancel; it must be, bit for bit, the
     composition it stands for: Owen-scramble the index, take `sobol_2d` (checked above against
@@ -203,6 +202,7 @@ def test_scrambled_sobol_without_the_cancelling_reversals_is_the_written_out_com
     x, y = jax.jit(jax.vmap(hashing.sobol_2d))(index)
     np.testing.assert_array_equal(np.asarray(x_reversed), np.asarray(jax.vmap(hashing.reverse_bits)(x)))
     np.testing.assert_array_equal(np.asarray(y_reversed), np.asarray(jax.vmap(hashing.reverse_bits)(y)))
+
 
 def _rmse_slope(sampler, key, f, exact, counts=(16, 64, 256), pixels=64):
     errors = []

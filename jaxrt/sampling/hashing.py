@@ -91,7 +91,12 @@ def laine_karras(x, seed):
 
 def owen_scramble(x, seed):
     """Nested uniform (Owen) scrambling of a 32-bit fixed-point value in [0, 1) (Burley 2020)."""
-    return reverse_bits(laine_karras(reverse_bits(x), seed))
+    return owen_scramble_reversed(reverse_bits(x), seed)
+
+
+def owen_scramble_reversed(x_reversed, seed):
+    """`owen_scramble` of the value whose bit reversal is `x_reversed` (one reversal fewer)."""
+    return reverse_bits(laine_karras(x_reversed, seed))
 
 
 def sobol_2d(index):

@@ -84,9 +84,9 @@ def shuffled_sobol(index, seed):
     """Owen-scrambled 2D Sobol point of a shuffled index (Burley 2020, "shuffled scrambled Sobol"):
     ``owen_scramble(d, seed 2, 3)`` of the dimensions d of ``sobol_2d(owen_scramble(index, seed 1))``.
     Written with the bit reversals that cancel left out (`owen_scramble` is reverse, Laine-Karras,
-    reverse; `sobol_2d_reversed`): four reversals instead of seven, the same bits
+    reverse; `owen_scramble_reversed`, `sobol_2d_reversed`): four reversals instead of seven, the same bits
     (tests/test_sampling.py compares it with the composition)."""
     index = h.owen_scramble(index, h.combine(seed, 1))
     x_reversed, y_reversed = h.sobol_2d_reversed(index)
-    scramble = lambda reversed_bits, k: h.to_unit(h.reverse_bits(h.laine_karras(reversed_bits, h.combine(seed, k))))
-    return jnp.stack([scramble(x_reversed, 2), scramble(y_reversed, 3)])
+    return jnp.stack([h.to_unit(h.owen_scramble_reversed(x_reversed, h.combine(seed, 2))),
+                      h.to_unit(h.owen_scramble_reversed(y_reversed, h.combine(seed, 3)))])
