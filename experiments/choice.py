@@ -94,7 +94,7 @@ def scenes(rng):
     from jaxrt.scene import load_scene
     from jaxrt.scene.flatten import flatten
 
-    out["cornell box"] = (flatten(load_scene(os.path.join(SCENES, "cornell_box.toml"))).triangles.astype(np.float64), None)
+    out["cornell box"] = (flatten(load_scene(os.path.join(SCENES, "cornell_box.toml"))).geometry("triangle").astype(np.float64), None)
     for count in (128, 512):
         out[f"{count} spread"] = (_random_triangles(rng, rng.uniform(-10, 10, (count, 3)), 1.5), None)
     return out

@@ -123,7 +123,7 @@ def _time_with_a_mesh(jax, jaxrt, scene):
     compiled = jaxrt.compile_scene(scene, width=192, height=128)
     options, _ = jaxrt.options_from_settings(dataclasses.replace(scene.render, spp=16))
     target = _truth_renderer(jaxrt, compiled)(2000, dataclasses.replace(options, spp=64))
-    out = {"size": [192, 128], "spp": 16, "triangles": int(compiled.arrays.triangles.shape[0]), "fits": []}
+    out = {"size": [192, 128], "spp": 16, "triangles": int(compiled.arrays.shapes["triangle"].vertices.shape[0]), "fits": []}
     for key in (1, 2):
         t0 = time.perf_counter()
         r = jaxrt.fit_focus(compiled, target, key=jax.random.key(key), options=options, verbose=False)

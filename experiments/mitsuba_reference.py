@@ -39,7 +39,7 @@ def to_mitsuba(scene, width: int, height: int, spp: int, seed: int, folder: str)
     from jaxrt.scene.flatten import flatten
 
     flat = flatten(scene)
-    if len(flat.spheres) and any(isinstance(l, SphereLight) for l in scene.lights):
+    if len(flat.shapes["sphere"]) and any(isinstance(l, SphereLight) for l in scene.lights):
         raise SystemExit("sphere lights are not exported")
     if flat.moving or scene.camera.lens_radius > 0:
         raise SystemExit("motion and thin lenses are not exported")
@@ -62,10 +62,10 @@ def to_mitsuba(scene, width: int, height: int, spp: int, seed: int, folder: str)
         if isinstance(light, PointLight):
             out[f"point{k}"] = {"type": "point", "position": light.position,
                                 "intensity": {"type": "rgb", "value": light.intensity}}
-    if len(flat.spheres):
+    if len(flat.shapes["sphere"]):
         raise SystemExit("spheres are not exported")
     for mat_id, m in enumerate(flat.materials):
-        tris = flat.triangles[flat.triangle_material == mat_id]
+        tris = flat.geometry("triangle")[flat.shapes["triangle"].material == mat_id]
         if not len(tris):
             continue
         path = os.path.join(folder, f"m{mat_id}.obj")

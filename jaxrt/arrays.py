@@ -23,8 +23,7 @@ from jaxrt.accel.primitives import AbstractAccel
 class Features:
     """What the compiled program must contain; absent features are skipped at trace time."""
 
-    has_triangles: bool
-    has_spheres: bool
+    shape_kinds: tuple  # which of `jaxrt.shapes.SHAPES` the scene has (outside shared instances)
     has_point_lights: bool
     has_mirror: bool
     has_dielectric: bool
@@ -74,14 +73,7 @@ class SceneArrays(eqx.Module):
     """Everything a render reads, as arrays; `features` is static and decides what is compiled."""
 
     accel: AbstractAccel
-    triangles: jax.Array  # (T, 9) world-space vertices (original order, for re-evaluating hits)
-    triangle_normals: jax.Array  # (T, 9) shading normals at the corners
-    triangles_end: jax.Array  # (T, 9) vertices at time 1 (a copy of `triangles` is not kept when static: (1, 9))
-    triangle_normals_end: jax.Array
-    triangle_material: jax.Array  # (T,)
-    spheres: jax.Array  # (S, 4)
-    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
-    sphere_material: jax.Array  # (S,)
+    shapes: dict  # {kind name: that kind's device arrays (its module's `Arrays`)}, every kind of `SHAPES`
     materials: Materials
     light_position: jax.Array  # (L, 3)
     light_intensity: jax.Array  # (L, 3)
@@ -89,7 +81,6 @@ class SceneArrays(eqx.Module):
     area_light_kind: jax.Array  # (A,) index into `jaxrt.shading.lights.AREA_LIGHT_KINDS`
     area_light_radiance: jax.Array  # (A, 3)
     background: jax.Array  # (3,) what missed rays see: the background, or the environment light's radiance
-    triangle_uv: jax.Array = None  # (T, 6) texture coordinates at the corners
     texture_rows: jax.Array = None  # (X, textures.ROW)
     images: jax.Array = None  # (I, H, W, 3) linear, padded to the largest
     image_size: jax.Array = None  # (I, 2) rows, columns of each

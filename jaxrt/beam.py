@@ -59,6 +59,7 @@ from jaxrt.arrays import SceneArrays
 
 # A triangle seen within this relative margin of edge-on covers nothing (its edge planes coincide).
 _EDGE_ON = 1e-7
+BEAM_KINDS = ("triangle", "sphere")  # the primitive kinds whose pixel coverage is computed here
 _INSIDE = (0.0, 0.0, 1.0)  # a half-plane that holds everything (pads a polygon's edge list)
 _OUTSIDE = (0.0, 0.0, -1.0)  # a half-plane that holds nothing
 _CORNERS = ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))  # the pixel's square, pixel-local, counter-clockwise
@@ -505,10 +506,11 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
     check_beam_inputs(scene, camera, options)
     view = _view(camera)
     feats = scene.features
-    n_tri = scene.triangles.shape[0] if feats.has_triangles else 0
-    n_sph = scene.spheres.shape[0] if feats.has_spheres else 0
-    tri = _triangles(view, scene.triangles[:n_tri]) if n_tri else None
-    sph = _spheres(view, scene.spheres) if n_sph else None
+    triangles, spheres = scene.shapes["triangle"].vertices, scene.shapes["sphere"].spheres
+    n_tri = triangles.shape[0] if "triangle" in feats.shape_kinds else 0
+    n_sph = spheres.shape[0] if "sphere" in feats.shape_kinds else 0
+    tri = _triangles(view, triangles[:n_tri]) if n_tri else None
+    sph = _spheres(view, spheres) if n_sph else None
     n_edges = max(3 if n_tri else 0, beam.sphere_vertices + 1 if n_sph else 0)
     g = _Geometry(view, tri, sph, n_tri, n_edges, min(beam.layers, n_tri + n_sph))
     width, height = camera.width, camera.height
@@ -606,10 +608,14 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
                          f"RenderOptions.integrator must be 'cook', got {options.integrator!r}")
     if options.filter != "box":
         raise JaxrtError(f"beam tracing integrates the pixel's box: RenderOptions.filter must be 'box', got {options.filter!r}")
-    if not scene.features.has_spheres:
+    others = set(scene.features.shape_kinds) - set(BEAM_KINDS)
+    if others:
+        raise JaxrtError(f"beam tracing covers pixels analytically by {' and '.join(BEAM_KINDS)} only: this scene has "
+                         f"{', '.join(sorted(others))} (render with rays instead)")
+    if "sphere" not in scene.features.shape_kinds:
         return
     try:  # concrete inputs only: under jit the pixels are marked unresolved instead
-        spheres = np.asarray(scene.spheres, np.float64)
+        spheres = np.asarray(scene.shapes["sphere"].spheres, np.float64)
         rel = spheres[:, :3] - np.asarray(camera.position, np.float64)
         forward = np.asarray(camera.basis()[0], np.float64)
     except jax.errors.TracerArrayConversionError:

@@ -93,7 +93,7 @@ def assert_same(ref, got, prims=None, o=None, d=None, max_tie_fraction=0.005):
     assert prims is not None, f"different primitives for rays {differ[:10]}"
     assert len(differ) <= max_tie_fraction * len(ref.prim), f"{len(differ)} rays disagree on the primitive"
     for i in differ:
-        assert got.prim[i] < prims.n_triangles, "ties are expected only at shared triangle edges"
+        assert got.prim[i] < prims.counts["triangle"], "ties are expected only at shared triangle edges"
         v0, v1, v2 = prims.rows[got.prim[i]].astype(np.float64).reshape(3, 3)
         oo, dd = o[i].astype(np.float64), d[i].astype(np.float64)
         n = np.cross(v1 - v0, v2 - v0)
@@ -137,7 +137,8 @@ def static_at(prims, tau):
     """The static scene (independently, in numpy) of moving `prims` at time `tau`."""
     r32 = prims.rows.astype(np.float32)
     at = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
-    return pack_primitives(at[:prims.n_triangles].reshape(-1, 3, 3), at[prims.n_triangles:, :4])
+    n_tri = prims.counts["triangle"]
+    return pack_primitives(at[:n_tri].reshape(-1, 3, 3), at[n_tri:, :4])
 
 
 def moller_trumbore_f64(o, d, v0, v1, v2):

@@ -274,7 +274,7 @@ def test_bvh_from_the_modeling_hierarchy(rng):
     scene = jaxrt.Scene(materials={"m": jaxrt.Material()}, meshes={"cube": cube},
                         shapes=(jaxrt.Group(material="m", children=(left, right)),))
     flat = flatten(scene)
-    prims = pack_primitives(flat.triangles, flat.spheres)._replace(hierarchy=flat.hierarchy)
+    prims = pack_primitives(flat.geometry("triangle"), flat.geometry("sphere"))._replace(hierarchy=flat.hierarchy)
     tree = build_bvh_from_hierarchy(prims.lo, prims.hi, flat.hierarchy)
     # the root's two children are exactly the two groups' boxes
     group_box = lambda ids: (prims.lo[ids].min(axis=0), prims.hi[ids].max(axis=0))

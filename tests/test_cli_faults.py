@@ -204,7 +204,7 @@ def test_sixty_nested_groups_load_and_place_their_sphere(tmp_path):
     scene = tmp_path / "deep.toml"
     scene.write_text(_nested_groups(60))
     flat = flatten(jaxrt.load_scene(scene))
-    np.testing.assert_allclose(flat.spheres[0, :4], [0.06, 0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(flat.geometry("sphere")[0, :4], [0.06, 0, 0, 1], atol=1e-6)
 
 
 def test_a_manifest_takes_no_scene_settings(tmp_path, capsys):

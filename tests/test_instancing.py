@@ -70,7 +70,7 @@ def _rays(rng, flat, n):
     o = rng.uniform(-5, 5, (n, 3))
     d = rng.normal(size=(n, 3))
     k = n // 2
-    tri = flat.rows[rng.integers(0, flat.n_triangles, k), :9].astype(np.float64).reshape(-1, 3, 3)
+    tri = flat.rows[rng.integers(0, flat.counts["triangle"], k), :9].astype(np.float64).reshape(-1, 3, 3)
     w = rng.dirichlet([2, 2, 2], k)
     d[:k] = np.einsum("ni,nij->nj", w, tri) - o[:k]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -107,7 +107,7 @@ def _compare(two, ref, to_flat, flat, o, d, time, t_max):
         assert len(differ) <= 0.002 * n, (name, len(differ))
         for i in differ:
             for p in (got_prim[i], want_prim[i]):
-                if 0 <= p < flat.n_triangles:
+                if 0 <= p < flat.counts["triangle"]:
                     assert _near_an_edge(flat, o[i:i + 1], d[i:i + 1], np.array([p]), time[i:i + 1])[0], (name, i)
         same = (got_prim == want_prim) & (want_prim >= 0)
         assert same.sum() > 0.4 * n
@@ -258,7 +258,7 @@ def test_auto_shares_above_its_threshold_and_beams_refuse_shared_scenes(tmp_path
         path = tmp_path / f"herd{n}.toml"
         path.write_text(BIG_SCENE.format(spot=SPOT) + _herd(n))
         flat = flatten(load_scene(str(path)), "auto")
-        assert (len(flat.instances), len(flat.triangles)) == ((n, 0) if shared else (0, n * 5856))
+        assert (len(flat.instances), len(flat.geometry("triangle"))) == ((n, 0) if shared else (0, n * 5856))
     c = _compiled(tmp_path, "share", width=8, height=8)
     with pytest.raises(JaxrtError, match="instancing"):
         check_beam_inputs(c.arrays, c.camera, jaxrt.RenderOptions())
@@ -272,7 +272,7 @@ def test_shared_two_level_search_is_differentiable_through_the_surface():
     o, d = _rays(rng, flat, 3000)  # as many as the search test's, whose program this reuses
     class _Scene:  # what `instance_surface` reads of SceneArrays
         accel = two
-        features = Features(has_triangles=True, has_spheres=True, has_point_lights=False, has_mirror=False,
+        features = Features(shape_kinds=("triangle", "sphere"), has_point_lights=False, has_mirror=False,
                                   has_dielectric=False, has_emission=False)
 
     hits = _closest_per_ray(two, o, d, np.full(3000, np.inf, np.float32), np.zeros(3000, np.float32))

@@ -46,12 +46,12 @@ def test_the_cornell_box_maps_to_what_its_xml_describes():
     # the tall block, from the transform steps written out independently: scale, rotate, translate
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
     tall = corners * [0.3, 0.6, 0.3] @ _rot_y(20).T + [-0.35, 0.6, -0.35]
-    tri = flat.triangles.reshape(-1, 3)
+    tri = flat.geometry("triangle").reshape(-1, 3)
     found = [np.min(np.linalg.norm(tri - c, axis=1)) for c in tall]
     assert max(found) < 1e-6  # every corner of the tall block is a vertex
     # walls: 5 rectangles (2 triangles each), 2 cubes (12 each); the sphere; its diffuse 0.3 (a <spectrum>)
-    assert len(flat.triangles) == 5 * 2 + 2 * 12 + 2  # + the light's two emitter triangles
-    np.testing.assert_allclose(flat.spheres[0, :4], [0.4, 0.85, 0.3, 0.25])
+    assert len(flat.geometry("triangle")) == 5 * 2 + 2 * 12 + 2  # + the light's two emitter triangles
+    np.testing.assert_allclose(flat.geometry("sphere")[0, :4], [0.4, 0.85, 0.3, 0.25])
     assert scene.materials["blue"].diffuse == (0.3, 0.3, 0.3)
     assert scene.materials["white"].diffuse == (0.73, 0.71, 0.68)  # twosided of diffuse
 

@@ -49,8 +49,8 @@ def test_example_scenes_load_and_flatten(path):
         pytest.skip("needs ../shared/meshes")
     scene = jaxrt.load_scene(path)
     flat = flatten(scene)
-    assert len(flat.triangles) + len(flat.spheres) > 0
-    assert np.isfinite(flat.triangles).all() and np.isfinite(flat.spheres).all()
+    assert sum(len(s) for s in flat.shapes.values()) > 0
+    assert all(np.isfinite(s.geometry).all() for s in flat.shapes.values())
 
 
 def test_minimal_scene_round_trip(tmp_path):
@@ -155,16 +155,16 @@ def test_flatten_applies_nested_transforms_in_order():
     scene = jaxrt.Scene(materials={"m": jaxrt.Material()}, shapes=(outer,))
     flat = flatten(scene)
     # scale 2: center (2, 0, 0), radius 1; rotate 90 about z: (0, 2, 0); translate: (0, 2, 3)
-    np.testing.assert_allclose(flat.spheres[0], [0.0, 2.0, 3.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(flat.geometry("sphere")[0], [0.0, 2.0, 3.0, 1.0], atol=1e-12)
 
 
 def test_instances_share_one_asset_and_place_it_independently():
     tri = jaxrt.MeshAsset(vertices=((0, 0, 0), (1, 0, 0), (0, 1, 0)), faces=((0, 1, 2),))
     shapes = tuple(jaxrt.MeshInstance(mesh="t", material="m", transform=({"translate": (float(k), 0.0, 0.0)},)) for k in range(3))
     flat = flatten(jaxrt.Scene(materials={"m": jaxrt.Material()}, meshes={"t": tri}, shapes=shapes))
-    assert flat.triangles.shape == (3, 3, 3)
-    np.testing.assert_allclose(flat.triangles[:, 0, 0], [0.0, 1.0, 2.0])
-    np.testing.assert_allclose(flat.triangle_normals[:, 0], [[0, 0, 1]] * 3)
+    assert flat.geometry("triangle").shape == (3, 3, 3)
+    np.testing.assert_allclose(flat.geometry("triangle")[:, 0, 0], [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(flat.shapes["triangle"].attributes["normals"][:, 0], [[0, 0, 1]] * 3)
 
 
 def test_quad_mesh_file_is_split_into_triangles():

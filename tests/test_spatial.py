@@ -148,7 +148,7 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
     lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
     w = np.stack(np.meshgrid(np.linspace(0, 1, 12), np.linspace(0, 1, 12)), -1).reshape(-1, 2)
     w = w[w.sum(axis=1) <= 1]
-    samples = prims.rows[:prims.n_triangles, :9].reshape(-1, 3, 3).astype(np.float64)
+    samples = prims.of_kind("triangle")[:, :9].reshape(-1, 3, 3).astype(np.float64)
     samples = samples[:, :1] + w[None, :, :1] * (samples[:, 1:2] - samples[:, :1]) + w[None, :, 1:] * (samples[:, 2:] - samples[:, :1])
     for tree, exact in ((build_kdtree(prims), False), (build_octree(prims, max_leaf_size=4), True),
                         (build_octree(prims, keep_at_intermediate=True), True)):
@@ -170,7 +170,7 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
                 continue
             # the octree tests primitives exactly: one left out has no point inside the cell
             for p in missing:
-                if p < prims.n_triangles:
+                if p < prims.counts["triangle"]:
                     assert not np.any(np.all((samples[p] > b_lo + 1e-9) & (samples[p] < b_hi - 1e-9), axis=1)), (i, p)
                 else:
                     c, r = prims.rows[p, :3].astype(np.float64), float(prims.rows[p, 3])

@@ -8,7 +8,7 @@ from jaxrt.accel.brute import BruteForce, build_brute
 from jaxrt.accel.bvh import BVH, build_bvh_accel
 from jaxrt.accel.bvh_stack import StackBVH, build_stack_bvh
 from jaxrt.accel.grid import UniformGrid, build_grid_accel
-from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, pack_primitives
+from jaxrt.accel.primitives import AbstractAccel, Counters, Hit, PrimitiveRows, pack_primitives, pack_shapes
 from jaxrt.accel.spatial import (SpatialTree, build_bsp_accel, build_kdtree_accel, build_nested_grid_accel,
                                  build_octree_accel)
 
@@ -59,4 +59,4 @@ def resolve_auto(name: str, prims: PrimitiveRows, params: dict) -> tuple[str, di
     return choice.name, dict(choice.params)
 
 
-__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "SpatialTree", "accel_parameters", "build_accel", "pack_primitives", "resolve_auto"]
+__all__ = ["ACCEL_BUILDERS", "AbstractAccel", "BVH", "BruteForce", "StackBVH", "UniformGrid", "Counters", "Hit", "PrimitiveRows", "SpatialTree", "accel_parameters", "build_accel", "pack_primitives", "pack_shapes", "resolve_auto"]

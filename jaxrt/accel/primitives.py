@@ -1,7 +1,6 @@
 """The primitive table that every acceleration structure indexes, and the per-primitive test.
 
-Global primitive ids run kind after kind (`jaxrt.shapes.SHAPES`: triangles ``0 .. n_triangles-1``,
-then spheres); the structures test a row through `PrimitiveKinds` without knowing the kinds. Quads are stored as
+Global primitive ids run kind after kind (`jaxrt.shapes.SHAPES`: triangles first, then spheres); the structures test a row through `PrimitiveKinds` without knowing the kinds. Quads are stored as
 two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
 
 Moving primitives (motion blur) have rows of 18 floats: the 9 of their pose at time 0, then the 9
@@ -20,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.geometry.bounds import round_outward
-from jaxrt.shapes import SHAPES, PrimitiveKinds, each_kind, first_ids
+from jaxrt.shapes import SHAPE_NAMES, SHAPES, PrimitiveKinds, each_kind, first_ids
 from jaxrt.shapes.motion import MOTION_ROW_WIDTH, ROW_WIDTH, row_at_time  # noqa: F401 (re-exported)
 from jaxrt.shapes.triangle import WatertightRay, watertight_ray
 
@@ -51,7 +50,7 @@ class PrimitiveRows(NamedTuple):
     """Host-side primitives as packed float32 rows, with their bounds (for the builds)."""
 
     rows: np.ndarray  # (N, 9), or (N, 18) for moving primitives
-    n_triangles: int
+    kind_counts: tuple  # primitives of each kind, in `SHAPES` order (global ids run kind after kind)
     lo: np.ndarray  # (N, 3) float32, rounded outward
     hi: np.ndarray
     hierarchy: object = None  # the scene's grouping (nested lists of primitive-id arrays), for BVH builds
@@ -62,12 +61,17 @@ class PrimitiveRows(NamedTuple):
 
     @property
     def counts(self) -> dict:
-        """Primitives of each kind (global ids run kind after kind, in `SHAPES` order)."""
-        return {"triangle": self.n_triangles, "sphere": self.count - self.n_triangles}
+        """{kind name: its number of primitives}."""
+        return dict(zip(SHAPES, self.kind_counts))
 
     @property
     def first_ids(self) -> np.ndarray:
         return first_ids(self.counts)
+
+    def of_kind(self, kind: str) -> np.ndarray:
+        """The rows of the primitives of `kind`."""
+        start = int(self.first_ids[SHAPE_NAMES.index(kind)])
+        return self.rows[start:start + self.counts[kind]]
 
     def volume_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Points (N, 3 P, 3) and radii (N, 3 P), float64, whose balls hold each primitive over the
@@ -95,25 +99,40 @@ def _static_rows(geometry: dict):
     return rows, np.concatenate([b[0] for b in boxes]), np.concatenate([b[1] for b in boxes])
 
 
-def pack_primitives(triangles: np.ndarray, spheres: np.ndarray, triangles_end: np.ndarray | None = None,
-                    spheres_end: np.ndarray | None = None) -> PrimitiveRows:
-    """Pack triangles `(T, 3, 3)` and spheres `(S, 4)` into rows with global ids and bounds.
+def pack_shapes(geometry: dict, geometry_end: dict | None = None) -> PrimitiveRows:
+    """Pack {kind name: geometry} (what each kind's `pack` takes; a kind left out has none) into
+    rows with global ids and bounds.
 
-    With `triangles_end` / `spheres_end` (the poses at time 1) that differ from the start, the rows
-    are moving (18 wide) and the bounds cover the whole motion."""
-    triangles = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
-    rows, lo, hi = _static_rows({"triangle": triangles, "sphere": spheres})
-    t_end = triangles if triangles_end is None else np.asarray(triangles_end, np.float64).reshape(-1, 3, 3)
-    s_end = spheres if spheres_end is None else np.asarray(spheres_end, np.float64).reshape(-1, 4)
-    if t_end.shape != triangles.shape or s_end.shape != spheres.shape:
+    With `geometry_end` (the poses at time 1) that differs from the start, the rows are moving
+    (18 wide) and the bounds cover the whole motion."""
+    unknown = set(geometry) - set(SHAPES)
+    if unknown:
+        raise ValueError(f"unknown primitive kinds {sorted(unknown)}; expected some of {list(SHAPES)}")
+    start = {name: np.asarray(geometry.get(name, np.zeros((0, *kind.GEOMETRY_SHAPE))), np.float64)
+             .reshape(-1, *kind.GEOMETRY_SHAPE) for name, kind in SHAPES.items()}
+    end = start if geometry_end is None else {
+        name: np.asarray(geometry_end.get(name, start[name]), np.float64).reshape(-1, *kind.GEOMETRY_SHAPE)
+        for name, kind in SHAPES.items()}
+    if any(end[name].shape != start[name].shape for name in SHAPES):
         raise ValueError("the end poses must have the same shapes as the start poses")
-    if np.any(t_end != triangles) or np.any(s_end != spheres):
-        rows_end, lo_end, hi_end = _static_rows({"triangle": t_end, "sphere": s_end})
+    rows, lo, hi = _static_rows(start)
+    if any(np.any(end[name] != start[name]) for name in SHAPES):
+        rows_end, lo_end, hi_end = _static_rows(end)
         rows = np.concatenate([rows, rows_end], axis=1)
         lo, hi = np.minimum(lo, lo_end), np.maximum(hi, hi_end)
     lo, hi = round_outward(lo, hi)  # so that a float32 box always contains the float32 rows
-    return PrimitiveRows(rows, len(triangles), lo, hi)
+    return PrimitiveRows(rows, tuple(len(start[name]) for name in SHAPES), lo, hi)
+
+
+def pack_primitives(triangles: np.ndarray, spheres: np.ndarray, triangles_end: np.ndarray | None = None,
+                    spheres_end: np.ndarray | None = None) -> PrimitiveRows:
+    """`pack_shapes` of triangles `(T, 3, 3)` and spheres `(S, 4)`, the built-in kinds, with their
+    optional poses at time 1."""
+    end = None
+    if triangles_end is not None or spheres_end is not None:
+        end = {"triangle": triangles if triangles_end is None else triangles_end,
+               "sphere": spheres if spheres_end is None else spheres_end}
+    return pack_shapes({"triangle": triangles, "sphere": spheres}, end)
 
 
 class RayConstants(NamedTuple):

@@ -77,3 +77,10 @@ def step_matrix(step: dict) -> np.ndarray:
 def local_matrix(steps) -> np.ndarray:
     """The matrix of a list of validated transform steps, applied in order."""
     return compose([step_matrix(s) for s in steps])
+
+
+def face_normals(tri: np.ndarray) -> np.ndarray:
+    """Unit normals (T, 3) of triangles (T, 3, 3) by their winding; 0 for degenerate ones."""
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)

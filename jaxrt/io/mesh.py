@@ -7,6 +7,7 @@ import os
 import numpy as np
 
 from jaxrt.errors import SceneError
+from jaxrt.geometry.transform import face_normals
 
 
 def load_mesh(path: str, where: str) -> tuple[np.ndarray, np.ndarray]:
@@ -44,13 +45,6 @@ def load_mesh_uvs(path: str, n_vertices: int) -> np.ndarray | None:
 
 
 NORMAL_WEIGHTINGS = ("area", "angle")
-
-
-def face_normals(tri: np.ndarray) -> np.ndarray:
-    """Unit normals (T, 3) of triangles (T, 3, 3) by their winding; 0 for degenerate ones."""
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(fn, axis=1, keepdims=True)
-    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weighting: str = "area") -> np.ndarray:

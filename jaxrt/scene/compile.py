@@ -12,13 +12,13 @@ import logging
 import time
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_primitives, resolve_auto
+from jaxrt.accel import ACCEL_BUILDERS, build_accel, pack_shapes, resolve_auto
 from jaxrt.accel.instances import build_two_level
-from jaxrt.shapes import PrimitiveKinds
+from jaxrt.shapes import SHAPES, PrimitiveKinds
+from jaxrt.shapes.base import device_rows
 from jaxrt.arrays import MATERIAL_FEATURE, MATERIAL_FIELDS, Features, Materials, SceneArrays  # noqa: F401 (re-exported)
 from jaxrt.camera import ThinLensCamera
 from jaxrt.errors import JaxrtError, SceneError
@@ -28,7 +28,7 @@ from jaxrt.scene.flatten import FlatScene, flatten
 from jaxrt.geometry.transform import local_matrix
 from jaxrt.io.image import read_linear_image
 from jaxrt.shading import environment
-from jaxrt.shading.lights import AREA_LIGHT_KINDS, ROW as LIGHT_ROW, area_light_rows
+from jaxrt.shading.lights import AREA_LIGHT_KINDS, area_light_rows
 from jaxrt.shading.textures import ROW as TEXTURE_ROW, TEXTURE_KINDS
 
 _log = logging.getLogger(__name__)
@@ -42,11 +42,6 @@ class CompiledScene:
     build_seconds: float
     accel_name: str = ""  # the structure built (with accel "auto": the one it chose)
     accel_params: dict = None  # its build parameters (those given; the chosen ones with "auto")
-
-
-def _nonempty(a: np.ndarray, shape) -> jax.Array:
-    """jax arrays need at least one row to be gathered from; padding rows are never referenced."""
-    return jnp.asarray(a if len(a) else np.zeros(shape, a.dtype))
 
 
 def make_camera(scene: Scene, width: int | None = None, height: int | None = None) -> ThinLensCamera:
@@ -97,7 +92,7 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
     explicit = accel_params if name == "auto" else check_accel_params(name, accel_params, "compile_scene")
     accel_params = {**spec.params_for(name), **explicit}
     moving = flat.moving
-    prims = pack_primitives(flat.triangles, flat.spheres, flat.triangles_end, flat.spheres_end)
+    prims = pack_shapes({k: s.geometry for k, s in flat.shapes.items()}, {k: s.geometry_end for k, s in flat.shapes.items()})
     prims = prims._replace(hierarchy=flat.hierarchy)
     try:  # "auto": what its cost model chooses, recorded in the CompiledScene
         name, accel_params = resolve_auto(name, prims, accel_params)
@@ -130,12 +125,10 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
                                     local_matrix(skies[0].transform)[:3, :3])
     sky = np.asarray(skies[0].radiance if skies and sky_map is None else (0.0, 0.0, 0.0), np.float32)
     area_rows, area_kinds, area_radiance = area_light_rows(area_lights(scene))
-    used = (set(flat.triangle_material.tolist()) | set(flat.sphere_material.tolist())
-            | {i.material for i in flat.instances})
+    used = set().union(*(s.material.tolist() for s in flat.shapes.values())) | {i.material for i in flat.instances}
     used_mats = [mats[i] for i in sorted(used)]
     features = Features(
-        has_triangles=len(flat.triangles) > 0,
-        has_spheres=len(flat.spheres) > 0,
+        shape_kinds=tuple(k for k, s in flat.shapes.items() if len(s)),
         has_point_lights=len(point_lights) > 0,
         **{flag: any(np.max(getattr(m, f)) > 0 for m in used_mats) for f, flag in MATERIAL_FEATURE.items()},
         has_motion=moving,
@@ -145,26 +138,17 @@ def compile_scene(scene: Scene, *, accel: str | None = None, width: int | None =
         texture_kinds=tuple(k for k in TEXTURE_KINDS if any(m.texture is not None and scene.textures[m.texture].type == k
                                                             for m in used_mats)),
     )
-    static_end = lambda a, shape: a if moving else np.zeros(shape, np.float32)
     f32 = np.float32
     arrays = SceneArrays(
         accel=structure,
-        triangles=_nonempty(flat.triangles.reshape(-1, 9).astype(f32), (1, 9)),
-        triangle_normals=_nonempty(flat.triangle_normals.reshape(-1, 9).astype(f32), (1, 9)),
-        triangles_end=_nonempty(static_end(flat.triangles_end.reshape(-1, 9).astype(f32), (0, 9)), (1, 9)),
-        triangle_normals_end=_nonempty(static_end(flat.triangle_normals_end.reshape(-1, 9).astype(f32), (0, 9)), (1, 9)),
-        triangle_material=_nonempty(flat.triangle_material, (1,)),
-        spheres=_nonempty(flat.spheres.astype(f32), (1, 4)),
-        spheres_end=_nonempty(static_end(flat.spheres_end.astype(f32), (0, 4)), (1, 4)),
-        sphere_material=_nonempty(flat.sphere_material, (1,)),
+        shapes={k: SHAPES[k].device_arrays(s, moving) for k, s in flat.shapes.items()},
         materials=materials,
-        light_position=_nonempty(np.array([l.position for l in point_lights], f32).reshape(-1, 3), (1, 3)),
-        light_intensity=_nonempty(np.array([l.intensity for l in point_lights], f32).reshape(-1, 3), (1, 3)),
-        area_lights=_nonempty(area_rows, (1, LIGHT_ROW)),
-        area_light_kind=_nonempty(area_kinds, (1,)),
-        area_light_radiance=_nonempty(area_radiance, (1, 3)),
+        light_position=device_rows(np.array([l.position for l in point_lights], f32), 3),
+        light_intensity=device_rows(np.array([l.intensity for l in point_lights], f32), 3),
+        area_lights=device_rows(area_rows),
+        area_light_kind=device_rows(area_kinds),
+        area_light_radiance=device_rows(area_radiance),
         background=jnp.asarray(np.asarray(scene.background, np.float32) + sky),  # (the background is black with a sky)
-        triangle_uv=_nonempty(flat.triangle_uv.reshape(-1, 6).astype(f32), (1, 6)),
         texture_rows=jnp.asarray(tex_rows),
         images=jnp.asarray(images),
         image_size=jnp.asarray(image_size),

@@ -358,6 +358,7 @@ _material_ref = v.optional(v.string)
 
 @dataclass(frozen=True)
 class Sphere(_Validated):
+    KIND: ClassVar = "sphere"  # the primitive kind (`jaxrt.shapes.SHAPES`) whose `flatten` places it
     center: tuple = (0.0, 0.0, 0.0)
     radius: float = 1.0
     material: str | None = None
@@ -370,6 +371,8 @@ class Sphere(_Validated):
 @dataclass(frozen=True)
 class Quad(_Validated):
     """Parallelogram ``corner + s * edge_u + t * edge_v``, s, t in [0, 1]; normal along edge_u x edge_v."""
+
+    KIND: ClassVar = "triangle"  # two triangles (`jaxrt.shapes.triangle.flatten`)
 
     corner: tuple = (0.0, 0.0, 0.0)
     edge_u: tuple = (1.0, 0.0, 0.0)

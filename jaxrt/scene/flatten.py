@@ -13,42 +13,39 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxrt.errors import SceneError
-from jaxrt.geometry import transform as tf
 from jaxrt.geometry.transform import local_matrix
 from jaxrt.io.mesh import face_normals, load_mesh, load_mesh_uvs, vertex_normals
-from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, Sphere, area_lights
+from jaxrt.scene.description import Group, Material, MeshInstance, Quad, Scene, area_lights
 from jaxrt.accel.instances import Instance, Mesh
 from jaxrt.shading.lights import AREA_LIGHTS
+from jaxrt.shapes import SHAPES, first_ids, triangle
+from jaxrt.shapes.base import ShapeSet
 
 
 
 @dataclass(frozen=True)
 class FlatScene:
-    triangles: np.ndarray  # (T, 3, 3) world-space vertices
-    triangle_normals: np.ndarray  # (T, 3, 3) shading normals at the corners (unit)
-    triangle_material: np.ndarray  # (T,) int32
-    spheres: np.ndarray  # (S, 4) center, radius
-    sphere_material: np.ndarray  # (S,) int32
+    shapes: dict  # {kind name: `jaxrt.shapes.base.ShapeSet`}, every kind of `SHAPES` (empty where absent)
     materials: tuple  # Material objects by id: the scene's, then one emitter per area light
     hierarchy: list  # the scene tree: a shape is an array of global primitive ids, a group a list
-    triangles_end: np.ndarray  # (T, 3, 3) vertices at time 1 (equal to `triangles` where static)
-    triangle_normals_end: np.ndarray
-    spheres_end: np.ndarray  # (S, 4)
-    triangle_uv: np.ndarray = None  # (T, 3, 2) texture coordinates at the corners (0 where a mesh has none)
     # shared instances (`instancing`): the distinct meshes in object space and their placements
-    # (`jaxrt.accel.instances.Mesh` / `Instance`); their triangles are in none of the arrays above
+    # (`jaxrt.accel.instances.Mesh` / `Instance`); their triangles are in none of the sets above
     instance_meshes: tuple = ()
     instances: tuple = ()
 
     @property
     def moving(self) -> bool:
-        return bool(np.any(self.triangles_end != self.triangles) or np.any(self.spheres_end != self.spheres)
-                    or any(np.any(i.start != i.end) for i in self.instances))
+        return any(s.moving for s in self.shapes.values()) or any(np.any(i.start != i.end) for i in self.instances)
 
     @property
     def instanced_triangles(self) -> int:
         """Triangles of the shared instances, as many as flattening them would make."""
         return sum(len(self.instance_meshes[i.mesh].triangles) for i in self.instances)
+
+    def geometry(self, kind: str) -> np.ndarray:
+        """The world-space geometry (at time 0) of the primitives of `kind` ("triangle": (T, 3, 3)
+        vertices, "sphere": (S, 4))."""
+        return self.shapes[kind].geometry
 
 
 # instancing "auto" shares a scene's mesh placements when flattening them would make more than
@@ -89,9 +86,8 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     names = tuple(scene.materials)
     index = {n: i for i, n in enumerate(names)}
     materials = [scene.materials[n] for n in names]
-    tris, tri_n, tri_m, sph, sph_m = [], [], [], [], []
-    tris_end, tri_n_end, sph_end = [], [], []
-    tri_uv = []
+    parts = {kind: [] for kind in SHAPES}  # each kind's ShapeSets, in id order
+    counts = {kind: 0 for kind in SHAPES}
     cache = {}
     shared_meshes, shared_index, placed = [], {}, []
 
@@ -107,31 +103,11 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
             cache[name] = (v, f, vertex_normals(v, f, asset.normals) if asset.smooth else None, uv)
         return cache[name]
 
-    n_tris = [0]
-
-    def world_triangles(v, f, vn, m):
-        t = tf.apply_points(m, v)[f]
-        if vn is None:
-            return t, np.repeat(face_normals(t)[:, None, :], 3, axis=1)
-        return t, tf.apply_normals(m, vn)[f]  # inverse transpose: right under mirroring and shear too
-
-    def add_triangles(v, f, vn, m, m_end, mat_id, uv=None):
-        start = n_tris[0]
-        tri_uv.append(np.zeros((len(f), 3, 2)) if uv is None else uv[f])
-        n_tris[0] += len(f)
-        for out, out_n, matrix in ((tris, tri_n, m), (tris_end, tri_n_end, m_end)):
-            t, n = world_triangles(v, f, vn, matrix)
-            out.append(t)
-            out_n.append(n)
-        tri_m.append(np.full(len(f), mat_id, np.int32))
-        return ("tri", start, start + len(f))
-
-    def world_sphere(s, m, where):
-        k = tf.similarity_scale(m)
-        if k is None:
-            raise SceneError(where, "a sphere (with its enclosing groups) may only be rotated, translated and scaled "
-                             "uniformly; use a mesh for an ellipsoid")
-        return np.r_[tf.apply_points(m, np.asarray(s.center, np.float64)[None])[0], s.radius * k]
+    def add(kind, shape_set):
+        """A tree node: the kind and the range of its new primitives' ids within the kind."""
+        parts[kind].append(shape_set)
+        counts[kind] += len(shape_set)
+        return (kind, counts[kind] - len(shape_set), counts[kind])
 
     def walk(shapes, path, m_parent, m_parent_end, inherited):
         nodes = []
@@ -142,16 +118,6 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
             mat = s.material if s.material is not None else inherited
             if isinstance(s, Group):
                 nodes.append(walk(s.children, f"{p}.children", m, m_end, mat))
-            elif isinstance(s, Sphere):
-                nodes.append(("sphere", len(sph)))
-                sph.append(world_sphere(s, m, f"{scene.source}: {p}.transform"))
-                sph_end.append(world_sphere(s, m_end, f"{scene.source}: {p}.transform_end"))
-                sph_m.append(index[mat])
-            elif isinstance(s, Quad):
-                c, u, w = (np.asarray(x, np.float64) for x in (s.corner, s.edge_u, s.edge_v))
-                v = np.stack([c, c + u, c + u + w, c + w])
-                quad_uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-                nodes.append(add_triangles(v, np.array([[0, 1, 2], [0, 2, 3]]), None, m, m_end, index[mat], quad_uv))
             elif isinstance(s, MeshInstance):
                 v, f, vn, uv = mesh_data(s.mesh, f"{scene.source}: {p}.mesh")
                 if uv is None and scene.materials[mat].texture is not None:
@@ -161,8 +127,10 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
                     nodes.append(("instance", len(placed)))
                     placed.append(Instance(shared_mesh(s.mesh, v, f, vn, uv), m, m_end, index[mat]))
                 else:
-                    nodes.append(add_triangles(v, f, vn, m, m_end, index[mat], uv))
-            else:  # pragma: no cover - the description only makes the four types
+                    nodes.append(add("triangle", triangle.from_mesh(v, f, vn, uv, m, m_end, index[mat])))
+            elif getattr(s, "KIND", None) in SHAPES:  # a primitive kind's own description type
+                nodes.append(add(s.KIND, SHAPES[s.KIND].flatten(s, m, m_end, index[mat], f"{scene.source}: {p}")))
+            else:  # pragma: no cover - the description only makes these types
                 raise SceneError(f"{scene.source}: {p}", f"unknown shape {type(s).__name__}")
         return nodes
 
@@ -203,43 +171,26 @@ def flatten(scene: Scene, instancing: str = "flatten") -> FlatScene:
     # the shape each kind's `emitter` gives
     for kind, light in area_lights(scene):
         materials.append(Material(diffuse=0.0, emission=light.radiance))
-        mat_id = len(materials) - 1
-        emitter = AREA_LIGHTS[kind].emitter(light)
-        if emitter[0] == "sphere":
-            tree.append(("sphere", len(sph)))
-            sph.append(emitter[1])
-            sph_end.append(emitter[1])
-            sph_m.append(mat_id)
-        else:
-            tree.append(add_triangles(emitter[1], emitter[2], None, np.eye(4), np.eye(4), mat_id))
+        tree.append(add(*AREA_LIGHTS[kind].emitter(light, len(materials) - 1)))
 
-    def ids(node):  # global primitive ids: triangles first, then spheres (shared instances have none here)
+    starts = dict(zip(SHAPES, first_ids(counts)))
+
+    def ids(node):  # global primitive ids: kind after kind in SHAPES order (shared instances have none here)
         if isinstance(node, list):
             return [i for i in map(ids, node) if i is not None]
         if node[0] == "instance":
             return None
-        if node[0] == "tri":
-            return np.arange(node[1], node[2])
-        return np.array([n_tris[0] + node[1]])
+        return starts[node[0]] + np.arange(node[1], node[2])
 
-    cat = lambda xs, shape, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(shape, dt)
     flat = FlatScene(
-        triangles=cat(tris, (0, 3, 3), np.float64),
-        triangle_normals=cat(tri_n, (0, 3, 3), np.float64),
-        triangle_material=cat(tri_m, (0,), np.int32),
-        spheres=np.asarray(sph, np.float64).reshape(-1, 4),
-        sphere_material=np.asarray(sph_m, np.int32),
+        shapes={kind: ShapeSet.concatenate(SHAPES[kind], parts[kind]) for kind in SHAPES},
         materials=tuple(materials),
         hierarchy=ids(tree),
-        triangles_end=cat(tris_end, (0, 3, 3), np.float64),
-        triangle_normals_end=cat(tri_n_end, (0, 3, 3), np.float64),
-        spheres_end=np.asarray(sph_end, np.float64).reshape(-1, 4),
-        triangle_uv=cat(tri_uv, (0, 3, 2), np.float64),
         instance_meshes=tuple(shared_meshes),
         instances=tuple(placed),
     )
-    for name, arr in (("triangle vertices", flat.triangles), ("spheres", flat.spheres),
-                      ("triangle vertices at transform_end", flat.triangles_end), ("spheres at transform_end", flat.spheres_end)):
-        if not np.isfinite(arr).all() or np.abs(arr).max(initial=0) > 1e30:
-            raise SceneError(scene.source, f"{name} are not finite in float32 after applying the transforms")
+    for kind, shape_set in flat.shapes.items():
+        for pose, arr in (("", shape_set.geometry), (" at transform_end", shape_set.geometry_end)):
+            if not np.isfinite(arr).all() or np.abs(arr).max(initial=0) > 1e30:
+                raise SceneError(scene.source, f"{kind} geometry{pose} is not finite in float32 after applying the transforms")
     return flat

@@ -22,6 +22,7 @@ import numpy as np
 
 from jaxrt.geometry.ray import normalize, safe_sqrt
 from jaxrt.sampling.warps import concentric_disk, to_world, uniform_cone
+from jaxrt.shapes import sphere, triangle
 
 ROW = 14
 DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
@@ -29,8 +30,8 @@ DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below t
 
 @dataclass(frozen=True)
 class AreaLightKind:
-    """pack(light) -> (ROW,) float64; emitter(light) -> ("sphere", (4,) center and radius) or
-    ("triangles", vertices (V, 3), faces (F, 3)); sample(row, x, u) -> (wi, distance to the light
+    """pack(light) -> (ROW,) float64; emitter(light, material) -> (the name of a primitive kind in
+    `jaxrt.shapes.SHAPES`, its `ShapeSet`: the static world-space shape rays see); sample(row, x, u) -> (wi, distance to the light
     point, factor, valid), where the reflected radiance estimate is ``f cos_i * radiance * factor``
     (factor = 1 / the solid-angle pdf); pdf(row, x, y) -> the solid-angle density with which
     `sample` from `x` picks the direction to the light point `y` (for multiple importance sampling)."""
@@ -65,23 +66,25 @@ def _pack_sphere(light):
     return np.r_[light.center, np.zeros(9), 4 * np.pi * light.radius**2, light.radius]
 
 
-def _quad_emitter(light):
+def _quad_emitter(light, material):
     c, u, w = (np.asarray(x, np.float64) for x in (light.corner, light.edge_u, light.edge_v))
-    return "triangles", np.stack([c, c + u, c + u + w, c + w]), np.array([[0, 1, 2], [0, 2, 3]])
+    return "triangle", triangle.from_mesh(np.stack([c, c + u, c + u + w, c + w]), np.array([[0, 1, 2], [0, 2, 3]]),
+                                          None, None, np.eye(4), np.eye(4), material)
 
 
-def _disk_emitter(light):
+def _disk_emitter(light, material):
     """A fan of `DISK_SEGMENTS` triangles around the center, oriented so its normal is the light's."""
     c = np.asarray(light.center, np.float64)
     _, t, b = _disk_frame(light.normal)
     a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
     rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
     k = np.arange(1, DISK_SEGMENTS + 1)
-    return "triangles", np.concatenate([c[None], rim]), np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
+    faces = np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
+    return "triangle", triangle.from_mesh(np.concatenate([c[None], rim]), faces, None, None, np.eye(4), np.eye(4), material)
 
 
-def _sphere_emitter(light):
-    return "sphere", np.r_[np.asarray(light.center, np.float64), light.radius]
+def _sphere_emitter(light, material):
+    return "sphere", sphere.from_geometry(np.r_[np.asarray(light.center, np.float64), light.radius], material)
 
 
 def _sample_by_area(warp):

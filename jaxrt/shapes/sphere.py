@@ -8,11 +8,53 @@ unit length.
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrt.errors import SceneError
+from jaxrt.geometry import transform as tf
 from jaxrt.geometry.ray import normalize, safe_sqrt
+from jaxrt.shapes.base import ShapeSet, device_rows
 from jaxrt.shapes.motion import pose_at
+
+GEOMETRY_SHAPE = (4,)  # center and radius, what `pack` takes
+ATTRIBUTE_SHAPES = {}
+
+
+def from_geometry(spheres, material: int) -> ShapeSet:
+    """Static world-space spheres (N, 4), all of `material` (an area light's emitter)."""
+    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
+    return ShapeSet(spheres, spheres, np.full(len(spheres), material, np.int32))
+
+
+def _world(sphere, m, where):
+    k = tf.similarity_scale(m)
+    if k is None:
+        raise SceneError(where, "a sphere (with its enclosing groups) may only be rotated, translated and scaled "
+                         "uniformly; use a mesh for an ellipsoid")
+    return np.r_[tf.apply_points(m, np.asarray(sphere.center, np.float64)[None])[0], sphere.radius * k]
+
+
+def flatten(sphere, matrix, matrix_end, material: int, where: str) -> ShapeSet:
+    """A scene's `Sphere` placed by `matrix` (time 0) and `matrix_end` (time 1): similarities only."""
+    return ShapeSet(_world(sphere, matrix, f"{where}.transform")[None], _world(sphere, matrix_end, f"{where}.transform_end")[None],
+                    np.array([material], np.int32))
+
+
+class Arrays(eqx.Module):
+    """The device's spheres (`SceneArrays.shapes["sphere"]`), in id order."""
+
+    spheres: jax.Array  # (S, 4) center, radius
+    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
+    material: jax.Array  # (S,)
+
+
+def device_arrays(s: ShapeSet, moving: bool) -> Arrays:
+    """`s` on the device (float32); the end pose only where the scene moves."""
+    return Arrays(device_rows(s.geometry, 4), device_rows(s.geometry_end if moving else np.zeros((0, 4)), 4),
+                  device_rows(s.material))
 
 
 def pack(spheres: np.ndarray) -> np.ndarray:
@@ -89,9 +131,9 @@ def surface(scene, o, d, k, t_search, time, mine):
     """Sphere `k` of `scene` (`SceneArrays`) re-evaluated at the root nearest `t_search`, at
     `time`: (point, outward normal twice, material, extent, uv); uv only with textures. `mine`:
     the lanes whose primitive is a sphere (the others are discarded by the caller)."""
-    feats = scene.features
-    k = jnp.clip(k, 0, scene.spheres.shape[0] - 1)
-    sph = pose_at(scene.spheres, scene.spheres_end, k, time, feats.has_motion)
+    feats, spheres = scene.features, scene.shapes["sphere"]
+    k = jnp.clip(k, 0, spheres.spheres.shape[0] - 1)
+    sph = pose_at(spheres.spheres, spheres.spheres_end, k, time, feats.has_motion)
     _, n = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
     p = sph[:3] + sph[3] * n  # on the surface exactly, not o + t d
     uv = jnp.zeros(2, jnp.float32)
@@ -100,4 +142,4 @@ def surface(scene, o, d, k, t_search, time, mine):
         # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
         n_uv = jnp.where(mine & (jnp.abs(n[1]) < 1.0), n, jnp.array([1.0, 0.0, 0.0]))
         uv = jnp.stack([0.5 + jnp.arctan2(n_uv[2], n_uv[0]) / (2 * jnp.pi), 0.5 + jnp.arcsin(n_uv[1]) / jnp.pi])
-    return p, n, n, scene.sphere_material[k], jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), uv
+    return p, n, n, spheres.material[k], jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), uv

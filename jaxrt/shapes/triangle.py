@@ -10,11 +10,62 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrt.geometry import transform as tf
 from jaxrt.geometry.ray import normalize
+from jaxrt.shapes.base import ShapeSet, device_rows
 from jaxrt.shapes.motion import pose_at
+
+GEOMETRY_SHAPE = (3, 3)  # a triangle's vertices, what `pack` takes
+ATTRIBUTE_SHAPES = {"normals": (3, 3), "normals_end": (3, 3), "uv": (3, 2)}  # corner shading normals at both ends, uvs
+
+
+def from_mesh(vertices, faces, vertex_normals, uvs, matrix, matrix_end, material: int) -> ShapeSet:
+    """A mesh (object-space `vertices` (V, 3), `faces` (F, 3), optional per-vertex normals and
+    uvs) placed by the 4x4 `matrix` at time 0 and `matrix_end` at time 1, every face of
+    `material`. Without vertex normals a face's corners take its face normal; without uvs, zeros."""
+    poses = []
+    for m in (matrix, matrix_end):
+        t = tf.apply_points(m, vertices)[faces]
+        if vertex_normals is None:
+            poses.append((t, np.repeat(tf.face_normals(t)[:, None, :], 3, axis=1)))
+        else:  # inverse transpose: right under mirroring and shear too
+            poses.append((t, tf.apply_normals(m, vertex_normals)[faces]))
+    uv = np.zeros((len(faces), 3, 2)) if uvs is None else uvs[faces]
+    return ShapeSet(poses[0][0], poses[1][0], np.full(len(faces), material, np.int32),
+                    {"normals": poses[0][1], "normals_end": poses[1][1], "uv": uv})
+
+
+def flatten(quad, matrix, matrix_end, material: int, where: str) -> ShapeSet:
+    """A scene's `Quad` (the description type whose KIND is "triangle"): two triangles sharing
+    their diagonal, with uvs (0, 0) to (1, 1) over the corners."""
+    c, u, w = (np.asarray(x, np.float64) for x in (quad.corner, quad.edge_u, quad.edge_v))
+    vertices = np.stack([c, c + u, c + u + w, c + w])
+    uvs = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    return from_mesh(vertices, np.array([[0, 1, 2], [0, 2, 3]]), None, uvs, matrix, matrix_end, material)
+
+
+class Arrays(eqx.Module):
+    """The device's triangles (`SceneArrays.shapes["triangle"]`), in id order."""
+
+    vertices: jax.Array  # (T, 9) world space (original order, for re-evaluating hits)
+    normals: jax.Array  # (T, 9) shading normals at the corners
+    vertices_end: jax.Array  # (T, 9) at time 1 (not kept when static: (1, 9))
+    normals_end: jax.Array
+    material: jax.Array  # (T,)
+    uv: jax.Array  # (T, 6) texture coordinates at the corners
+
+
+def device_arrays(s: ShapeSet, moving: bool) -> Arrays:
+    """`s` on the device (float32); the end pose only where the scene moves."""
+    end = (lambda a: a) if moving else (lambda a: np.zeros((0, 9)))
+    return Arrays(device_rows(s.geometry, 9), device_rows(s.attributes["normals"], 9),
+                  device_rows(end(s.geometry_end), 9), device_rows(end(s.attributes["normals_end"]), 9),
+                  device_rows(s.material), device_rows(s.attributes["uv"], 6))
 
 
 def pack(triangles: np.ndarray) -> np.ndarray:
@@ -166,13 +217,13 @@ def surface(scene, o, d, k, t_search, time, mine):
     (point, geometric normal, shading normal, material, extent, uv). Normals are unit, not yet
     turned to face the ray; uv only when the scene has textures. (`mine`, the lanes whose
     primitive is a triangle, is not needed here: every lane's evaluation is finite.)"""
-    feats = scene.features
-    k = jnp.clip(k, 0, scene.triangles.shape[0] - 1)
-    v = pose_at(scene.triangles, scene.triangles_end, k, time, feats.has_motion).reshape(3, 3)
-    vn = pose_at(scene.triangle_normals, scene.triangle_normals_end, k, time, feats.has_motion).reshape(3, 3)
-    uv_corners = scene.triangle_uv[k] if feats.texture_kinds else None
+    feats, tri = scene.features, scene.shapes["triangle"]
+    k = jnp.clip(k, 0, tri.vertices.shape[0] - 1)
+    v = pose_at(tri.vertices, tri.vertices_end, k, time, feats.has_motion).reshape(3, 3)
+    vn = pose_at(tri.normals, tri.normals_end, k, time, feats.has_motion).reshape(3, 3)
+    uv_corners = tri.uv[k] if feats.texture_kinds else None
     p, n_g, n_s, extent, uv = triangle_surface(o, d, v, vn, uv_corners)
-    return p, n_g, n_s, scene.triangle_material[k], extent, uv
+    return p, n_g, n_s, tri.material[k], extent, uv
 
 
 def triangle_surface(o, d, v, vn, uv_corners=None):
