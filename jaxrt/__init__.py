@@ -16,7 +16,7 @@ from jaxrt.camera import ThinLensCamera
 from jaxrt.options import AccelSpec, AdaptiveOptions, RenderOptions, options_from_settings
 from jaxrt.render import RenderResult, render, render_pixels, render_tiles
 from jaxrt.scene import (
-    Camera, CompiledScene, DiskLight, EnvironmentLight, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight,
+    Camera, CompiledScene, Disk, DiskLight, EnvironmentLight, Features, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight,
     RenderSettings, Scene, SceneArrays, Sphere, SphereLight, Texture, compile_scene, load_scene,
 )
 from jaxrt.scene.default import default_scene
@@ -30,7 +30,7 @@ from jaxrt.aovs import AOV_NAMES, render_aovs
 __version__ = "0.1.0"
 
 __all__ = [
-    "AccelSpec", "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "DiskLight", "EnvironmentLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
+    "AccelSpec", "AdaptiveOptions", "options_from_settings", "ThinLensCamera", "Disk", "DiskLight", "EnvironmentLight", "QuadLight", "SphereLight", "Camera", "CompiledScene", "Features", "Group", "JaxrtError", "Material", "MeshAsset", "MeshInstance",
     "PointLight", "Quad", "RenderOptions", "RenderResult", "RenderSettings", "Scene",
     "SceneArrays", "SceneError", "Sphere", "compile_scene", "default_scene", "load_scene", "read_exr", "render",
     "render_pixels", "render_tiles", "read_linear_image", "write_exr", "write_png", "Parameter", "parameter", "parameter_paths",

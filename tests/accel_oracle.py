@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import trimesh
 
-from jaxrt.accel import pack_primitives
+from jaxrt.accel import pack_shapes
 from jaxrt.accel.primitives import padded_length
 
 
@@ -107,11 +107,17 @@ def assert_same(ref, got, prims=None, o=None, d=None, max_tie_fraction=0.005):
         assert abs(t - ref.t[i]) <= 1e-5 * abs(ref.t[i])
 
 
-def soup(rng, n_tri=400, n_sph=30):
+def random_disks(rng, n):
+    """Disks (n, 3, 3) center, u, v: u and v random, so most are ellipses (any affine image of a disk)."""
+    return np.concatenate([rng.uniform(-1, 1, (n, 1, 3)), 0.12 * rng.normal(size=(n, 2, 3))], axis=1)
+
+
+def soup(rng, n_tri=400, n_sph=30, n_disk=None):
+    """Random triangles, spheres and disks (as many disks as spheres unless given)."""
     c = rng.uniform(-1, 1, (n_tri, 1, 3))
     tri = c + 0.15 * rng.normal(size=(n_tri, 3, 3))
     sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.15, n_sph)]
-    return pack_primitives(tri, sph)
+    return pack_shapes({"triangle": tri, "sphere": sph, "disk": random_disks(rng, n_sph if n_disk is None else n_disk)})
 
 
 def vertex_aimed_rays(rng, v, n):
@@ -124,21 +130,41 @@ def vertex_aimed_rays(rng, v, n):
 
 
 def moving_soup(rng, n_tri=300, n_sph=20):
-    """Triangles (70% of them moving) and moving spheres, packed with both poses (18-wide rows)."""
+    """Triangles (70% of them moving), moving spheres and moving, turning disks (as many as the
+    spheres): {kind: geometry} at time 0 and at time 1, for `pack_shapes` (18-wide rows)."""
     tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
     sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
+    disk = random_disks(rng, n_sph)
     moving = rng.random(n_tri) < 0.7
     tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
     sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
-    return tri, sph, tri_end, sph_end
+    disk_end = disk + np.concatenate([rng.normal(scale=0.4, size=(n_sph, 1, 3)), 0.05 * rng.normal(size=(n_sph, 2, 3))], axis=1)
+    return {"triangle": tri, "sphere": sph, "disk": disk}, {"triangle": tri_end, "sphere": sph_end, "disk": disk_end}
+
+
+# A packed row back to each kind's geometry (the inverse of its `pack`), for `static_at`.
+_GEOMETRY_OF_ROWS = {"triangle": lambda r: r.reshape(-1, 3, 3), "sphere": lambda r: r[:, :4], "disk": lambda r: r.reshape(-1, 3, 3)}
 
 
 def static_at(prims, tau):
     """The static scene (independently, in numpy) of moving `prims` at time `tau`."""
     r32 = prims.rows.astype(np.float32)
     at = r32[:, :9] + np.float32(tau) * (r32[:, 9:] - r32[:, :9])
-    n_tri = prims.counts["triangle"]
-    return pack_primitives(at[:n_tri].reshape(-1, 3, 3), at[n_tri:, :4])
+    starts = dict(zip(prims.counts, prims.first_ids))
+    return pack_shapes({kind: _GEOMETRY_OF_ROWS[kind](at[starts[kind]:starts[kind] + n]) for kind, n in prims.counts.items()})
+
+
+def disk_f64(o, d, rows):
+    """Reference in float64 for disks (rows (..., 9) center, u, v), formulated apart from
+    `jaxrt.shapes.disk`: the plane point by solving [u v -d] (a, b, t) = o - c. t and a hit flag;
+    broadcasts over leading axes (rays against disks: `o[:, None]` with `rows[None]`)."""
+    c, u, v = rows[..., :3], rows[..., 3:6], rows[..., 6:9]
+    m = np.stack(np.broadcast_arrays(u, v, -d), axis=-1)  # (..., 3, 3): columns u, v, -d
+    rhs = np.broadcast_to(o - c, m.shape[:-1])
+    ok = np.abs(np.linalg.det(m)) > 1e-12
+    safe = np.where(ok[..., None, None], m, np.eye(3))
+    a, b, t = np.moveaxis(np.linalg.solve(safe, rhs[..., None])[..., 0], -1, 0)
+    return np.where(ok, t, np.nan), ok & (t > 0) & (a * a + b * b <= 1)
 
 
 def moller_trumbore_f64(o, d, v0, v1, v2):

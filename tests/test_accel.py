@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrt.accel import build_accel, pack_primitives
+from jaxrt.accel import build_accel, pack_primitives, pack_shapes
 from jaxrt.accel.bvh_build import SPLIT_METHODS, build_bvh
 from jaxrt.io.mesh import load_mesh
 
@@ -295,11 +295,11 @@ def test_bvh_from_the_modeling_hierarchy(rng):
 def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name, params):
     """Rows carry both poses; at time tau every structure finds what brute force finds in a static
     scene built (independently, in numpy) from the poses interpolated to tau."""
-    tri, sph, tri_end, sph_end = moving_soup(rng)
-    prims = pack_primitives(tri, sph, tri_end, sph_end)
+    poses = moving_soup(rng)
+    prims = pack_shapes(*poses)
     assert prims.rows.shape[1] == 18
     # the bounds cover both poses (and so every pose in between, the motion being linear)
-    start, end = pack_primitives(tri, sph), pack_primitives(tri_end, sph_end)
+    start, end = pack_shapes(poses[0]), pack_shapes(poses[1])
     assert np.all(prims.lo <= np.minimum(start.lo, end.lo)) and np.all(prims.hi >= np.maximum(start.hi, end.hi))
     accel = build_accel(name, prims, **params)
     o, d = _random_rays(rng, 2048, -1.5, 1.5)  # a multiple of the packet size

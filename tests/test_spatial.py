@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxrt.accel import build_accel, pack_primitives
+from jaxrt.accel import build_accel, pack_primitives, pack_shapes
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
 
 from accel_oracle import any_hits, assert_same, closest, counted, moving_soup, random_rays, soup, static_at
@@ -87,7 +87,7 @@ def test_hard_cases_axis_parallel_rays_on_planes_empty_single_and_clumped_scenes
 
 @pytest.mark.parametrize("name", DEFAULTS)
 def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name):
-    prims = pack_primitives(*moving_soup(rng))
+    prims = pack_shapes(*moving_soup(rng))
     accel = build_accel(name, prims)
     o, d = random_rays(rng, 2048, -1.5, 1.5)
     for tau in (0.0, 0.37, 1.0):

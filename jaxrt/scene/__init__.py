@@ -2,12 +2,12 @@
 
 from jaxrt.scene.compile import CompiledScene, Features, SceneArrays, compile_scene
 from jaxrt.scene.description import (
-    Camera, DiskLight, EnvironmentLight, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight, RenderSettings, Scene,
+    Camera, Disk, DiskLight, EnvironmentLight, Group, Material, MeshAsset, MeshInstance, PointLight, Quad, QuadLight, RenderSettings, Scene,
     Sphere, SphereLight, Texture,
 )
 from jaxrt.scene.load import load_scene
 
 __all__ = [
-    "DiskLight", "EnvironmentLight", "QuadLight", "SphereLight", "Texture", "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
+    "Disk", "DiskLight", "EnvironmentLight", "QuadLight", "SphereLight", "Texture", "Camera", "CompiledScene", "Features", "Group", "Material", "MeshAsset", "MeshInstance", "PointLight",
     "Quad", "RenderSettings", "Scene", "SceneArrays", "Sphere", "compile_scene", "load_scene",
 ]

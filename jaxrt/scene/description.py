@@ -391,6 +391,22 @@ class Quad(_Validated):
 
 
 @dataclass(frozen=True)
+class Disk(_Validated):
+    """Disk of `radius` about `center`, facing along `normal` (both sides are surfaces). Any
+    transform applies exactly: an uneven scale or shear makes it an ellipse."""
+
+    KIND: ClassVar = "disk"  # `jaxrt.shapes.disk`
+    center: tuple = (0.0, 0.0, 0.0)
+    normal: tuple = (0.0, 0.0, 1.0)
+    radius: float = 1.0
+    material: str | None = None
+    transform: tuple = ()
+    transform_end: tuple | None = None
+    _SPEC: ClassVar = dict(center=v.vec3, normal=v.direction3, radius=lambda x, w: v.number(x, w, positive=True),
+                           material=_material_ref, transform=transform_list, transform_end=v.optional(transform_list))
+
+
+@dataclass(frozen=True)
 class MeshAsset(_Validated):
     """A triangle mesh, from a file (OBJ, PLY, STL, ... through trimesh) or given inline.
 
@@ -461,12 +477,12 @@ class Group(_Validated):
                            transform_end=v.optional(transform_list))
 
 
-Shape = Union[Sphere, Quad, MeshInstance, Group]
-SHAPE_TYPES = {"sphere": Sphere, "quad": Quad, "mesh": MeshInstance, "group": Group}
+SHAPE_TYPES = {"sphere": Sphere, "quad": Quad, "disk": Disk, "mesh": MeshInstance, "group": Group}
+Shape = Union[tuple(SHAPE_TYPES.values())]
 
 
 def _shape(d, where):
-    if isinstance(d, (Sphere, Quad, MeshInstance, Group)):
+    if isinstance(d, tuple(SHAPE_TYPES.values())):
         return d
     if not isinstance(d, dict):
         raise SceneError(where, f"expected a shape table, got {type(d).__name__}")

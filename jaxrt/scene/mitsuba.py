@@ -45,7 +45,6 @@ IOR_NAMES = {"vacuum": 1.0, "helium": 1.00004, "hydrogen": 1.00013, "air": 1.000
              "benzene": 1.501, "silicone oil": 1.52045, "bromine": 1.661, "water ice": 1.31, "fused quartz": 1.458,
              "pyrex": 1.470, "acrylic glass": 1.49, "polypropylene": 1.49, "bk7": 1.5046, "sodium chloride": 1.544,
              "amber": 1.55, "pet": 1.5750, "diamond": 2.419}
-DISK_SEGMENTS = 128  # a disk that is not a light is this polygon (DiskLight's rays see the same)
 _SUBSTITUTE = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
 
 
@@ -545,7 +544,11 @@ class _Reader:
                                 "material": self.material(bsdf, v_flip=False)})
             return
         self.done(node, p)
-        vertices, faces = _cube() if kind == "cube" else _disk()
+        if kind == "disk":  # Mitsuba's: the unit disk in z = 0, facing +z, under to_world (exact: jaxrt's disk takes any transform)
+            self.shapes.append({"type": "disk", "center": (0.0, 0.0, 0.0), "normal": (0.0, 0.0, 1.0), "radius": 1.0,
+                                "material": self.material(bsdf, v_flip=False), "transform": _matrix_step(m)})
+            return
+        vertices, faces = _cube()
         name = _unused(self.meshes, f"{kind}_line{node.line}")
         self.meshes[name] = {"vertices": vertices, "faces": faces, "smooth": False}
         self.shapes.append({"type": "mesh", "mesh": name, "material": self.material(bsdf, v_flip=False),
@@ -668,12 +671,6 @@ def _cube():
     v = [(x, y, z) for z in (-1.0, 1.0) for y in (-1.0, 1.0) for x in (-1.0, 1.0)]
     quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]  # outward
     return tuple(v), tuple(f for a, b, c, d in quads for f in ((a, b, c), (a, c, d)))
-
-
-def _disk():
-    phi = 2 * np.pi * np.arange(DISK_SEGMENTS) / DISK_SEGMENTS
-    v = [(0.0, 0.0, 0.0)] + [(float(np.cos(a)), float(np.sin(a)), 0.0) for a in phi]
-    return tuple(v), tuple((0, 1 + k, 1 + (k + 1) % DISK_SEGMENTS) for k in range(DISK_SEGMENTS))
 
 
 def load_mitsuba(path: str, defines: dict | None = None):

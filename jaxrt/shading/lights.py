@@ -23,6 +23,7 @@ import numpy as np
 from jaxrt.geometry.ray import normalize, safe_sqrt
 from jaxrt.sampling.warps import concentric_disk, to_world, uniform_cone
 from jaxrt.shapes import sphere, triangle
+from jaxrt.shapes.disk import disk_frame
 
 ROW = 14
 DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
@@ -42,15 +43,6 @@ class AreaLightKind:
     pdf: Callable
 
 
-def _disk_frame(normal):
-    """The unit normal and two unit in-plane axes of a disk."""
-    n = np.asarray(normal, np.float64)
-    n = n / np.linalg.norm(n)
-    t = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    t /= np.linalg.norm(t)
-    return n, t, np.cross(n, t)
-
-
 def _pack_quad(light):
     u, v = np.asarray(light.edge_u, np.float64), np.asarray(light.edge_v, np.float64)
     cross = np.cross(u, v)
@@ -58,7 +50,7 @@ def _pack_quad(light):
 
 
 def _pack_disk(light):
-    n, t, b = _disk_frame(light.normal)
+    n, t, b = disk_frame(light.normal)
     return np.r_[light.center, light.radius * t, light.radius * b, n, np.pi * light.radius**2, light.radius]
 
 
@@ -75,7 +67,7 @@ def _quad_emitter(light, material):
 def _disk_emitter(light, material):
     """A fan of `DISK_SEGMENTS` triangles around the center, oriented so its normal is the light's."""
     c = np.asarray(light.center, np.float64)
-    _, t, b = _disk_frame(light.normal)
+    _, t, b = disk_frame(light.normal)
     a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
     rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
     k = np.arange(1, DISK_SEGMENTS + 1)

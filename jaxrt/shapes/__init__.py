@@ -1,13 +1,18 @@
 """Primitive kinds, one module each, behind one table (`SHAPES`) that the structures and the
 integrator call without knowing the kinds.
 
-Each kind's module has, on the host, `pack` (its geometry as packed rows of `motion.ROW_WIDTH`
-floats), `bounds`, `box_overlap` and `volume_points` (for the builds); on the device, `intersect(rc, row, t_max)
--> (hit, t)` (the search's test) and `surface(scene, o, d, k, t_search, time, mine)` (the
-differentiable re-evaluation of a found hit). Global primitive ids run kind after kind in the
-order of `SHAPES` (triangles first, then spheres); `PrimitiveKinds` holds where each kind's ids
-start (traced, so scenes of other sizes reuse a program) and which kinds are present (static, so
-an absent kind is not compiled).
+Each kind's module has, on the host, `GEOMETRY_SHAPE` and `ATTRIBUTE_SHAPES` (what one
+primitive's geometry and extra attributes are), `flatten(description, matrix, matrix_end,
+material, where) -> ShapeSet` (a scene description whose `KIND` names it, placed in world space),
+`device_arrays(shape_set, moving)` (its `Arrays`, `SceneArrays.shapes[name]`), `pack` (its
+geometry as packed rows of `motion.ROW_WIDTH` floats), `bounds`, `box_overlap` and
+`volume_points` (for the builds); on the device, `intersect(rc, row, t_max) -> (hit, t)` (the
+search's test) and `surface(scene, o, d, k, t_search, time, mine)` (the differentiable
+re-evaluation of a found hit). A new kind is its module and its line in `SHAPES`, with its
+description type and `SHAPE_TYPES` line in `jaxrt.scene.description`. Global primitive ids run
+kind after kind in the order of `SHAPES` (triangles first, then spheres, then disks);
+`PrimitiveKinds` holds where each kind's ids start (traced, so scenes of other sizes reuse a
+program) and which kinds are present (static, so an absent kind is not compiled).
 """
 
 from __future__ import annotations
@@ -17,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrt.shapes import sphere, triangle
+from jaxrt.shapes import disk, sphere, triangle
 
-SHAPES = {"triangle": triangle, "sphere": sphere}
+SHAPES = {"triangle": triangle, "sphere": sphere, "disk": disk}
 SHAPE_NAMES = tuple(SHAPES)
 
 
