@@ -150,6 +150,11 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
     w = w[w.sum(axis=1) <= 1]
     samples = prims.of_kind("triangle")[:, :9].reshape(-1, 3, 3).astype(np.float64)
     samples = samples[:, :1] + w[None, :, :1] * (samples[:, 1:2] - samples[:, :1]) + w[None, :, 1:] * (samples[:, 2:] - samples[:, :1])
+    starts = dict(zip(prims.counts, prims.first_ids))
+    kind_of = lambda p: [k for k in prims.counts if starts[k] <= p < starts[k] + prims.counts[k]][0]
+    disks = prims.of_kind("disk")[:, :9].reshape(-1, 3, 3).astype(np.float64)
+    polar = np.array([(r * np.cos(a), r * np.sin(a)) for r in np.linspace(0, 1, 8) for a in np.linspace(0, 2 * np.pi, 24)])
+    disk_samples = disks[:, :1] + polar[None, :, :1] * disks[:, 1:2] + polar[None, :, 1:] * disks[:, 2:]
     for tree, exact in ((build_kdtree(prims), False), (build_octree(prims, max_leaf_size=4), True),
                         (build_octree(prims, keep_at_intermediate=True), True)):
         first, count, leaf = _leaves(tree)
@@ -170,11 +175,12 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
                 continue
             # the octree tests primitives exactly: one left out has no point inside the cell
             for p in missing:
-                if p < prims.counts["triangle"]:
-                    assert not np.any(np.all((samples[p] > b_lo + 1e-9) & (samples[p] < b_hi - 1e-9), axis=1)), (i, p)
-                else:
+                if kind_of(p) == "sphere":
                     c, r = prims.rows[p, :3].astype(np.float64), float(prims.rows[p, 3])
                     assert np.linalg.norm(c - np.clip(c, b_lo, b_hi)) > r, (i, p)
+                else:  # triangles and disks: sampled points
+                    pts = samples[p] if kind_of(p) == "triangle" else disk_samples[p - starts["disk"]]
+                    assert not np.any(np.all((pts > b_lo + 1e-9) & (pts < b_hi - 1e-9), axis=1)), (i, p)
     kd = build_kdtree(prims, max_leaf_size=2, intersection_cost=1e6)  # splitting always pays: only limits stop it
     first, count, leaf = _leaves(kd)
     assert count[leaf].max() <= 2 or kd.depth >= int(round(8 + 1.3 * np.log2(prims.count)))
