@@ -195,3 +195,21 @@ def test_beams_refuse_a_scene_with_disks(key):
     c = jaxrt.compile_scene(_ellipse_scene())
     with pytest.raises(JaxrtError, match="disk"):
         check_beam_inputs(c.arrays, c.camera, small_options(integrator="cook", filter="box"))
+
+
+def test_a_disk_lights_emitter_is_the_disk_it_samples():
+    """Rays see exactly the light that is sampled: the emitter flattened for a disk light is one
+    disk whose center and in-plane axes are the light row's (`shading.lights`, what sampling and
+    the pdf read), emitting the light's radiance from the side its normal points to."""
+    from jaxrt.shading.lights import area_light_rows
+    light = jaxrt.DiskLight(center=(0.2, 2.0, -0.3), normal=(0.3, -1.0, 0.2), radius=0.45, radiance=(3.0, 2.0, 1.0))
+    scene = _ellipse_scene().replace(lights=(light,))
+    flat = flatten(scene)
+    (c, u, v), = flat.geometry("disk")[1:]  # after the scene's own disk
+    row = area_light_rows([("disk", light)])[0][0]
+    np.testing.assert_allclose(np.stack([c, u, v]), row[:9].reshape(3, 3), rtol=1e-6, atol=1e-7)
+    n = np.cross(u, v)
+    assert n @ np.asarray(light.normal) > 0
+    np.testing.assert_allclose(np.pi * np.linalg.norm(n), row[12], rtol=1e-6)  # the area sampling divides by
+    emitter = flat.materials[flat.shapes["disk"].material[1]]
+    assert emitter.emission == light.radiance and len(flat.geometry("triangle")) == 0

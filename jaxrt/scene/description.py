@@ -253,7 +253,7 @@ class QuadLight(_Validated):
 @dataclass(frozen=True)
 class DiskLight(_Validated):
     """Disk area light emitting `radiance` from the side `normal` points to. Sampled exactly (by
-    area); seen by rays as an inscribed 128-gon (0.04% less area)."""
+    area), and seen by rays as exactly that disk."""
 
     center: tuple = (0.0, 2.0, 0.0)
     normal: tuple = (0.0, -1.0, 0.0)

@@ -23,10 +23,10 @@ import numpy as np
 from jaxrt.geometry.ray import normalize, safe_sqrt
 from jaxrt.sampling.warps import concentric_disk, to_world, uniform_cone
 from jaxrt.shapes import sphere, triangle
+from jaxrt.shapes import disk
 from jaxrt.shapes.disk import disk_frame
 
 ROW = 14
-DISK_SEGMENTS = 128  # the polygon rays see for a disk light (area 0.04% below the disk's)
 
 
 @dataclass(frozen=True)
@@ -65,14 +65,11 @@ def _quad_emitter(light, material):
 
 
 def _disk_emitter(light, material):
-    """A fan of `DISK_SEGMENTS` triangles around the center, oriented so its normal is the light's."""
-    c = np.asarray(light.center, np.float64)
+    """The disk itself (`jaxrt.shapes.disk`), with the in-plane axes `_pack_disk` samples by, so
+    that rays see exactly the light that is sampled."""
     _, t, b = disk_frame(light.normal)
-    a = np.linspace(0.0, 2 * np.pi, DISK_SEGMENTS, endpoint=False)
-    rim = c + light.radius * (np.cos(a)[:, None] * t + np.sin(a)[:, None] * b)
-    k = np.arange(1, DISK_SEGMENTS + 1)
-    faces = np.stack([np.zeros_like(k), k, k % DISK_SEGMENTS + 1], axis=1)
-    return "triangle", triangle.from_mesh(np.concatenate([c[None], rim]), faces, None, None, np.eye(4), np.eye(4), material)
+    c = np.asarray(light.center, np.float64)
+    return "disk", disk.from_geometry(np.stack([c, light.radius * t, light.radius * b]), material)
 
 
 def _sphere_emitter(light, material):

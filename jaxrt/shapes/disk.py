@@ -34,6 +34,12 @@ def disk_frame(normal):
     return n, t, np.cross(n, t)
 
 
+def from_geometry(disks, material: int) -> ShapeSet:
+    """Static world-space disks (N, 3, 3) center, u, v, all of `material` (a disk light's emitter)."""
+    disks = np.asarray(disks, np.float64).reshape(-1, 3, 3)
+    return ShapeSet(disks, disks, np.full(len(disks), material, np.int32))
+
+
 def _placed(disk, m) -> np.ndarray:
     """Center, u and v (3, 3) of the description `disk` under the 4x4 `m`."""
     _, t, b = disk_frame(disk.normal)
