@@ -506,7 +506,7 @@ def beam_pixels(scene: SceneArrays, camera: ThinLensCamera, key, pixel_ids, opti
     check_beam_inputs(scene, camera, options)
     view = _view(camera)
     feats = scene.features
-    triangles, spheres = scene.shapes["triangle"].vertices, scene.shapes["sphere"].spheres
+    triangles, spheres = scene.shapes["triangle"].vertices, scene.shapes["sphere"].rows
     n_tri = triangles.shape[0] if "triangle" in feats.shape_kinds else 0
     n_sph = spheres.shape[0] if "sphere" in feats.shape_kinds else 0
     tri = _triangles(view, triangles[:n_tri]) if n_tri else None
@@ -615,7 +615,7 @@ def check_beam_inputs(scene: SceneArrays, camera: ThinLensCamera, options: Rende
     if "sphere" not in scene.features.shape_kinds:
         return
     try:  # concrete inputs only: under jit the pixels are marked unresolved instead
-        spheres = np.asarray(scene.shapes["sphere"].spheres, np.float64)
+        spheres = np.asarray(scene.shapes["sphere"].rows, np.float64)
         rel = spheres[:, :3] - np.asarray(camera.position, np.float64)
         forward = np.asarray(camera.basis()[0], np.float64)
     except jax.errors.TracerArrayConversionError:

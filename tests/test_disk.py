@@ -4,8 +4,6 @@ ellipse (a disk under an uneven scale), its surface's derivatives, the scene fil
 disk. The structures' searches over disks among triangles and spheres (static and moving) are
 checked against brute force wherever `accel_oracle.soup` / `moving_soup` are used."""
 
-import os
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -61,7 +59,8 @@ def test_every_structure_finds_the_disks_brute_force_finds_in_a_disk_only_scene(
     t64, hit64 = disk_f64(o[:, None].astype(np.float64), d[:, None].astype(np.float64), prims.rows[None].astype(np.float64))
     t64 = np.where(hit64, t64, np.inf)
     first, second = np.sort(t64, axis=1)[:, :2].T
-    clear = np.isinf(first) | (second - first > 1e-4 * first)  # no two disks at (nearly) the same t
+    with np.errstate(invalid="ignore"):  # inf - inf where a ray misses every disk
+        clear = np.isinf(first) | (second - first > 1e-4 * first)  # no two disks at (nearly) the same t
     np.testing.assert_array_equal(ref.prim[clear], np.where(np.isinf(t64.min(1)), -1, t64.argmin(1))[clear])
     assert 0.2 < (ref.prim >= 0).mean() < 0.99 and clear.mean() > 0.99
     for name in ("bvh", "bvh_stack", "grid", "kdtree", "octree", "nested_grid", "bsp"):
@@ -143,7 +142,7 @@ def test_the_surface_point_and_normal_have_the_derivatives_of_the_plane(key):
     o, d = jnp.array([0.1, 3.0, 0.05]), jnp.array([0.05, -1.0, 0.02]) / jnp.linalg.norm(jnp.array([0.05, -1.0, 0.02]))
 
     def point(s):
-        moved = eqx.tree_at(lambda a: a.shapes["disk"].disks, c.arrays, c.arrays.shapes["disk"].disks.at[0, 1].add(s))
+        moved = eqx.tree_at(lambda a: a.shapes["disk"].rows, c.arrays, c.arrays.shapes["disk"].rows.at[0, 1].add(s))
         p, n, *_ = disk.surface(moved, o, d, jnp.int32(0), jnp.float32(2.9), jnp.float32(0.0), jnp.bool_(True))
         return p, n
 

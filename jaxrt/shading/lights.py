@@ -22,8 +22,8 @@ import numpy as np
 
 from jaxrt.geometry.ray import normalize, safe_sqrt
 from jaxrt.sampling.warps import concentric_disk, to_world, uniform_cone
-from jaxrt.shapes import sphere, triangle
-from jaxrt.shapes import disk
+from jaxrt.shapes import triangle
+from jaxrt.shapes.base import ShapeSet
 from jaxrt.shapes.disk import disk_frame
 
 ROW = 14
@@ -69,11 +69,11 @@ def _disk_emitter(light, material):
     that rays see exactly the light that is sampled."""
     _, t, b = disk_frame(light.normal)
     c = np.asarray(light.center, np.float64)
-    return "disk", disk.from_geometry(np.stack([c, light.radius * t, light.radius * b]), material)
+    return "disk", ShapeSet.static(np.stack([c, light.radius * t, light.radius * b])[None], material)
 
 
 def _sphere_emitter(light, material):
-    return "sphere", sphere.from_geometry(np.r_[np.asarray(light.center, np.float64), light.radius], material)
+    return "sphere", ShapeSet.static(np.r_[np.asarray(light.center, np.float64), light.radius][None], material)
 
 
 def _sample_by_area(warp):

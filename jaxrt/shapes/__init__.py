@@ -4,7 +4,8 @@ integrator call without knowing the kinds.
 Each kind's module has, on the host, `GEOMETRY_SHAPE` and `ATTRIBUTE_SHAPES` (what one
 primitive's geometry and extra attributes are), `flatten(description, matrix, matrix_end,
 material, where) -> ShapeSet` (a scene description whose `KIND` names it, placed in world space),
-`device_arrays(shape_set, moving)` (its `Arrays`, `SceneArrays.shapes[name]`), `pack` (its
+`device_arrays(shape_set, moving)` (its device arrays, `SceneArrays.shapes[name]`: a module of
+its own, or `base.RowArrays` where the surface reads only the rows), `pack` (its
 geometry as packed rows of `motion.ROW_WIDTH` floats), `bounds`, `box_overlap` and
 `volume_points` (for the builds); on the device, `intersect(rc, row, t_max) -> (hit, t)` (the
 search's test) and `surface(scene, o, d, k, t_search, time, mine)` (the differentiable

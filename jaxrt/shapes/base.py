@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +33,12 @@ class ShapeSet:
         return bool(np.any(self.geometry_end != self.geometry))
 
     @staticmethod
+    def static(geometry, material: int) -> "ShapeSet":
+        """Primitives that do not move (an area light's emitter), all of `material`."""
+        geometry = np.asarray(geometry, np.float64)
+        return ShapeSet(geometry, geometry, np.full(len(geometry), material, np.int32))
+
+    @staticmethod
     def concatenate(kind, parts: list) -> "ShapeSet":
         """The sets `parts` of the kind module `kind` one after another; empty: none of that kind
         (shaped by the kind's `GEOMETRY_SHAPE` and `ATTRIBUTE_SHAPES`)."""
@@ -53,3 +60,18 @@ def device_rows(a: np.ndarray, width: int | None = None) -> jax.Array:
     if width is not None:
         a = a.reshape(-1, width).astype(np.float32)
     return jnp.asarray(a if len(a) else np.zeros((1, *a.shape[1:]), a.dtype))
+
+
+class RowArrays(eqx.Module):
+    """The device arrays of a kind whose surface reads nothing but its geometry (spheres, disks):
+    its rows of `width` floats at time 0 and at time 1, and its materials, in id order."""
+
+    rows: jax.Array  # (N, width)
+    rows_end: jax.Array  # (N, width) at time 1 ((1, width) when static)
+    material: jax.Array  # (N,)
+
+
+def row_arrays(s: ShapeSet, moving: bool, width: int) -> RowArrays:
+    """`s` on the device (float32); the end pose only where the scene moves."""
+    return RowArrays(device_rows(s.geometry, width), device_rows(s.geometry_end if moving else np.zeros((0, width)), width),
+                     device_rows(s.material))

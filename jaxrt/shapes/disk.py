@@ -11,14 +11,12 @@ scaled disk is an ellipse), so unlike a sphere a disk takes any transform.
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.geometry import transform as tf
 from jaxrt.geometry.ray import normalize
-from jaxrt.shapes.base import ShapeSet, device_rows
+from jaxrt.shapes.base import RowArrays, ShapeSet, row_arrays
 from jaxrt.shapes.motion import pose_at
 
 GEOMETRY_SHAPE = (3, 3)  # center, u, v: what `pack` takes
@@ -34,12 +32,6 @@ def disk_frame(normal):
     return n, t, np.cross(n, t)
 
 
-def from_geometry(disks, material: int) -> ShapeSet:
-    """Static world-space disks (N, 3, 3) center, u, v, all of `material` (a disk light's emitter)."""
-    disks = np.asarray(disks, np.float64).reshape(-1, 3, 3)
-    return ShapeSet(disks, disks, np.full(len(disks), material, np.int32))
-
-
 def _placed(disk, m) -> np.ndarray:
     """Center, u and v (3, 3) of the description `disk` under the 4x4 `m`."""
     _, t, b = disk_frame(disk.normal)
@@ -52,18 +44,9 @@ def flatten(disk, matrix, matrix_end, material: int, where: str) -> ShapeSet:
     return ShapeSet(_placed(disk, matrix)[None], _placed(disk, matrix_end)[None], np.array([material], np.int32))
 
 
-class Arrays(eqx.Module):
-    """The device's disks (`SceneArrays.shapes["disk"]`), in id order."""
-
-    disks: jax.Array  # (D, 9) center, u, v
-    disks_end: jax.Array  # (D, 9) at time 1 ((1, 9) when static)
-    material: jax.Array  # (D,)
-
-
-def device_arrays(s: ShapeSet, moving: bool) -> Arrays:
-    """`s` on the device (float32); the end pose only where the scene moves."""
-    return Arrays(device_rows(s.geometry, 9), device_rows(s.geometry_end if moving else np.zeros((0, 9)), 9),
-                  device_rows(s.material))
+def device_arrays(s: ShapeSet, moving: bool) -> RowArrays:
+    """`SceneArrays.shapes["disk"]`: the rows, at both ends where the scene moves, and the materials."""
+    return row_arrays(s, moving, 9)
 
 
 def pack(disks: np.ndarray) -> np.ndarray:
@@ -135,8 +118,8 @@ def surface(scene, o, d, k, t_search, time, mine):
     normal twice, material, extent, uv); uv (radius fraction, angle / 2 pi) only with textures.
     `mine`: the lanes whose primitive is a disk (the others are discarded by the caller)."""
     feats, disks = scene.features, scene.shapes["disk"]
-    k = jnp.clip(k, 0, disks.disks.shape[0] - 1)
-    row = pose_at(disks.disks, disks.disks_end, k, time, feats.has_motion)
+    k = jnp.clip(k, 0, disks.rows.shape[0] - 1)
+    row = pose_at(disks.rows, disks.rows_end, k, time, feats.has_motion)
     _, a, b, _ = _plane(o, d, row)
     p = row[:3] + a * row[3:6] + b * row[6:9]  # on the plane exactly, not o + t d
     n = normalize(jnp.cross(row[3:6], row[6:9]))

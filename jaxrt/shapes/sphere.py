@@ -8,25 +8,17 @@ unit length.
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
 from jaxrt.geometry.ray import normalize, safe_sqrt
-from jaxrt.shapes.base import ShapeSet, device_rows
+from jaxrt.shapes.base import RowArrays, ShapeSet, row_arrays
 from jaxrt.shapes.motion import pose_at
 
 GEOMETRY_SHAPE = (4,)  # center and radius, what `pack` takes
 ATTRIBUTE_SHAPES = {}
-
-
-def from_geometry(spheres, material: int) -> ShapeSet:
-    """Static world-space spheres (N, 4), all of `material` (an area light's emitter)."""
-    spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
-    return ShapeSet(spheres, spheres, np.full(len(spheres), material, np.int32))
 
 
 def _world(sphere, m, where):
@@ -43,18 +35,9 @@ def flatten(sphere, matrix, matrix_end, material: int, where: str) -> ShapeSet:
                     np.array([material], np.int32))
 
 
-class Arrays(eqx.Module):
-    """The device's spheres (`SceneArrays.shapes["sphere"]`), in id order."""
-
-    spheres: jax.Array  # (S, 4) center, radius
-    spheres_end: jax.Array  # (S, 4) at time 1 ((1, 4) when static)
-    material: jax.Array  # (S,)
-
-
-def device_arrays(s: ShapeSet, moving: bool) -> Arrays:
-    """`s` on the device (float32); the end pose only where the scene moves."""
-    return Arrays(device_rows(s.geometry, 4), device_rows(s.geometry_end if moving else np.zeros((0, 4)), 4),
-                  device_rows(s.material))
+def device_arrays(s: ShapeSet, moving: bool) -> RowArrays:
+    """`SceneArrays.shapes["sphere"]`: the rows, at both ends where the scene moves, and the materials."""
+    return row_arrays(s, moving, 4)
 
 
 def pack(spheres: np.ndarray) -> np.ndarray:
@@ -132,8 +115,8 @@ def surface(scene, o, d, k, t_search, time, mine):
     `time`: (point, outward normal twice, material, extent, uv); uv only with textures. `mine`:
     the lanes whose primitive is a sphere (the others are discarded by the caller)."""
     feats, spheres = scene.features, scene.shapes["sphere"]
-    k = jnp.clip(k, 0, spheres.spheres.shape[0] - 1)
-    sph = pose_at(spheres.spheres, spheres.spheres_end, k, time, feats.has_motion)
+    k = jnp.clip(k, 0, spheres.rows.shape[0] - 1)
+    sph = pose_at(spheres.rows, spheres.rows_end, k, time, feats.has_motion)
     _, n = evaluate_sphere(o, d, sph[:3], sph[3], t_search)
     p = sph[:3] + sph[3] * n  # on the surface exactly, not o + t d
     uv = jnp.zeros(2, jnp.float32)
