@@ -112,12 +112,14 @@ def random_disks(rng, n):
     return np.concatenate([rng.uniform(-1, 1, (n, 1, 3)), 0.12 * rng.normal(size=(n, 2, 3))], axis=1)
 
 
-def soup(rng, n_tri=400, n_sph=30, n_disk=None):
-    """Random triangles, spheres and disks (as many disks as spheres unless given)."""
+def soup(rng, n_tri=400, n_sph=30, n_disk=0):
+    """Random triangles, spheres and (with `n_disk`) disks. The structure tests use triangles and
+    spheres: a third kind in every search grew their programs (measured: 12 soup tests 90 -> 132 s);
+    tests/test_disk.py runs the structures over disks, alone and with the other kinds."""
     c = rng.uniform(-1, 1, (n_tri, 1, 3))
     tri = c + 0.15 * rng.normal(size=(n_tri, 3, 3))
     sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.15, n_sph)]
-    return pack_shapes({"triangle": tri, "sphere": sph, "disk": random_disks(rng, n_sph if n_disk is None else n_disk)})
+    return pack_shapes({"triangle": tri, "sphere": sph, "disk": random_disks(rng, n_disk)})
 
 
 def vertex_aimed_rays(rng, v, n):
@@ -129,16 +131,16 @@ def vertex_aimed_rays(rng, v, n):
     return o, (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32), target
 
 
-def moving_soup(rng, n_tri=300, n_sph=20):
-    """Triangles (70% of them moving), moving spheres and moving, turning disks (as many as the
-    spheres): {kind: geometry} at time 0 and at time 1, for `pack_shapes` (18-wide rows)."""
+def moving_soup(rng, n_tri=300, n_sph=20, n_disk=0):
+    """Triangles (70% of them moving), moving spheres and (with `n_disk`) moving, turning disks:
+    {kind: geometry} at time 0 and at time 1, for `pack_shapes` (18-wide rows)."""
     tri = rng.uniform(-1, 1, (n_tri, 1, 3)) + 0.15 * rng.normal(size=(n_tri, 3, 3))
     sph = np.c_[rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.05, 0.15, n_sph)]
-    disk = random_disks(rng, n_sph)
+    disk = random_disks(rng, n_disk)
     moving = rng.random(n_tri) < 0.7
     tri_end = tri + moving[:, None, None] * rng.normal(scale=0.4, size=(n_tri, 1, 3))
     sph_end = sph + np.c_[rng.normal(scale=0.4, size=(n_sph, 3)), np.zeros(n_sph)]
-    disk_end = disk + np.concatenate([rng.normal(scale=0.4, size=(n_sph, 1, 3)), 0.05 * rng.normal(size=(n_sph, 2, 3))], axis=1)
+    disk_end = disk + np.concatenate([rng.normal(scale=0.4, size=(n_disk, 1, 3)), 0.05 * rng.normal(size=(n_disk, 2, 3))], axis=1)
     return {"triangle": tri, "sphere": sph, "disk": disk}, {"triangle": tri_end, "sphere": sph_end, "disk": disk_end}
 
 

@@ -116,6 +116,10 @@ SLOW = {
         "test_shared_edges_are_covered_once",
         "test_small_off_axis_spheres_cover_their_exact_area",
     ],
+    "test_disk.py": [
+        "test_every_structure_finds_the_disks_brute_force_finds_in_a_disk_only_scene",
+        "test_node_volumes_hold_disks_and_moving_disks_among_other_kinds_are_found",
+    ],
     "test_distributed.py": [
         "test_area_light_irradiance_matches_closed_form[sphere]",
         "test_moving_sphere_shutter_interval_selects_the_pose",

@@ -323,7 +323,7 @@ def test_scenes_of_similar_size_share_one_compiled_search(rng, name):
     count made static again (a recompile: the cache grows to 2)."""
     search = jax.jit(lambda a, o, d: a.closest_hit_batch(o, d, np.inf))
     o, d = _random_rays(rng, 256, -1.5, 1.5)
-    soups = [_soup(rng, n, 4, 0) for n in (280, 300)]  # triangles and spheres: sizes chosen to pad alike
+    soups = [_soup(rng, n, 4) for n in (280, 300)]
     accels = [build_accel(name, prims) for prims in soups]
     shape = lambda a: [x.shape for x in jax.tree.leaves(a)]
     assert shape(accels[0]) == shape(accels[1]), "the two soups should pad to the same lengths"

@@ -68,6 +68,35 @@ def test_every_structure_finds_the_disks_brute_force_finds_in_a_disk_only_scene(
         np.testing.assert_array_equal(got.prim, ref.prim, err_msg=name)
 
 
+def test_node_volumes_hold_disks_and_moving_disks_among_other_kinds_are_found(rng):
+    """The stack BVH with each node volume (AABB, sphere, OBB, k-DOP: built from the disks'
+    `volume_points`) finds what brute force finds on disks; and on triangles, spheres and disks
+    together, moving (rows with both poses), the BVH's work queue and the grid find at time tau
+    what brute force finds in the static scene built in numpy from the poses at tau (the three
+    kinds' id ranges composed by `PrimitiveKinds`)."""
+    from jaxrt.geometry.volumes import VOLUME_KINDS
+
+    from accel_oracle import any_hits, assert_same, moving_soup, static_at
+    prims = pack_shapes({"disk": random_disks(rng, 300)})
+    o, d = random_rays(rng, 2048, -1.5, 1.5)
+    ref = closest(build_accel("brute", prims, chunk=128), o, d, cross_check=False)
+    for kind in VOLUME_KINDS:
+        got = closest(build_accel("bvh_stack", prims, volume=kind), o, d, cross_check=False)
+        np.testing.assert_array_equal(got.prim, ref.prim, err_msg=kind)
+    moving = pack_shapes(*moving_soup(rng, 200, 10, 40))
+    assert moving.rows.shape[1] == 18 and all(n > 0 for n in moving.counts.values())
+    accels = [build_accel("bvh", moving), build_accel("grid", moving)]
+    for tau in (0.0, 0.37, 1.0):
+        static = build_accel("brute", static_at(moving, tau), chunk=128)
+        ref = closest(static, o, d, cross_check=False)
+        assert (ref.prim >= moving.first_ids[2]).sum() > 50  # rays that end on a disk
+        t_max = rng.uniform(0.05, 2.0, len(o)).astype(np.float32)
+        for accel in accels:
+            assert_same(ref, closest(accel, o, d, np.inf, tau, cross_check=False))
+            np.testing.assert_array_equal(any_hits(accel, o, d, t_max, tau, cross_check=False),
+                                          any_hits(static, o, d, t_max, cross_check=False))
+
+
 def test_box_overlap_is_conservative_and_tight(rng):
     """A box that holds a point of the ellipse is reported (never missed: the builds would lose the
     disk there); boxes far from the disk's plane are not."""

@@ -144,7 +144,7 @@ def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng
     """Every primitive is listed in every leaf region its bounds overlap (or at an ancestor that
     keeps it); leaves hold at most max_leaf_size unless a limit stopped the division; the BSP's
     references stay within its storage bound; keeping primitives at intermediate levels stores fewer."""
-    prims = soup(rng, 600, 20)
+    prims = soup(rng, 600, 20, 20)  # (the builds are numpy: disks cost no compile here)
     lo, hi = prims.lo.min(axis=0), prims.hi.max(axis=0)
     w = np.stack(np.meshgrid(np.linspace(0, 1, 12), np.linspace(0, 1, 12)), -1).reshape(-1, 2)
     w = w[w.sum(axis=1) <= 1]
