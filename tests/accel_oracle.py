@@ -122,6 +122,15 @@ def soup(rng, n_tri=400, n_sph=30, n_disk=0):
     return pack_shapes({"triangle": tri, "sphere": sph, "disk": random_disks(rng, n_disk)})
 
 
+def geometric_line(n=300):
+    """Triangles on a line with geometric spacing (a degenerate distribution): the deepest trees
+    the builds make."""
+    x = np.cumsum(0.5 ** np.arange(n) + 1e-3)
+    tri = np.stack([np.c_[x, np.zeros(n), np.zeros(n)], np.c_[x + 1e-4, np.ones(n), np.zeros(n)],
+                    np.c_[x, np.zeros(n), np.ones(n)]], axis=1)
+    return pack_shapes({"triangle": tri})
+
+
 def vertex_aimed_rays(rng, v, n):
     """Rays from far away aimed exactly at mesh vertices `v`: every triangle around the vertex is
     hit at the same t. Returns the origins, directions and the target vertex of each ray."""

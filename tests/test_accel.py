@@ -13,7 +13,7 @@ from conftest import BUILTIN_SPOT
 
 
 from accel_oracle import any_hits as _any, assert_same as _assert_same, closest as _closest, random_rays as _random_rays, soup as _soup, vertex_aimed_rays
-from accel_oracle import any_counted, counted, moving_soup, static_at
+from accel_oracle import any_counted, counted, geometric_line, moving_soup, static_at
 
 
 # Jitted once for the module (structure and sizes are arguments): tests of the same structure and
@@ -170,11 +170,7 @@ def test_queue_handles_fewer_rays_than_lanes_and_no_rays(rng):
 
 def test_bvh_stack_never_overflows_on_deep_tree(rng):
     """A degenerate distribution (all primitives on a line, geometric spacing) makes a deep tree."""
-    n = 300
-    x = np.cumsum(0.5 ** np.arange(n) + 1e-3)
-    tri = np.stack([np.c_[x, np.zeros(n), np.zeros(n)], np.c_[x + 1e-4, np.ones(n), np.zeros(n)],
-                    np.c_[x, np.zeros(n), np.ones(n)]], axis=1)
-    prims = pack_primitives(tri, np.zeros((0, 4)))
+    prims = geometric_line()
     bvh = build_accel("bvh", prims, method="midpoint", max_leaf_size=1)
     brute = build_accel("brute", prims)
     o = np.tile(np.array([[-1.0, 0.3, 0.3]], np.float32), (50, 1))

@@ -9,7 +9,7 @@ import pytest
 from jaxrt.accel import build_accel, pack_primitives, pack_shapes
 from jaxrt.accel.spatial_build import build_bsp, build_kdtree, build_octree
 
-from accel_oracle import any_hits, assert_same, closest, counted, moving_soup, random_rays, soup, static_at
+from accel_oracle import any_hits, assert_same, closest, counted, geometric_line, moving_soup, random_rays, soup, static_at
 
 SPATIAL = [("kdtree", {}), ("kdtree", dict(intersection_cost=20.0, empty_bonus=0.0, max_leaf_size=4)),
            ("octree", {}), ("octree", dict(keep_at_intermediate=True, keep_min_cells=2, max_leaf_size=2)),
@@ -100,16 +100,12 @@ def test_moving_primitives_match_brute_force_on_the_scene_at_that_time(rng, name
 
 def test_deep_trees_never_overflow_their_stack(rng):
     """Primitives on a line with geometric spacing make the deepest trees these builds produce."""
-    n = 300
-    x = np.cumsum(0.5 ** np.arange(n) + 1e-3)
-    tri = np.stack([np.c_[x, np.zeros(n), np.zeros(n)], np.c_[x + 1e-4, np.ones(n), np.zeros(n)],
-                    np.c_[x, np.zeros(n), np.ones(n)]], axis=1)
-    prims = pack_primitives(tri, np.zeros((0, 4)))
+    prims = geometric_line()
     o = np.tile(np.array([[-1.0, 0.3, 0.3]], np.float32), (64, 1))
     o[:, 1:] += rng.uniform(-0.2, 0.2, (64, 2)).astype(np.float32)
     d = np.tile(np.array([[1.0, 0.0, 0.0]], np.float32), (64, 1))
     d[32:] *= -1  # and from the far end, through the whole line
-    o[32:, 0] = x[-1] + 1
+    o[32:, 0] = prims.hi[:, 0].max() + 1
     ref = closest(build_accel("brute", prims), o, d, cross_check=False)
     for name, params in (("kdtree", dict(max_leaf_size=1)), ("octree", dict(max_leaf_size=1, max_depth=14)),
                          ("bsp", dict(max_leaf_size=1))):
