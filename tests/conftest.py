@@ -119,6 +119,7 @@ SLOW = {
     "test_disk.py": [
         "test_every_structure_finds_the_disks_brute_force_finds_in_a_disk_only_scene",
         "test_node_volumes_hold_disks_and_moving_disks_among_other_kinds_are_found",
+        "test_an_ellipse_under_a_point_light_matches_the_closed_form",
     ],
     "test_distributed.py": [
         "test_area_light_irradiance_matches_closed_form[sphere]",
