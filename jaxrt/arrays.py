@@ -73,7 +73,7 @@ class SceneArrays(eqx.Module):
     """Everything a render reads, as arrays; `features` is static and decides what is compiled."""
 
     accel: AbstractAccel
-    shapes: dict  # {kind name: that kind's device arrays (its module's `Arrays`)}, every kind of `SHAPES`
+    shapes: dict  # {kind name: that kind's device arrays (its module's `device_arrays`)}, every kind of `SHAPES`
     materials: Materials
     light_position: jax.Array  # (L, 3)
     light_intensity: jax.Array  # (L, 3)

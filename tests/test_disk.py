@@ -19,7 +19,7 @@ from jaxrt.scene.flatten import flatten
 from jaxrt.shapes import disk
 
 from accel_oracle import closest, disk_f64, random_disks, random_rays
-from test_render import np_camera_ray, small_options
+from test_render import mean_at_film_samples, np_camera_ray, pixel_integrals, small_options
 
 _disk_batch = jax.jit(jax.vmap(lambda o, d, row: disk.intersect(ray_constants(o, d), row, jnp.inf)))
 
@@ -132,8 +132,7 @@ def test_an_ellipse_under_a_point_light_matches_the_closed_form(key):
     scene = _ellipse_scene()
     c = jaxrt.compile_scene(scene)
     assert c.arrays.features.shape_kinds == ("disk",)
-    spp = 16
-    options = small_options(spp=spp)
+    options = small_options(spp=16)
     img = np.asarray(jaxrt.render(c.arrays, c.camera, key, options))
     cam, lp = scene.camera, np.asarray(scene.lights[0].position)
 
@@ -146,20 +145,12 @@ def test_an_ellipse_under_a_point_light_matches_the_closed_form(key):
         r2 = np.sum(to_l**2, -1)
         return np.where(inside, 0.5 / np.pi * 2.0 * (to_l[..., 1] / np.sqrt(r2)) / r2, 0.0)
 
-    from jaxrt.render import DIM_FILM
-    from jaxrt.sampling.samplers import sample_2d
-    h, w = cam.height, cam.width
-    pid = np.arange(h * w)
-    film = lambda p, s: sample_2d("sobol", key, p, s, options.replicate_size, jnp.uint32(DIM_FILM))
-    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: film(p, s))(jnp.arange(spp, dtype=jnp.uint32)))(pid))
-    same = radiance((pid % w)[:, None] + u[..., 0], (pid // w)[:, None] + u[..., 1]).mean(axis=1).reshape(h, w)
+    same = mean_at_film_samples(radiance, cam, key, options)
     lit = same > 0.05 * same.max()
     assert lit.mean() > 0.2
     np.testing.assert_allclose(img[..., 0][lit], same[lit], rtol=1e-3)
     assert np.all(img[..., 0][same == 0] == 0)
-    g = (np.arange(32) + 0.5) / 32
-    gx, gy = np.meshgrid(g, g)
-    exact = np.array([[radiance(i + gx, j + gy).mean() for i in range(w)] for j in range(h)])
+    exact = pixel_integrals(radiance, cam, 32)
     assert abs(img[..., 0].mean() / exact.mean() - 1) < 0.01
 
 

@@ -52,6 +52,23 @@ def np_project(cam: jaxrt.Camera, p):
     return (q @ r / (q @ f) / tx + 1) * cam.width / 2, (1 - q @ u / (q @ f) / ty) * cam.height / 2
 
 
+def mean_at_film_samples(radiance, cam: jaxrt.Camera, key, options):
+    """Each pixel's mean of `radiance(x, y)` (film coordinates) over the very film samples the
+    renderer takes (the documented key derivation; the camera's point set is one replicate's): (h, w)."""
+    h, w = cam.height, cam.width
+    pid = np.arange(h * w)
+    film = lambda p, s: sample_2d("sobol", key, p, s, options.replicate_size, jnp.uint32(DIM_FILM))
+    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: film(p, s))(jnp.arange(options.spp, dtype=jnp.uint32)))(pid))
+    return radiance((pid % w)[:, None] + u[..., 0], (pid // w)[:, None] + u[..., 1]).mean(axis=1).reshape(h, w)
+
+
+def pixel_integrals(radiance, cam: jaxrt.Camera, n: int):
+    """Each pixel's mean of `radiance(x, y)` over n x n stratified points: (h, w)."""
+    g = (np.arange(n) + 0.5) / n
+    gx, gy = np.meshgrid(g, g)
+    return np.array([[radiance(i + gx, j + gy).mean() for i in range(cam.width)] for j in range(cam.height)])
+
+
 def blob_centroid(image):
     w = image.sum(axis=-1)
     ys, xs = np.mgrid[: w.shape[0], : w.shape[1]]
@@ -83,20 +100,11 @@ def test_diffuse_quad_under_point_light_matches_closed_form(key):
         return np.where(inside, albedo / np.pi * intensity * cos / r2, 0.0)
 
     # (1) the same film samples the renderer used (documented key derivation): float32 vs float64 only
-    h, w = cam.height, cam.width
-    pid = np.arange(h * w)
-    n_points = small_options(spp=spp).replicate_size  # the camera's point set is one replicate's
-    film = lambda p, s: sample_2d("sobol", key, p, s, n_points, jnp.uint32(DIM_FILM))
-    u = np.asarray(jax.vmap(lambda p: jax.vmap(lambda s: film(p, s))(jnp.arange(spp, dtype=jnp.uint32)))(pid))
-    xs = (pid % w)[:, None] + 0.5 + (u[..., 0] - 0.5)
-    ys = (pid // w)[:, None] + 0.5 + (u[..., 1] - 0.5)
-    same = radiance(xs, ys).mean(axis=1).reshape(h, w)
+    same = mean_at_film_samples(radiance, cam, key, small_options(spp=spp))
     interior = same > 0.05 * same.max()
     np.testing.assert_allclose(img[..., 0][interior], same[interior], rtol=1e-3)
     # (2) converged: against the pixel integral (64 x 64 stratified points per pixel), image mean within 1%
-    g = (np.arange(64) + 0.5) / 64
-    gx, gy = np.meshgrid(g, g)
-    exact = np.array([[radiance(i + gx, j + gy).mean() for i in range(w)] for j in range(h)])
+    exact = pixel_integrals(radiance, cam, 64)
     assert abs(img[..., 0].mean() / exact.mean() - 1) < 0.01
     np.testing.assert_allclose(img[..., 0], img[..., 1])
 

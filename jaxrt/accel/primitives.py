@@ -1,7 +1,7 @@
 """The primitive table that every acceleration structure indexes, and the per-primitive test.
 
-Global primitive ids run kind after kind (`jaxrt.shapes.SHAPES`: triangles first, then spheres); the structures test a row through `PrimitiveKinds` without knowing the kinds. Quads are stored as
-two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
+Global primitive ids run kind after kind, in the order of `jaxrt.shapes.SHAPES`; the structures
+test a row through `PrimitiveKinds` without knowing the kinds. Quads are stored as two triangles, which share their diagonal exactly, so the watertight test keeps them closed.
 
 Moving primitives (motion blur) have rows of 18 floats: the 9 of their pose at time 0, then the 9
 at time 1; a ray at time tau meets the linear interpolation (`row_at_time`), and the bounds given

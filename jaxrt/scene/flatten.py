@@ -43,8 +43,8 @@ class FlatScene:
         return sum(len(self.instance_meshes[i.mesh].triangles) for i in self.instances)
 
     def geometry(self, kind: str) -> np.ndarray:
-        """The world-space geometry (at time 0) of the primitives of `kind` ("triangle": (T, 3, 3)
-        vertices, "sphere": (S, 4))."""
+        """The world-space geometry (at time 0) of the primitives of `kind`: what its `pack` takes
+        ("triangle": (T, 3, 3) vertices, "sphere": (S, 4), "disk": (D, 3, 3) center, u, v)."""
         return self.shapes[kind].geometry
 
 

@@ -16,7 +16,7 @@ class ShapeSet:
     """One kind's primitives on the host, in world space (float64) and in the order of their ids.
 
     `geometry` is what the kind's `pack` takes (triangles: (N, 3, 3) vertices; spheres: (N, 4)
-    center and radius), `geometry_end` the same at time 1 (equal where static); `attributes` holds
+    center and radius; disks: (N, 3, 3) center, u, v), `geometry_end` the same at time 1 (equal where static); `attributes` holds
     what the kind's `surface` reads besides its geometry (triangles: corner normals at both ends
     and uvs), each (N, ...)."""
 
@@ -45,8 +45,7 @@ class ShapeSet:
         def cat(arrays, shape, dtype):
             return np.concatenate(arrays).astype(dtype) if arrays else np.zeros((0, *shape), dtype)
 
-        geometry = [p.geometry for p in parts]
-        return ShapeSet(cat(geometry, kind.GEOMETRY_SHAPE, np.float64),
+        return ShapeSet(cat([p.geometry for p in parts], kind.GEOMETRY_SHAPE, np.float64),
                         cat([p.geometry_end for p in parts], kind.GEOMETRY_SHAPE, np.float64),
                         cat([p.material for p in parts], (), np.int32),
                         {name: cat([p.attributes[name] for p in parts], shape, np.float64)

@@ -92,8 +92,9 @@ def _cross(a, b):
 
 
 def _plane(o, d, row):
-    """The ray's crossing of the disk's plane: (t, a, b, n) with the hit point c + a u + b v and
-    n = u x v. Written per component: the searches pass rows and rays as tuples of lane arrays."""
+    """The ray's crossing of the disk's plane: (t, a, b, n, |n|^2) with the hit point c + a u + b v
+    and n = u x v (a tuple). Written per component: the searches pass rows and rays as tuples of
+    lane arrays."""
     c, u, v = (row[0], row[1], row[2]), (row[3], row[4], row[5]), (row[6], row[7], row[8])
     n = _cross(u, v)
     nn = _dot(n, n)
@@ -104,12 +105,12 @@ def _plane(o, d, row):
     nn_safe = jnp.where(nn > 0, nn, 1.0)
     a = _dot(_cross(w, v), n) / nn_safe
     b = _dot(_cross(u, w), n) / nn_safe
-    return jnp.where(denom == 0, jnp.inf, t), a, b, nn
+    return jnp.where(denom == 0, jnp.inf, t), a, b, n, nn
 
 
 def intersect(rc, row, t_max):
     """The search's test of one packed row: (hit, t)."""
-    t, a, b, nn = _plane(rc.o, rc.d, row)
+    t, a, b, _, nn = _plane(rc.o, rc.d, row)
     return (t > 0) & (t < t_max) & (a * a + b * b <= 1.0) & (nn > 0), t
 
 
@@ -120,9 +121,9 @@ def surface(scene, o, d, k, t_search, time, mine):
     feats, disks = scene.features, scene.shapes["disk"]
     k = jnp.clip(k, 0, disks.rows.shape[0] - 1)
     row = pose_at(disks.rows, disks.rows_end, k, time, feats.has_motion)
-    _, a, b, _ = _plane(o, d, row)
+    _, a, b, n, _ = _plane(o, d, row)
     p = row[:3] + a * row[3:6] + b * row[6:9]  # on the plane exactly, not o + t d
-    n = normalize(jnp.cross(row[3:6], row[6:9]))
+    n = normalize(jnp.stack(n))
     uv = jnp.zeros(2, jnp.float32)
     if feats.texture_kinds:
         # of (1, 0) on other lanes and at the center: sqrt's and arctan2's infinite slopes at 0
