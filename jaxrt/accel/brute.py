@@ -45,14 +45,20 @@ class BruteForce(AbstractAccel, strict=True):
         rc = ray_constants(o, d, time)
         n_chunks = self.rows.shape[0]
 
+        def blocked(rows, ids):  # any hit closer than t_max: no closest one, no id
+            hit, t = jax.vmap(lambda row, gid: intersect_row(rc, row, gid, t_max, self.kinds))(rows, ids)
+            return jnp.any(hit & (ids >= 0) & (t < t_max))
+
+        if n_chunks == 1:  # no loop: a while_loop of one trip still costs its condition's kernels per call
+            return blocked(self.rows[0], self.ids[0])
+
         def cond(s):
             i, found = s
             return (i < n_chunks) & ~found
 
         def body(s):
             i, _ = s
-            t, _ = self._chunk(rc, self.rows[i], self.ids[i], t_max)
-            return i + 1, t < t_max
+            return i + 1, blocked(self.rows[i], self.ids[i])
 
         return jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.asarray(False)))[1]
 
