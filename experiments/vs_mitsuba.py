@@ -10,8 +10,11 @@ area light (scenes/cornell_area_light.toml, 256x256), the Stanford bunny (69k tr
 ../shared/meshes) on a floor under a quad light, and the Cornell box seen through a thin lens.
 jaxrt renders as the CLI does (both cores as host devices, the scene's structure `auto`); Mitsuba
 3 runs `llvm_ad_rgb` (needs the Debian package libllvm19; `--variant scalar_rgb` without it)
-with its `direct` integrator (one light and one BSDF sample per camera sample, MIS) and a box
-filter. Each Mitsuba configuration is rendered twice and the second is timed (the first compiles
+with its `direct` integrator (by default one light and one BSDF sample per camera sample, MIS)
+and a box filter. Each renderer also runs with the other's number of light samples per camera
+sample (`--light-samples`: jaxrt's scene setting, 4 on the Cornell box, and 1; Mitsuba's
+`emitter_samples` 1 and 4), since fewer, cheaper samples can reach an RMSE sooner; a renderer's
+best time is over all its samplers and light-sample counts. Each Mitsuba configuration is rendered twice and the second is timed (the first compiles
 its kernels); jaxrt's compile time is reported apart (`render_tiles` compiles ahead of time).
 RMSE is against the mean of `--reference-runs` Mitsuba renders, with the reference's own noise
 (from the spread of its runs) subtracted from the squared error.
@@ -67,19 +70,30 @@ def make_scenes(names):
     return out
 
 
-def mitsuba_dict(scene, spp, seed, sampler, folder):
-    """`to_mitsuba` with the sampler and, for a thin lens, Mitsuba's `thinlens` sensor."""
+def configurations(samplers, default_lights: int, light_counts) -> dict:
+    """{label: (sampler, light samples per camera sample)}: every sampler at the renderer's default
+    count (labelled by the sampler alone), then at each other count of `light_counts`."""
+    out = {s: (s, default_lights) for s in samplers}
+    for n in sorted(set(light_counts) - {default_lights}):
+        out.update({f"{s}, {n} light": (s, n) for s in samplers})
+    return out
+
+
+def mitsuba_dict(scene, spp, seed, sampler, folder, emitter_samples=1):
+    """`to_mitsuba` with the sampler, the direct integrator's emitter samples and, for a thin
+    lens, Mitsuba's `thinlens` sensor."""
     d = to_mitsuba(dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, aperture=0.0)),
                    scene.camera.width, scene.camera.height, spp, seed, folder)
     d["sensor"]["sampler"] = {"type": sampler, "sample_count": spp, "seed": seed}
+    d["integrator"]["emitter_samples"] = emitter_samples
     if scene.camera.lens_radius > 0:
         d["sensor"].update(type="thinlens", aperture_radius=scene.camera.lens_radius, focus_distance=scene.camera.focus)
     return d
 
 
-def mitsuba_render(mi, scene, spp, seed, sampler, folder):
+def mitsuba_render(mi, scene, spp, seed, sampler, folder, emitter_samples=1):
     """(image (H, W, 3) float64, seconds of the render alone)."""
-    ms = mi.load_dict(mitsuba_dict(scene, spp, seed, sampler, folder))
+    ms = mi.load_dict(mitsuba_dict(scene, spp, seed, sampler, folder, emitter_samples))
     t0 = time.perf_counter()
     image = np.asarray(mi.render(ms, spp=spp, seed=seed), np.float64)[..., :3]
     return image, time.perf_counter() - t0
@@ -104,6 +118,9 @@ def main(argv=None) -> int:
     p.add_argument("--reference-spp", type=int, default=1024, help="per reference run (Mitsuba, independent sampler)")
     p.add_argument("--reference-runs", type=int, default=2)
     p.add_argument("--variant", default="llvm_ad_rgb")
+    p.add_argument("--light-samples", type=int, nargs="*", default=[1, 4],
+                   help="light samples per camera sample to run besides each renderer's default (jaxrt: the "
+                        "scene's; Mitsuba: 1 emitter sample); none: the defaults alone")
     p.add_argument("--replot", action="store_true", help="redraw the chart from the results file")
     args = p.parse_args(argv)
     if args.replot:
@@ -140,40 +157,49 @@ def main(argv=None) -> int:
             entry = {"width": scene.camera.width, "height": scene.camera.height, "reference_spp": ref_spp,
                      "reference_noise_rmse": float(np.sqrt(ref_noise)), "runs": {}}
             rmse = lambda im: float(np.sqrt(max(np.mean((np.asarray(im, np.float64) - ref) ** 2) - ref_noise, 0.0)))
-            for sampler in MITSUBA_SAMPLERS:
+            base, _ = jaxrt.options_from_settings(scene.render)
+            configs = {"mitsuba": configurations(MITSUBA_SAMPLERS, 1, args.light_samples),
+                       "jaxrt": configurations(JAXRT_SAMPLERS, base.light_samples, args.light_samples)}
+            entry["configurations"] = {r: {label: list(c) for label, c in cs.items()} for r, cs in configs.items()}
+            for label, (sampler, emitters) in configs["mitsuba"].items():
                 for spp in spps:
                     # the first render of a sampler and count compiles Mitsuba's kernels (kept apart)
-                    _, first = mitsuba_render(mi, scene, spp, 6, sampler, folder)
-                    image, seconds = mitsuba_render(mi, scene, spp, 7, sampler, folder)
-                    entry["runs"][f"mitsuba/{sampler}/{spp}"] = {"rmse": rmse(image), "seconds": seconds,
-                                                                "first_render_seconds": first}
-                    print(f"mitsuba {sampler:12s} {spp:5d} spp  rmse {rmse(image):.5f}  {seconds:7.3f} s", flush=True)
+                    _, first = mitsuba_render(mi, scene, spp, 6, sampler, folder, emitters)
+                    image, seconds = mitsuba_render(mi, scene, spp, 7, sampler, folder, emitters)
+                    entry["runs"][f"mitsuba/{label}/{spp}"] = {"rmse": rmse(image), "seconds": seconds,
+                                                              "first_render_seconds": first}
+                    print(f"mitsuba {label:15s} {spp:5d} spp  rmse {rmse(image):.5f}  {seconds:7.3f} s", flush=True)
             compiled = jaxrt.compile_scene(scene)
             entry["jaxrt_accel"] = compiled.accel_name
-            base, _ = jaxrt.options_from_settings(scene.render)
-            for sampler in JAXRT_SAMPLERS:
+            for label, (sampler, lights) in configs["jaxrt"].items():
                 for spp in spps:
-                    options = dataclasses.replace(base, spp=spp, sampler=sampler)
+                    options = dataclasses.replace(base, spp=spp, sampler=sampler, light_samples=lights)
                     r = jaxrt.render_tiles(compiled.arrays, compiled.camera, jax.random.key(7), options, devices="all")
-                    entry["runs"][f"jaxrt/{sampler}/{spp}"] = {"rmse": rmse(r.image), "seconds": r.render_seconds,
-                                                              "compile_seconds": r.compile_seconds}
-                    print(f"jaxrt   {sampler:12s} {spp:5d} spp  rmse {rmse(r.image):.5f}  {r.render_seconds:7.3f} s "
+                    entry["runs"][f"jaxrt/{label}/{spp}"] = {"rmse": rmse(r.image), "seconds": r.render_seconds,
+                                                            "compile_seconds": r.compile_seconds}
+                    print(f"jaxrt   {label:15s} {spp:5d} spp  rmse {rmse(r.image):.5f}  {r.render_seconds:7.3f} s "
                           f"(compile {r.compile_seconds:.2f} s)", flush=True)
             # time to equal RMSE: the RMSE Mitsuba's best sampler reaches at 64 spp (or the largest spp run)
             at = 64 if 64 in spps else spps[-1]
             best = min(MITSUBA_SAMPLERS, key=lambda s: entry["runs"][f"mitsuba/{s}/{at}"]["rmse"])
             target = entry["runs"][f"mitsuba/{best}/{at}"]["rmse"]
             times = {}
-            for renderer, samplers in (("mitsuba", MITSUBA_SAMPLERS), ("jaxrt", JAXRT_SAMPLERS)):
-                for s in samplers:
+            for renderer, labels in configs.items():
+                for s in labels:
                     runs = [entry["runs"][f"{renderer}/{s}/{n}"] for n in spps]
                     times[f"{renderer}/{s}"] = fit_time_at([x["rmse"] for x in runs], [x["seconds"] for x in runs], target)
             m_best = min(v for k, v in times.items() if k.startswith("mitsuba/"))
             j_best = min(v for k, v in times.items() if k.startswith("jaxrt/"))
+            fastest = lambda r, labels: min(labels, key=lambda s: times[f"{r}/{s}"])
+            at_default = {r: min(times[f"{r}/{s}"] for s in samplers)
+                          for r, samplers in (("mitsuba", MITSUBA_SAMPLERS), ("jaxrt", JAXRT_SAMPLERS))}
             entry["equal_rmse"] = {"target_rmse": target, "target": f"mitsuba/{best} at {at} spp", "seconds": times,
-                                   "ratio_best_jaxrt_to_best_mitsuba": j_best / m_best}
-            print(f"time to rmse {target:.5f}: best mitsuba {m_best:.3f} s, best jaxrt {j_best:.3f} s "
-                  f"(ratio {j_best / m_best:.1f})", flush=True)
+                                   "ratio_best_jaxrt_to_best_mitsuba": j_best / m_best,
+                                   "best": {r: fastest(r, labels) for r, labels in configs.items()},
+                                   "ratio_at_default_light_samples": at_default["jaxrt"] / at_default["mitsuba"]}
+            print(f"time to rmse {target:.5f}: best mitsuba {m_best:.3f} s ({fastest('mitsuba', configs['mitsuba'])}), "
+                  f"best jaxrt {j_best:.3f} s ({fastest('jaxrt', configs['jaxrt'])}), ratio {j_best / m_best:.1f}; "
+                  f"at the default light samples {at_default['jaxrt'] / at_default['mitsuba']:.1f}", flush=True)
             record["scenes"][name] = entry
             write_results("vs_mitsuba", record)
     chart(record)
@@ -186,10 +212,14 @@ def chart(record):
     fig, axes = panels(len(names))
     for ax, name in zip(axes, names):
         entry = record["scenes"][name]
-        for renderer, samplers, style in (("mitsuba", MITSUBA_SAMPLERS, "--"), ("jaxrt", JAXRT_SAMPLERS, "-")):
-            for s in samplers:
+        for renderer, style, palette in (("mitsuba", "--", ("tab:gray", "tab:olive", "tab:green")),
+                                         ("jaxrt", "-", ("tab:pink", "tab:blue", "tab:orange"))):
+            samplers = MITSUBA_SAMPLERS if renderer == "mitsuba" else JAXRT_SAMPLERS
+            for s in entry.get("configurations", {}).get(renderer, samplers):  # colour: sampler; filled: default light samples
                 runs = [entry["runs"][f"{renderer}/{s}/{n}"] for n in record["spp"]]
-                ax.loglog([r["seconds"] for r in runs], [r["rmse"] for r in runs], style, marker="o", label=f"{renderer} {s}")
+                colour = palette[samplers.index(s.split(",")[0])]
+                ax.loglog([r["seconds"] for r in runs], [r["rmse"] for r in runs], style, color=colour, marker="o",
+                          markerfacecolor=colour if "," not in s else "white", label=f"{renderer} {s}")
         ax.axhline(entry["equal_rmse"]["target_rmse"], color="grey", lw=0.8)
         ax.set_title(f"{name} ({entry['width']}x{entry['height']}): jaxrt/Mitsuba "
                      f"{entry['equal_rmse']['ratio_best_jaxrt_to_best_mitsuba']:.1f}x")
