@@ -20,12 +20,12 @@ class BruteForce(AbstractAccel, strict=True):
 
     def _chunk(self, rc, rows, ids, t_max):
         hit, t = jax.vmap(lambda row, gid: intersect_row(rc, row, gid, t_max, self.kinds))(rows, ids)
-        hit = hit & (ids >= 0)
-        t = jnp.where(hit, t, jnp.inf)
+        # the distances computed once (behind the barrier XLA:CPU fused the tests into both reductions)
+        t = jax.lax.optimization_barrier(jnp.where(hit & (ids >= 0), t, jnp.inf))
         t_min = jnp.min(t)
         # min then min over matching indices: cheaper than argmin on XLA:CPU; ties pick the lowest id.
         big = jnp.iinfo(jnp.int32).max
-        best = jnp.min(jnp.where(hit & (t == t_min), ids, big))
+        best = jnp.min(jnp.where((t == t_min) & (t < jnp.inf), ids, big))  # a hit is a finite t
         return t_min, jnp.where(best == big, -1, best)
 
     def closest_hit_counted(self, o, d, t_max, time=0.0):
