@@ -7,8 +7,8 @@ The old path is kept as a git worktree of that commit (made here with `git workt
 with `PYTHONPATH` on that tree, as the CLI renders (both cores as host devices, FMA off,
 `render_tiles`, each tree's default structure: bvh then, auto now), the trees in turn, round
 after round. A process compiles, renders once to warm up, then renders again; the second
-render's time is the one compared (compile time apart: the old tree compiled every process,
-this one keeps its programs, so its compile is reported with the cache off as well).
+render's time is the one compared. Compile time is reported apart, with the compile cache off in
+both trees (the old one had none), so it is a first run's.
 
     python experiments/speedup.py [--rounds 2] [--old-tree DIR]
 
