@@ -3,6 +3,7 @@ against a converged Mitsuba reference at 1-256 spp, and the time each needs to r
 (as a ratio; compile times apart).
 
     python experiments/vs_mitsuba.py [--max-spp 256] [--reference-spp 1024 --reference-runs 2] [--scenes cornell bunny thin_lens]
+                                     [--light-samples 1 4]
     python experiments/vs_mitsuba.py --replot
 
 Scenes (direct light only: what both renderers model the same way): the Cornell box under its
@@ -215,11 +216,12 @@ def chart(record):
         for renderer, style, palette in (("mitsuba", "--", ("tab:gray", "tab:olive", "tab:green")),
                                          ("jaxrt", "-", ("tab:pink", "tab:blue", "tab:orange"))):
             samplers = MITSUBA_SAMPLERS if renderer == "mitsuba" else JAXRT_SAMPLERS
-            for s in entry.get("configurations", {}).get(renderer, samplers):  # colour: sampler; filled: default light samples
+            configs = entry.get("configurations", {}).get(renderer, {s: (s, None) for s in samplers})
+            for s, (sampler, _) in configs.items():  # colour: sampler; filled: the default light samples
                 runs = [entry["runs"][f"{renderer}/{s}/{n}"] for n in record["spp"]]
-                colour = palette[samplers.index(s.split(",")[0])]
+                colour = palette[samplers.index(sampler)]
                 ax.loglog([r["seconds"] for r in runs], [r["rmse"] for r in runs], style, color=colour, marker="o",
-                          markerfacecolor=colour if "," not in s else "white", label=f"{renderer} {s}")
+                          markerfacecolor=colour if s in samplers else "white", label=f"{renderer} {s}")
         ax.axhline(entry["equal_rmse"]["target_rmse"], color="grey", lw=0.8)
         ax.set_title(f"{name} ({entry['width']}x{entry['height']}): jaxrt/Mitsuba "
                      f"{entry['equal_rmse']['ratio_best_jaxrt_to_best_mitsuba']:.1f}x")

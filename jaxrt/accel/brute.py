@@ -18,10 +18,15 @@ class BruteForce(AbstractAccel, strict=True):
     kinds: PrimitiveKinds
     n_primitives: jax.Array
 
-    def _chunk(self, rc, rows, ids, t_max):
+    def _tests(self, rc, rows, ids, t_max):
+        """(hit, t) of the ray against every row of a chunk; padding rows never hit."""
         hit, t = jax.vmap(lambda row, gid: intersect_row(rc, row, gid, t_max, self.kinds))(rows, ids)
+        return hit & (ids >= 0), t
+
+    def _chunk(self, rc, rows, ids, t_max):
+        hit, t = self._tests(rc, rows, ids, t_max)
         # the distances computed once (behind the barrier XLA:CPU fused the tests into both reductions)
-        t = jax.lax.optimization_barrier(jnp.where(hit & (ids >= 0), t, jnp.inf))
+        t = jax.lax.optimization_barrier(jnp.where(hit, t, jnp.inf))
         t_min = jnp.min(t)
         # min then min over matching indices: cheaper than argmin on XLA:CPU; ties pick the lowest id.
         big = jnp.iinfo(jnp.int32).max
@@ -46,8 +51,8 @@ class BruteForce(AbstractAccel, strict=True):
         n_chunks = self.rows.shape[0]
 
         def blocked(rows, ids):  # any hit closer than t_max: no closest one, no id
-            hit, t = jax.vmap(lambda row, gid: intersect_row(rc, row, gid, t_max, self.kinds))(rows, ids)
-            return jnp.any(hit & (ids >= 0) & (t < t_max))
+            hit, t = self._tests(rc, rows, ids, t_max)
+            return jnp.any(hit & (t < t_max))
 
         if n_chunks == 1:  # no loop: a while_loop of one trip still costs its condition's kernels per call
             return blocked(self.rows[0], self.ids[0])

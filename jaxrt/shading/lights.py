@@ -86,7 +86,7 @@ def _sample_by_area(warp):
         dist2 = jnp.dot(w, w)
         dist = jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
         wi = w / dist
-        cos_l = -jnp.sum(n * wi)  # not jnp.dot: a dot of the light's (unbatched) normal stays a matrix product under vmap
+        cos_l = -jnp.dot(n, wi)
         factor = jnp.where(cos_l > 0, cos_l * area / jnp.where(dist2 > 0, dist2, 1.0), 0.0)
         return wi, dist, factor, (cos_l > 0) & (dist2 > 0)
 
