@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrt.arrays import SceneArrays
-from jaxrt.geometry.ray import offset_origin
+from jaxrt.geometry.ray import max_component, offset_origin
 from jaxrt.integrator import Context, Lobe, Node, emitted, environment_pdf, evaluate_hit
 from jaxrt.options import RenderOptions
 from jaxrt.sampling.hashing import combine
@@ -139,7 +139,7 @@ def _interaction(scene: SceneArrays, ctx: Context, point, count, p: _Paths, vali
     wi, weight, pdf = jax.vmap(sample_scatter)(b, s, wo, u[:, 0], u_direction)
     throughput = p.throughput * weight
     # Russian roulette from interaction rr_depth on (depth counts from 0: the camera ray's hit)
-    survival = jnp.minimum(jnp.max(throughput, axis=-1), RR_MAX_SURVIVAL)
+    survival = jnp.minimum(max_component(throughput), RR_MAX_SURVIVAL)
     roulette = p.depth + 1 >= options.rr_depth
     throughput = jnp.where(roulette[:, None], throughput / jnp.where(survival > 0, survival, 1.0)[:, None], throughput)
     goes_on = goes_on & (~roulette | (u[:, 1] < survival)) & (jnp.max(throughput, axis=-1) > 0)

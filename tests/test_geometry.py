@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from jaxrt.geometry import transform as tf
+from jaxrt.geometry.ray import max_component
 from jaxrt.geometry.slab import safe_inverse, slab_entry
 from jaxrt.shapes.sphere import evaluate_sphere, intersect_sphere
 from jaxrt.shapes.triangle import evaluate_triangle, intersect_triangle, watertight_ray
@@ -127,6 +128,28 @@ def test_slab_axis_parallel_no_nan():
         near, hit = slab_entry(*o, *inv, *lo, *hi, jnp.inf)
         assert bool(hit) == expect, (o, d)
         assert np.isfinite(float(near))
+
+
+def test_max_component_takes_the_tangent_of_the_first_largest_entry(rng):
+    """`max_component` is `jnp.max` over the last axis whose derivative, forward and reverse, is the
+    tangent of the first largest entry: exactly (a selection), on tied rows too, where a rule that
+    split or summed the tie's tangents fails; away from ties it equals `jnp.max`'s derivative. (Its
+    reason, `jnp.max`'s count of equal entries coming out 0 when XLA recomputes them rounded
+    otherwise, cannot be staged from Python: tests/test_reverse.py is that check on AVX-512 CPUs.)"""
+    v = rng.normal(size=(64, 3)).astype(np.float32)
+    v[:16, 0] = v[:16, 2] = v[:16].max(axis=1) + 1.0  # tied largest entries: the first takes the tangent
+    t = rng.normal(size=(64, 3)).astype(np.float32)
+    first = np.argmax(v, axis=1)
+    assert np.all(first[:16] == 0)
+    value, tangent = jax.jit(lambda x, dx: jax.jvp(max_component, (x,), (dx,)))(v, t)
+    np.testing.assert_array_equal(value, v.max(axis=1))
+    np.testing.assert_array_equal(tangent, t[np.arange(64), first])
+    np.testing.assert_array_equal(tangent[16:], jax.jvp(lambda x: jnp.max(x, axis=-1), (v[16:],), (t[16:],))[1])
+    w = rng.normal(size=64).astype(np.float32)
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(w * max_component(x))))(v)
+    expected = np.zeros_like(v)
+    expected[np.arange(64), first] = w
+    np.testing.assert_array_equal(grad, expected)
 
 
 def test_evaluate_triangle_matches_search_and_is_differentiable():

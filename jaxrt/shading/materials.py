@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxrt.arrays import SceneArrays
-from jaxrt.geometry.ray import normalize, reflect, safe_sqrt
+from jaxrt.geometry.ray import max_component, normalize, reflect, safe_sqrt
 from jaxrt.sampling.warps import phong_lobe_pdf, sample_phong_direction
 from jaxrt.shading.textures import texture_color
 
@@ -92,7 +92,7 @@ def specular_children(d, n, entering, mirror, transmission, ior):
     cos_i = jnp.clip(-jnp.dot(d, n), 0.0, 1.0)
     eta = jnp.where(entering, ior, 1.0 / ior)
     f, cos_t = fresnel_dielectric(cos_i, eta)
-    glass = jnp.max(transmission)
+    glass = max_component(transmission)
     w_reflect = mirror + f * glass
     w_refract = jnp.where(glass > 0, (1.0 - f) * transmission / (eta * eta), 0.0)
     d_reflect = normalize(reflect(d, n))  # unit: a longer one moves the next hit point off the surface
@@ -131,7 +131,8 @@ def scatter(scene: SceneArrays, s, d) -> Scatter:
     if feats.has_mirror or feats.has_dielectric:
         _, w_reflect, d_refract, w_refract = specular_children(
             d, s.n_shade, s.entering, m.mirror[s.material], m.transmission[s.material], m.ior[s.material])
-    weights = jnp.stack([jnp.max(kd), jnp.max(ks) + jnp.max(glossy), jnp.max(w_reflect), jnp.max(w_refract)])
+    weights = jnp.stack([max_component(kd), max_component(ks) + max_component(glossy), max_component(w_reflect),
+                         max_component(w_refract)])
     total = jnp.sum(weights)
     p = jnp.where(s.hit & (total > 0), weights / jnp.where(total > 0, total, 1.0), 0.0)
     return Scatter(kd, ks, exponent, glossy, w_reflect, w_refract, d_refract, *p)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.geometry import transform as tf
-from jaxrt.geometry.ray import normalize
+from jaxrt.geometry.ray import max_component, normalize
 from jaxrt.shapes.base import RowArrays, ShapeSet, row_arrays
 from jaxrt.shapes.motion import pose_at
 
@@ -131,5 +131,5 @@ def surface(scene, o, d, k, t_search, time, mine):
         safe = mine & (a * a + b * b > 0)
         a_uv, b_uv = jnp.where(safe, a, 1.0), jnp.where(safe, b, 0.0)
         uv = jnp.stack([jnp.sqrt(a_uv * a_uv + b_uv * b_uv), jnp.mod(jnp.arctan2(b_uv, a_uv) / (2 * jnp.pi), 1.0)])
-    extent = jnp.max(jnp.abs(row[:3])) + jnp.max(jnp.abs(row[3:6])) + jnp.max(jnp.abs(row[6:9]))
+    extent = max_component(jnp.abs(row[:3])) + max_component(jnp.abs(row[3:6])) + max_component(jnp.abs(row[6:9]))
     return p, n, n, disks.material[k], extent, uv

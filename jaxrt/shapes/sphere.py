@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxrt.errors import SceneError
 from jaxrt.geometry import transform as tf
-from jaxrt.geometry.ray import normalize, safe_sqrt
+from jaxrt.geometry.ray import max_component, normalize, safe_sqrt
 from jaxrt.shapes.base import RowArrays, ShapeSet, row_arrays
 from jaxrt.shapes.motion import pose_at
 
@@ -125,4 +125,4 @@ def surface(scene, o, d, k, t_search, time, mine):
         # arctan2's at 0, 0) would turn their zero cotangents into NaN under reverse mode
         n_uv = jnp.where(mine & (jnp.abs(n[1]) < 1.0), n, jnp.array([1.0, 0.0, 0.0]))
         uv = jnp.stack([0.5 + jnp.arctan2(n_uv[2], n_uv[0]) / (2 * jnp.pi), 0.5 + jnp.arcsin(n_uv[1]) / jnp.pi])
-    return p, n, n, spheres.material[k], jnp.max(jnp.abs(sph[:3])) + jnp.abs(sph[3]), uv
+    return p, n, n, spheres.material[k], max_component(jnp.abs(sph[:3])) + jnp.abs(sph[3]), uv

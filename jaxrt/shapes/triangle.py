@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrt.geometry import transform as tf
-from jaxrt.geometry.ray import normalize
+from jaxrt.geometry.ray import max_component, normalize
 from jaxrt.shapes.base import ShapeSet, device_rows
 from jaxrt.shapes.motion import pose_at
 
@@ -240,4 +240,4 @@ def triangle_surface(o, d, v, vn, uv_corners=None):
     if uv_corners is not None:
         c = uv_corners.reshape(3, 2)
         uv = b0 * c[0] + b1 * c[1] + b2 * c[2]
-    return p, n_g, n_s, jnp.max(jnp.abs(v)), uv
+    return p, n_g, n_s, max_component(jnp.abs(v).reshape(-1)), uv
