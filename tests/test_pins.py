@@ -3,8 +3,12 @@ recorded (a small image with the scene's own options, adaptive rounds included).
 refactors that must not change an image (issue 19: shapes, lights and materials re-homed).
 
 A pin is not a truth: the other tests check that the images are right. Bits depend on the XLA
-version and the CPU's instruction set, so a pin is checked only on the platform that recorded it
-(otherwise the test skips and says why). Re-record with
+version and the instruction set XLA:CPU compiles for, so a pin is checked only on the platform
+that recorded it (otherwise the test skips and says why). The digests are computed in a process
+of their own with that instruction set capped at AVX2 (`ISA_CAP`): an AVX-512 CPU then computes
+what an AVX2 one does, so the pins are checked on both kinds of machine (CI has had both).
+Checked on 2026-12-21: the pins recorded on an AVX2 Xeon, all 12 the same bits on an AVX-512 EPYC
+with the cap, and 3 of them different without it. Re-record with
 
     python tests/test_pins.py --update
 
@@ -16,6 +20,7 @@ import hashlib
 import json
 import os
 import platform
+import subprocess
 import sys
 
 import numpy as np
@@ -27,9 +32,13 @@ SHARED_MESHES = os.path.join(os.path.dirname(REPO), "shared", "meshes")
 PIN_FILE = os.path.join(HERE, "pins", "example_scenes.json")
 SCENES = sorted(glob.glob(os.path.join(REPO, "scenes", "*.toml")))
 WIDTH, HEIGHT = 16, 12  # every pixel still goes through the scene's full program; compile dominates
+ISA_CAP = "AVX2"  # XLA:CPU's --xla_cpu_max_isa in the process that computes digests (x86 only)
+CAPPED_AWAY = {"avx512f", "avx512bw", "avx512vl"}  # what the cap leaves XLA unable to use
 
 
 def platform_tag() -> dict:
+    """What the bits depend on, as the digest process sees it: JAX's versions and the instruction
+    set XLA may use (the CPU's, less what `ISA_CAP` takes away on x86)."""
     import jax
     import jaxlib
 
@@ -42,7 +51,10 @@ def platform_tag() -> dict:
                     break
     except OSError:
         pass
-    isa = sorted(flags & {"avx512f", "avx512bw", "avx512vl", "avx2", "fma", "avx", "sse4_2", "neon", "asimd"})
+    isa = flags & {"avx512f", "avx512bw", "avx512vl", "avx2", "fma", "avx", "sse4_2", "neon", "asimd"}
+    if platform.machine() == "x86_64":
+        isa -= CAPPED_AWAY
+    isa = sorted(isa)
     return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "machine": platform.machine(), "isa": isa}
 
 
@@ -66,6 +78,15 @@ def image_digest(path: str) -> str:
     return h.hexdigest()
 
 
+def digests_in_capped_process() -> dict:
+    """{scene file name: digest} of every example scene that can render here, computed by this
+    file run as a script (`--digests`), which caps XLA:CPU at `ISA_CAP` before JAX starts."""
+    run = subprocess.run([sys.executable, os.path.abspath(__file__), "--digests"], capture_output=True, text=True, cwd=REPO)
+    if run.returncode:
+        raise RuntimeError(f"the digest process failed (exit {run.returncode}):\n{run.stderr[-6000:]}")
+    return json.loads(run.stdout.splitlines()[-1])
+
+
 def load_pins() -> dict:
     if not os.path.exists(PIN_FILE):
         return {}
@@ -73,8 +94,13 @@ def load_pins() -> dict:
         return json.load(f)
 
 
+@pytest.fixture(scope="module")
+def rendered_digests():
+    return digests_in_capped_process()
+
+
 @pytest.mark.parametrize("path", SCENES, ids=os.path.basename)
-def test_example_scene_renders_its_pinned_bits(path):
+def test_example_scene_renders_its_pinned_bits(path, request):
     pins = load_pins()
     name = os.path.basename(path)
     if needs_shared(path) and not os.path.isdir(SHARED_MESHES):
@@ -82,7 +108,7 @@ def test_example_scene_renders_its_pinned_bits(path):
     if pins.get("platform") != platform_tag():
         pytest.skip(f"pins recorded on {pins.get('platform')}, this is {platform_tag()}: bits are per platform")
     assert name in pins["digests"], f"{name} has no pin: run python tests/test_pins.py --update"
-    assert image_digest(path) == pins["digests"][name], (
+    assert request.getfixturevalue("rendered_digests")[name] == pins["digests"][name], (
         f"{name}: the image's bits changed since the pin was recorded; if that is intended, re-record "
         "(python tests/test_pins.py --update) and say why")
 
@@ -94,8 +120,14 @@ def test_every_pin_names_an_example_scene():
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--update"]:
-        sys.exit("usage: python tests/test_pins.py --update")
+    if sys.argv[1:] not in (["--update"], ["--digests"]):
+        sys.exit("usage: python tests/test_pins.py --update | --digests")
+    if platform.machine() == "x86_64":  # before JAX starts (it is imported in the functions above)
+        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + f" --xla_cpu_max_isa={ISA_CAP}"
+    if sys.argv[1] == "--digests":  # for the test: one JSON line
+        renderable = [p for p in SCENES if not (needs_shared(p) and not os.path.isdir(SHARED_MESHES))]
+        print(json.dumps({os.path.basename(p): image_digest(p) for p in renderable}))
+        sys.exit(0)
     digests = {}
     for p in SCENES:
         if needs_shared(p) and not os.path.isdir(SHARED_MESHES):
