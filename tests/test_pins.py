@@ -8,7 +8,7 @@ that recorded it (otherwise the test skips and says why). The digests are comput
 of their own with that instruction set capped at AVX2 (`ISA_CAP`): an AVX-512 CPU then computes
 what an AVX2 one does, so the pins are checked on both kinds of machine (CI has had both).
 Checked on 2026-12-21: the pins recorded on an AVX2 Xeon, all 12 the same bits on an AVX-512 EPYC
-with the cap, and 3 of them different without it. Re-record with
+with the cap, and 5 of them different without it. Re-record with
 
     python tests/test_pins.py --update
 
