@@ -58,8 +58,9 @@ def platform_tag() -> dict:
     return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "machine": platform.machine(), "isa": isa}
 
 
-def needs_shared(path: str) -> bool:
-    return "shared/meshes" in open(path).read()
+def renders_here(path: str) -> bool:
+    """False for a scene that needs ../shared/meshes where they are absent."""
+    return "shared/meshes" not in open(path).read() or os.path.isdir(SHARED_MESHES)
 
 
 def image_digest(path: str) -> str:
@@ -78,9 +79,11 @@ def image_digest(path: str) -> str:
     return h.hexdigest()
 
 
-def digests_in_capped_process() -> dict:
-    """{scene file name: digest} of every example scene that can render here, computed by this
-    file run as a script (`--digests`), which caps XLA:CPU at `ISA_CAP` before JAX starts."""
+@pytest.fixture(scope="module")
+def rendered_digests():
+    """{scene file name: digest} of every example scene that renders here, computed by this file
+    run as a script (`--digests`), which caps XLA:CPU at `ISA_CAP` before JAX starts. Requested
+    only by tests that get past their skips, so a skipping platform starts no process."""
     run = subprocess.run([sys.executable, os.path.abspath(__file__), "--digests"], capture_output=True, text=True, cwd=REPO)
     if run.returncode:
         raise RuntimeError(f"the digest process failed (exit {run.returncode}):\n{run.stderr[-6000:]}")
@@ -94,16 +97,11 @@ def load_pins() -> dict:
         return json.load(f)
 
 
-@pytest.fixture(scope="module")
-def rendered_digests():
-    return digests_in_capped_process()
-
-
 @pytest.mark.parametrize("path", SCENES, ids=os.path.basename)
 def test_example_scene_renders_its_pinned_bits(path, request):
     pins = load_pins()
     name = os.path.basename(path)
-    if needs_shared(path) and not os.path.isdir(SHARED_MESHES):
+    if not renders_here(path):
         pytest.skip("needs ../shared/meshes")
     if pins.get("platform") != platform_tag():
         pytest.skip(f"pins recorded on {pins.get('platform')}, this is {platform_tag()}: bits are per platform")
@@ -125,12 +123,11 @@ if __name__ == "__main__":
     if platform.machine() == "x86_64":  # before JAX starts (it is imported in the functions above)
         os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + f" --xla_cpu_max_isa={ISA_CAP}"
     if sys.argv[1] == "--digests":  # for the test: one JSON line
-        renderable = [p for p in SCENES if not (needs_shared(p) and not os.path.isdir(SHARED_MESHES))]
-        print(json.dumps({os.path.basename(p): image_digest(p) for p in renderable}))
+        print(json.dumps({os.path.basename(p): image_digest(p) for p in SCENES if renders_here(p)}))
         sys.exit(0)
     digests = {}
     for p in SCENES:
-        if needs_shared(p) and not os.path.isdir(SHARED_MESHES):
+        if not renders_here(p):
             sys.exit(f"{p} needs ../shared/meshes: record pins where every scene renders")
         digests[os.path.basename(p)] = image_digest(p)
         print(os.path.basename(p), digests[os.path.basename(p)])
