@@ -115,6 +115,28 @@ def test_t_max_limits_closest_hit(rng):
     np.testing.assert_array_equal(_closest(bvh, o, d, nan_limit).prim, np.where(np.isnan(nan_limit), -1, expect))
 
 
+def test_a_hit_whose_distance_overflows_float32_is_no_hit_in_brute_force():
+    """The search finds hits with 0 < t < t_max, and an infinite t is not below an infinite t_max.
+    A tiny triangle 1e36 away along a ray of direction length 1e-3 is inside the watertight test
+    with a finite scaled distance and a small determinant, so its t overflows to inf: brute force
+    must report no hit (t inf, id -1), not that triangle's id at t = inf. Checked that it fails where
+    a chunk takes the id of its smallest t among hits (inf) and the scan over chunks keeps ties
+    (`<=`); either guard alone passes. A finite triangle beside it, on another ray, is found."""
+    far = np.array([[-1e-3, -1e-3, 1e36], [2e-3, -1e-3, 1e36], [-1e-3, 2e-3, 1e36]], np.float32)
+    near = np.array([[9.0, -1.0, 5.0], [11.0, -1.0, 5.0], [9.0, 1.0, 5.0]], np.float32)
+    brute = build_accel("brute", pack_primitives(np.stack([far, near]), np.zeros((0, 4))))
+    o = np.array([[0.0, 0.0, 0.0], [9.5, -0.5, 0.0]], np.float32)
+    d = np.array([[0.0, 0.0, 1e-3], [0.0, 0.0, 1.0]], np.float32)
+    # the premise: the test itself accepts the far triangle, at t = inf
+    from jaxrt.accel.primitives import intersect_row, ray_constants
+    hit, t = intersect_row(ray_constants(jnp.asarray(o[0]), jnp.asarray(d[0])), jnp.asarray(far.reshape(-1)),
+                           jnp.int32(0), jnp.float32(jnp.inf), brute.kinds)
+    assert bool(hit) and np.isposinf(float(t))
+    found = _closest(brute, o, d)
+    np.testing.assert_array_equal(found.prim, [-1, 1])
+    assert np.isposinf(found.t[0]) and found.t[1] == pytest.approx(5.0)
+
+
 def test_build_puts_every_primitive_in_exactly_one_leaf_inside_nested_boxes(rng):
     prims = _soup(rng, 1000, 0)
     for method in SPLIT_METHODS:
