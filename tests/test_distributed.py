@@ -76,6 +76,10 @@ def sphere_irradiance(x, radius):
 LIGHTS = {
     "quad": (jaxrt.QuadLight(corner=(-0.4, H, -0.3), edge_u=(0.8, 0.0, 0.0), edge_v=(0.0, 0.0, 0.6), radiance=LE),
              lambda x: polygon_irradiance(x, [np.array(v) for v in [(-0.4, H, -0.3), (0.4, H, -0.3), (0.4, H, 0.3), (-0.4, H, 0.3)]])),
+    # the same quad sampled by solid angle (about 0.2 sr from the floor below it: above the threshold)
+    "rectangle": (jaxrt.QuadLight(corner=(-0.4, H, -0.3), edge_u=(0.8, 0.0, 0.0), edge_v=(0.0, 0.0, 0.6), radiance=LE,
+                                  sampling="solid_angle"),
+                  lambda x: polygon_irradiance(x, [np.array(v) for v in [(-0.4, H, -0.3), (0.4, H, -0.3), (0.4, H, 0.3), (-0.4, H, 0.3)]])),
     "disk": (jaxrt.DiskLight(center=(0.0, H, 0.0), normal=(0.0, -1.0, 0.0), radius=0.4, radiance=LE),
              lambda x: disk_irradiance(x, 0.4)),
     "sphere": (jaxrt.SphereLight(center=(0.0, H, 0.0), radius=0.3, radiance=LE), lambda x: sphere_irradiance(x, 0.3)),

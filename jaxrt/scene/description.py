@@ -189,6 +189,8 @@ class Material(_Validated):
 
 
 TEXTURE_TYPES = ("checker", "sine", "image")
+QUAD_LIGHT_SAMPLING = ("area", "solid_angle")
+RIGHT_ANGLE_COSINE = 1e-6  # a quad light's edges this close to perpendicular make a rectangle
 
 
 @dataclass(frozen=True)
@@ -238,16 +240,35 @@ class PointLight(_Validated):
 @dataclass(frozen=True)
 class QuadLight(_Validated):
     """Parallelogram area light ``corner + s edge_u + t edge_v``, emitting `radiance` (W/(sr m^2) per
-    channel) from its front side, the side edge_u x edge_v points to. Visible to all rays."""
+    channel) from its front side, the side edge_u x edge_v points to. Visible to all rays.
+
+    `sampling`: how its light samples are drawn. ``area`` (uniform over the quad) costs least;
+    ``solid_angle`` (a rectangle only: edges at right angles) draws directions uniformly in the
+    solid angle it subtends wherever that is at least `shading.lights.MIN_SPHERICAL_SOLID_ANGLE`,
+    which removes the noise of distance and slant near a large or close light (measured:
+    experiments/light_sampling.py) at some cost per sample."""
 
     corner: tuple = (-0.5, 2.0, -0.5)
     edge_u: tuple = (1.0, 0.0, 0.0)
     edge_v: tuple = (0.0, 0.0, 1.0)
     radiance: tuple = (5.0, 5.0, 5.0)
-    _SPEC: ClassVar = dict(corner=v.vec3, edge_u=v.direction3, edge_v=v.direction3, radiance=v.color)
+    sampling: str = "area"
+    _SPEC: ClassVar = dict(corner=v.vec3, edge_u=v.direction3, edge_v=v.direction3, radiance=v.color,
+                           sampling=v.choice(QUAD_LIGHT_SAMPLING))
 
     def _check(self, where):
         Quad._check(self, where)
+        if self.sampling == "solid_angle":
+            u, w = np.asarray(self.edge_u, np.float64), np.asarray(self.edge_v, np.float64)
+            cos = abs(np.dot(u, w)) / (np.linalg.norm(u) * np.linalg.norm(w))
+            if cos > RIGHT_ANGLE_COSINE:
+                raise SceneError(f"{where}.sampling", f'"solid_angle" samples a rectangle: edge_u and edge_v must be at '
+                                 f"right angles (the cosine between them is {cos:.3g}); use \"area\" for this parallelogram")
+
+    @property
+    def device_kind(self) -> str:
+        """The `shading.lights.AREA_LIGHTS` kind that packs and samples it."""
+        return "rectangle" if self.sampling == "solid_angle" else "quad"
 
 
 @dataclass(frozen=True)
@@ -298,8 +319,9 @@ class EnvironmentLight(_Validated):
 
 LIGHT_TYPES = {"point": PointLight, "quad": QuadLight, "disk": DiskLight, "sphere": SphereLight,
                "environment": EnvironmentLight}
-# the area lights: the kinds `jaxrt.shading.lights` packs and samples
-AREA_LIGHTS = tuple(LIGHT_TYPES[kind] for kind in AREA_LIGHT_KINDS)
+# the area lights: the kinds `jaxrt.shading.lights` packs and samples (a light type of that name,
+# or one whose `device_kind` may name it)
+AREA_LIGHTS = tuple(LIGHT_TYPES[kind] for kind in AREA_LIGHT_KINDS if kind in LIGHT_TYPES)
 
 
 def light_kind(light) -> str:
@@ -308,8 +330,8 @@ def light_kind(light) -> str:
 
 
 def area_lights(scene) -> list[tuple[str, object]]:
-    """(kind name, light) of the scene's area lights, in scene order (the device's row order)."""
-    return [(light_kind(l), l) for l in scene.lights if isinstance(l, AREA_LIGHTS)]
+    """(device kind name, light) of the scene's area lights, in scene order (the device's row order)."""
+    return [(getattr(l, "device_kind", None) or light_kind(l), l) for l in scene.lights if isinstance(l, AREA_LIGHTS)]
 
 
 def _transform_step(step, where):

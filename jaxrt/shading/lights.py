@@ -2,19 +2,23 @@
 rays see of it (an emitter of its own material), and how the device samples a direction to it.
 
 A new kind of area light is one `AreaLightKind` here plus one entry in `AREA_LIGHTS` (and its
-description class in `jaxrt.scene.description.LIGHT_TYPES`, under the same name). The device code
+description class in `jaxrt.scene.description.LIGHT_TYPES`, under the same name, or the
+description's `device_kind` naming it). The device code
 compiles only the kinds a scene has (`Features.area_light_kinds`).
 
 Device row (`ROW` floats): point, u, v, unit normal, area, radius. A point on a quad is
 ``p + a u + b v`` with (a, b) in the unit square, on a disk with (a, b) in the unit disk; a
-sphere uses p (center) and radius. Host functions take the description object (duck-typed: this
+sphere uses p (center) and radius. Quads and disks are sampled by area, spheres uniformly in
+their cone. A quad light with ``sampling = "solid_angle"`` (a rectangle) is the device kind
+``rectangle``: the quad's row and emitter, sampled uniformly in the solid angle it subtends where
+that is not small. Host functions take the description object (duck-typed: this
 module imports no scene handling, so device code can import it).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -93,6 +97,9 @@ def _sample_by_area(warp):
     return sample
 
 
+_sample_parallelogram = _sample_by_area(lambda u: u)
+
+
 def _pdf_by_area(row, x, y):
     """Area sampling's solid-angle density: distance^2 / (cos at the light * area)."""
     n, area = row[9:12], row[12]
@@ -100,6 +107,103 @@ def _pdf_by_area(row, x, y):
     dist2 = jnp.dot(w, w)
     cos_l = -jnp.dot(n, w) / jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0))
     return jnp.where(cos_l > 0, dist2 / jnp.where(cos_l > 0, cos_l * area, 1.0), 0.0)
+
+
+# Solid angles (steradians) below which a rectangle is sampled by area: there its four inner
+# angles less 2 pi lose float32 digits (an error of about 1e-6 sr, so 5e-5 relative here), and
+# area sampling's density is nearly uniform in solid angle anyway (a small or far light).
+MIN_SPHERICAL_SOLID_ANGLE = 0.02
+
+
+def _safe_arccos(c):
+    """arccos with a finite derivative everywhere: at |c| = 1 (a shading point in the light's
+    plane) the slope is infinite, which a zero cotangent turns into NaN under reverse mode."""
+    inside = jnp.abs(c) < 1.0 - 1e-7
+    return jnp.where(inside, jnp.arccos(jnp.where(inside, c, 0.0)), jnp.where(c > 0, 0.0, jnp.pi))
+
+
+def _safe_div(a, b):
+    return a / jnp.where(b != 0, b, 1.0)
+
+
+class _SphericalRectangle(NamedTuple):
+    """A rectangle light as seen from x, in the frame of Urena, Fajardo & King (2013): x at the
+    origin, the light in the plane z = z0 < 0 over [x0, x1] x [y0, y1] (`axes`: the unit edge
+    directions, then the normal pointing away from x), and the solid angle it subtends."""
+
+    axes: jnp.ndarray
+    z0: jnp.ndarray
+    x0: jnp.ndarray
+    x1: jnp.ndarray
+    y0: jnp.ndarray
+    y1: jnp.ndarray
+    b0: jnp.ndarray  # the z components of the normals of the edge planes y = y0 and y = y1
+    b1: jnp.ndarray
+    g2g3: jnp.ndarray  # the inner angles at (x1, y1) and (x0, y1) summed
+    solid_angle: jnp.ndarray
+    used: jnp.ndarray  # x on the lit side, and a solid angle large enough
+
+
+def _spherical_rectangle(row, x) -> _SphericalRectangle:
+    corner, eu, ev, n = row[:3], row[3:6], row[6:9], row[9:12]
+    lu, lv = safe_sqrt(jnp.dot(eu, eu)), safe_sqrt(jnp.dot(ev, ev))
+    ax, ay = _safe_div(eu, lu), _safe_div(ev, lv)
+    d = corner - x
+    z0 = jnp.dot(d, n)
+    # the light emits along n, so x sees it from the side z0 < 0; elsewhere a unit square one
+    # below stands in, so that nothing here is infinite, forward or backward, on unused lanes
+    lit = z0 < 0
+    z0 = jnp.where(lit, z0, -1.0)
+    x0, y0 = jnp.where(lit, jnp.dot(d, ax), 0.0), jnp.where(lit, jnp.dot(d, ay), 0.0)
+    x1, y1 = x0 + jnp.where(lit, lu, 1.0), y0 + jnp.where(lit, lv, 1.0)
+    z2 = z0 * z0
+    r_x0, r_x1, r_y0, r_y1 = (safe_sqrt(z2 + c * c) for c in (x0, x1, y0, y1))
+    # the edge planes' normals are (0, z0, -y0) / r_y0, (-z0, 0, x1) / r_x1, (0, -z0, y1) / r_y1
+    # and (z0, 0, -x0) / r_x0; each inner angle is that between one's negation and the next
+    g0 = _safe_arccos(_safe_div(x1 * y0, r_x1 * r_y0))
+    g1 = _safe_arccos(_safe_div(-x1 * y1, r_x1 * r_y1))
+    g2 = _safe_arccos(_safe_div(x0 * y1, r_x0 * r_y1))
+    g3 = _safe_arccos(_safe_div(-x0 * y0, r_x0 * r_y0))
+    solid_angle = g0 + g1 + g2 + g3 - 2.0 * jnp.pi
+    used = lit & (solid_angle > MIN_SPHERICAL_SOLID_ANGLE)
+    return _SphericalRectangle(jnp.stack([ax, ay, -n]), z0, x0, x1, y0, y1, _safe_div(-y0, r_y0), _safe_div(y1, r_y1),
+                               g2 + g3, solid_angle, used)
+
+
+def _sample_spherical_rectangle(r: _SphericalRectangle, x, u):
+    """The light point whose direction from x is uniform in the solid angle (Urena et al. 2013,
+    as pbrt-v4's SampleSphericalRectangle): u[0] picks the angle swept from the x = x0 edge,
+    u[1] the height along the chord there, uniform in the cosine of the angle to the normal."""
+    au = u[0] * r.solid_angle - r.g2g3
+    sin_au = jnp.sin(au)
+    sin_au = jnp.where(jnp.abs(sin_au) > 1e-20, sin_au, 1e-20)
+    fu = (jnp.cos(au) * r.b0 - r.b1) / sin_au
+    cu = jnp.where(fu < 0, -1.0, 1.0) / jnp.sqrt(jnp.maximum(fu * fu + r.b0 * r.b0, 1e-30))
+    cu = jnp.clip(cu, -1.0 + 1e-7, 1.0 - 1e-7)
+    xu = jnp.clip(-(cu * r.z0) / jnp.sqrt(1.0 - cu * cu), r.x0, r.x1)
+    dd2 = xu * xu + r.z0 * r.z0
+    dd = jnp.sqrt(dd2)
+    h0 = r.y0 / jnp.sqrt(dd2 + r.y0 * r.y0)
+    h1 = r.y1 / jnp.sqrt(dd2 + r.y1 * r.y1)
+    hv = h0 + u[1] * (h1 - h0)
+    yv = jnp.clip(hv * dd / jnp.sqrt(jnp.maximum(1.0 - hv * hv, 1e-12)), r.y0, r.y1)
+    return x + xu * r.axes[0] + yv * r.axes[1] - r.z0 * r.axes[2]
+
+
+def _sample_rectangle(row, x, u):
+    """A rectangle that looks large from x is sampled uniformly in its solid angle (the factor is
+    the solid angle): that leaves area sampling's distance and light-cosine variation out of the
+    estimate, which is most of its noise near the light. Where it looks small, by area."""
+    r = _spherical_rectangle(row, x)
+    w = _sample_spherical_rectangle(r, x, u) - x
+    dist = safe_sqrt(jnp.dot(w, w))
+    spherical = (_safe_div(w, dist), dist, r.solid_angle, dist > 0)
+    return _select(r.used, spherical, _sample_parallelogram(row, x, u))
+
+
+def _pdf_rectangle(row, x, y):
+    r = _spherical_rectangle(row, x)
+    return jnp.where(r.used, 1.0 / jnp.where(r.used, r.solid_angle, 1.0), _pdf_by_area(row, x, y))
 
 
 def _cone_one_minus(row, x):
@@ -133,9 +237,11 @@ def _sample_sphere(row, x, u):
 
 # name (as in the scene file's light `type`) -> kind; the order is the device's kind index
 AREA_LIGHTS = {
-    "quad": AreaLightKind(_pack_quad, _quad_emitter, _sample_by_area(lambda u: u), _pdf_by_area),
+    "quad": AreaLightKind(_pack_quad, _quad_emitter, _sample_parallelogram, _pdf_by_area),
     "disk": AreaLightKind(_pack_disk, _disk_emitter, _sample_by_area(concentric_disk), _pdf_by_area),
     "sphere": AreaLightKind(_pack_sphere, _sphere_emitter, _sample_sphere, _pdf_sphere),
+    # not a light type of its own: a quad light with sampling = "solid_angle" (edges at right angles)
+    "rectangle": AreaLightKind(_pack_quad, _quad_emitter, _sample_rectangle, _pdf_rectangle),
 }
 AREA_LIGHT_KINDS = tuple(AREA_LIGHTS)
 
