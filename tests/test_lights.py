@@ -152,3 +152,49 @@ material = "white"
         scene('edge_v = [0.3, 0.0, 1.0]\nsampling = "solid_angle"')
     with pytest.raises(SceneError, match=r"lights\[0\]\.sampling.*'area', 'solid_angle'"):
         scene('edge_v = [0.0, 0.0, 1.0]\nsampling = "spherical"')
+
+
+def test_forward_and_reverse_derivatives_through_solid_angle_sampling_match_central_differences(key):
+    """A floor lit by a close rectangle light sampled by solid angle: the field of view moves every
+    shading point, so its derivative runs through the sampling map (and the light's radiance
+    through the weights). Forward mode per pixel and reverse mode on a weighted sum both match
+    central differences at the same key, and are finite. Measured: median relative error 9e-5
+    per pixel (field of view) and 5e-7 (radiance); a derivative 2% off fails, and one that
+    leaves out the sampled point's dependence on the shading point is 75% off."""
+    import dataclasses
+
+    import jaxrt
+
+    cam = jaxrt.Camera(position=(0.0, 1.0, 1.6), look_at=(0.0, 0.0, 0.0), fov=40.0, width=10, height=10)
+    scene = jaxrt.Scene(
+        camera=cam, materials={"floor": jaxrt.Material(diffuse=0.6)},
+        lights=(jaxrt.QuadLight(corner=(-0.6, 0.3, -0.5), edge_u=(1.2, 0.0, 0.0), edge_v=(0.0, 0.0, 1.0), radiance=2.0,
+                                sampling="solid_angle"),),
+        shapes=(jaxrt.Quad(corner=(-3.0, 0.0, 3.0), edge_u=(6.0, 0.0, 0.0), edge_v=(0.0, 0.0, -6.0), material="floor"),))
+    c = jaxrt.compile_scene(scene)
+    assert c.arrays.features.area_light_kinds == ("rectangle",)
+    params = [jaxrt.parameter(c, p) for p in ("camera.fov", "lights[0].radiance")]
+    x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
+    options = jaxrt.RenderOptions(spp=4, tile_size=10, batch=64, max_depth=1, light_samples=2, sampler="stratified")
+
+    def render_at(xs):
+        arrays, camera = c.arrays, c.camera
+        for p, x in zip(params, xs):
+            arrays, camera = p.set(arrays, camera, x)
+        return jaxrt.render(arrays, camera, key, options)
+
+    jvp = jax.jit(lambda xs, ts: jax.jvp(render_at, (xs,), (ts,)))
+    zeros = tuple(jnp.zeros_like(x) for x in x0)
+    weights = jax.random.uniform(jax.random.key(9), (10, 10, 3))
+    grad = jax.jit(jax.grad(lambda xs: jnp.sum(weights * render_at(xs))))(x0)
+    for i, h in ((0, 0.05), (1, 0.1)):
+        tangent = tuple(jnp.ones_like(x) if j == i else z for j, (x, z) in enumerate(zip(x0, zeros)))
+        image, t = jvp(x0, tangent)
+        step = lambda s: tuple(x + s * dx for x, dx in zip(x0, tangent))
+        fd = (np.asarray(jvp(step(h), zeros)[0], np.float64) - np.asarray(jvp(step(-h), zeros)[0], np.float64)) / (2 * h)
+        lit = np.abs(fd) > 1e-3 * np.abs(fd).max()
+        assert lit.sum() > 100 and np.all(np.isfinite(np.asarray(t)))
+        rel = np.abs(np.asarray(t)[lit] - fd[lit]) / np.abs(fd[lit])
+        assert np.median(rel) < 0.005, (i, np.median(rel))
+        g = float(np.sum(np.asarray(grad[i])))
+        assert np.isfinite(g) and g == pytest.approx(float(np.sum(np.asarray(weights) * np.asarray(t))), rel=1e-3), i
