@@ -161,7 +161,6 @@ def test_forward_and_reverse_derivatives_through_solid_angle_sampling_match_cent
     central differences at the same key, and are finite. Measured: median relative error 9e-5
     per pixel (field of view) and 5e-7 (radiance); a derivative 2% off fails, and one that
     leaves out the sampled point's dependence on the shading point is 75% off."""
-    import dataclasses
 
     import jaxrt
 
