@@ -127,6 +127,7 @@ SLOW = {
         "test_adaptive_sampling_spends_samples_where_the_variance_is",
         "test_defocused_edge_matches_the_thin_lens_circle_of_confusion[4.0]",
         "test_area_light_irradiance_matches_closed_form[disk]",
+        "test_area_light_irradiance_matches_closed_form[rectangle]",
         "test_absent_features_are_not_compiled",
         "test_every_feature_is_bitwise_deterministic_across_tiles[sobol]",
         "test_every_feature_is_bitwise_deterministic_across_tiles[stratified]",
@@ -215,6 +216,9 @@ SLOW = {
         "test_the_image_does_not_depend_on_tiles_batches_or_calls",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[small light, diffuse]",
         "test_light_bsdf_and_mis_sampling_agree_and_each_wins_where_it_should[big light, sharp highlight]",
+    ],
+    "test_lights.py": [
+        "test_forward_and_reverse_derivatives_through_solid_angle_sampling_match_central_differences",
     ],
     "test_instancing.py": [
         "test_shared_two_level_search_is_differentiable_through_the_surface",

@@ -105,17 +105,17 @@ def test_derivatives_are_finite_in_the_lights_plane_behind_it_and_at_its_corner_
     (where they are used)."""
     row = _row(RECTANGLE)
     u = jax.random.uniform(jax.random.key(4), (64, 2))
+
+    def total(x):
+        wi, dist, factor, ok = jax.vmap(lambda q: lights._sample_rectangle(row, x, q))(u)
+        pdf = lights._pdf_rectangle(row, x, x + wi[0] * dist[0])
+        return jnp.sum(wi) + jnp.sum(jnp.where(ok, dist * factor, 0.0)) + pdf
+
+    reverse, forward = jax.jit(jax.grad(total)), jax.jit(jax.jacfwd(total))
     for x in [(0.3, 1.0, 0.1), (0.9, 1.0, 0.0), (0.3, 1.5, 0.1), (0.2, 0.4, -0.3), (0.7, 0.6, 0.1), POINTS[0], POINTS[3]]:
         xs = jnp.asarray(x, jnp.float32)
-
-        def total(x):
-            wi, dist, factor, ok = jax.vmap(lambda q: lights._sample_rectangle(row, x, q))(u)
-            pdf = lights._pdf_rectangle(row, x, x + wi[0] * dist[0])
-            return jnp.sum(wi) + jnp.sum(jnp.where(ok, dist * factor, 0.0)) + pdf
-
-        grad = jax.grad(total)(xs)
-        assert bool(jnp.all(jnp.isfinite(grad))), (x, grad)
-        assert bool(jnp.all(jnp.isfinite(jax.jacfwd(total)(xs)))), x
+        assert bool(jnp.all(jnp.isfinite(reverse(xs)))), (x, reverse(xs))
+        assert bool(jnp.all(jnp.isfinite(forward(xs)))), x
 
 
 def test_the_scene_file_takes_solid_angle_sampling_for_rectangles_only(tmp_path):
