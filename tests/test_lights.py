@@ -163,6 +163,7 @@ def test_forward_and_reverse_derivatives_through_solid_angle_sampling_match_cent
     leaves out the sampled point's dependence on the shading point is 75% off."""
 
     import jaxrt
+    from jaxrt.params import apply
 
     cam = jaxrt.Camera(position=(0.0, 1.0, 1.6), look_at=(0.0, 0.0, 0.0), fov=40.0, width=10, height=10)
     scene = jaxrt.Scene(
@@ -176,11 +177,7 @@ def test_forward_and_reverse_derivatives_through_solid_angle_sampling_match_cent
     x0 = tuple(jnp.asarray(p.get(c.arrays, c.camera), jnp.float32) for p in params)
     options = jaxrt.RenderOptions(spp=4, tile_size=10, batch=64, max_depth=1, light_samples=2, sampler="stratified")
 
-    def render_at(xs):
-        arrays, camera = c.arrays, c.camera
-        for p, x in zip(params, xs):
-            arrays, camera = p.set(arrays, camera, x)
-        return jaxrt.render(arrays, camera, key, options)
+    render_at = lambda xs: jaxrt.render(*apply(params, c.arrays, c.camera, xs), key, options)
 
     jvp = jax.jit(lambda xs, ts: jax.jvp(render_at, (xs,), (ts,)))
     zeros = tuple(jnp.zeros_like(x) for x in x0)
