@@ -147,7 +147,7 @@ class _SphericalRectangle(NamedTuple):
 def _spherical_rectangle(row, x) -> _SphericalRectangle:
     corner, eu, ev, n = row[:3], row[3:6], row[6:9], row[9:12]
     lu, lv = safe_sqrt(jnp.dot(eu, eu)), safe_sqrt(jnp.dot(ev, ev))
-    ax, ay = _safe_div(eu, lu), _safe_div(ev, lv)
+    ax, ay = normalize(eu), normalize(ev)  # edges are nonzero (the scene checks them)
     d = corner - x
     z0 = jnp.dot(d, n)
     # the light emits along n, so x sees it from the side z0 < 0; elsewhere a unit square one
