@@ -276,28 +276,7 @@ SLOW = {
 }
 
 
-# Seconds each module took in one of the three workers (summed over its tests) in a full run on
-# 2026-12-21 on the 2-core EPYC. `--dist loadfile` hands modules out in the collection's order
-# (`--no-loadscope-reorder` in pyproject.toml: xdist's own order is by the number of tests, which
-# put test_scene.py's 69 tests of 3 s first). Heaviest first, the short ones fill the end:
-# simulated on that run's times, 926 s for the slowest worker against 1065 s in xdist's order
-# (925 s is a perfect split). Only the order depends on these; a module missing here runs last,
-# so re-measure (`python experiments/suite_compile_stats.py`) when a module grows.
-MODULE_SECONDS = {
-    "test_accel.py": 403, "test_spatial.py": 217, "test_render.py": 213, "test_mitsuba_xml.py": 211,
-    "test_distributed.py": 179, "test_instancing.py": 160, "test_sweep.py": 134, "test_beam.py": 119,
-    "test_stability.py": 115, "test_reverse.py": 110, "test_path.py": 108, "test_processes.py": 100,
-    "test_fit.py": 96, "test_pins.py": 96, "test_volumes.py": 92, "test_disk.py": 74, "test_lights.py": 64,
-    "test_sampling.py": 61, "test_environment.py": 51, "test_fit_failures.py": 40, "test_signals.py": 36,
-    "test_variance.py": 28, "test_aovs.py": 15, "test_auto.py": 10, "test_compile_cache.py": 9,
-    "test_reference.py": 9, "test_geometry.py": 8, "test_materials.py": 6, "test_cli_faults.py": 6,
-    "test_scene.py": 3, "test_properties.py": 2, "test_fit_statistics.py": 1,
-}
-
-
 def pytest_collection_modifyitems(config, items):
-    # heaviest module first; a stable sort, so each module's tests keep their order
-    items.sort(key=lambda item: -MODULE_SECONDS.get(os.path.basename(str(item.fspath)), 0))
     wanted = {f"tests/{module}::{name}" for module, names in SLOW.items() for name in names}
     collected = {item.nodeid for item in items}
     modules = {item.nodeid.split("::")[0] for item in items}
