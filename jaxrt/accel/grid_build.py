@@ -42,15 +42,21 @@ def grid_resolution(lo, hi, n_prims: int, density: float = 2.0, max_resolution: 
 
 
 def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, g_lo, size, res,
-                  chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+                  chunk: int = 1 << 20, group=None):
     """(cell index (x fastest), primitive id) for every cell of the grid `g_lo + ijk * size` (`res`
     cells per axis) that primitive `ids[j]` (bounds `lo[j]`, `hi[j]`) overlaps; sorted by cell, then id.
 
     Candidates come from the bounding-box cell ranges; static primitives are then tested exactly
     (their kind's `box_overlap`; `first_ids`: where each kind's global ids start), moving ones are
-    kept in every cell of their whole-motion box."""
+    kept in every cell of their whole-motion box.
+
+    With `group` (one label per entry of `ids`), `g_lo`, `size` and `res` may be given per entry
+    ((len(ids), 3)): the grids of many nodes at once, each entry in its node's grid, as the same
+    arithmetic one node at a time gives. Then (group, cell, id), sorted by group, cell and id."""
     ids = np.asarray(ids, np.int64)
     res = np.asarray(res, np.int64)
+    g_lo, size = np.asarray(g_lo, np.float64), np.asarray(size, np.float64)
+    per_entry = g_lo.ndim == 2  # (n, 3): indexed by the candidate's entry below
     # candidate cells by the bounds padded as much as the cells are below: a box ending exactly on
     # a cell boundary must reach the cell beyond it (measured: rays aimed at icosphere vertices on
     # cell corners went through the grid untouched, 24 in 10^5, before the padding)
@@ -62,7 +68,7 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
     count = np.prod(span, axis=1) if len(ids) else np.zeros(0, np.int64)
     starts = np.cumsum(np.r_[0, count])
     moving = np.any(rows[:, :9] != rows[:, 9:18], axis=1) if rows.shape[1] >= 18 else None
-    cells, prims = [], []
+    cells, prims, groups = [], [], []
     for c0 in range(0, int(starts[-1]), chunk):
         c1 = min(c0 + chunk, int(starts[-1]))
         k = np.arange(c0, c1)
@@ -70,8 +76,9 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
         local = k - starts[j]
         sx, sy = span[j, 0], span[j, 1]
         ijk = np.stack([i0[j, 0] + local % sx, i0[j, 1] + (local // sx) % sy, i0[j, 2] + local // (sx * sy)], axis=1)
-        center = g_lo + (ijk + 0.5) * size
-        half = 0.5 * size * (1 + 1e-5) + 1e-7 * np.abs(center).max(axis=1, keepdims=True)
+        c_lo, c_size, c_res = (g_lo[j], size[j], res[j]) if per_entry else (g_lo, size, res)
+        center = c_lo + (ijk + 0.5) * c_size
+        half = 0.5 * c_size * (1 + 1e-5) + 1e-7 * np.abs(center).max(axis=1, keepdims=True)
         p = ids[j]
         keep = np.ones(len(p), bool)
         still = np.ones(len(p), bool) if moving is None else ~moving[p]
@@ -79,12 +86,18 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
             mine &= still
             if mine.any():
                 keep[mine] = shape.box_overlap(rows[p[mine], :9].astype(np.float64), center[mine], half[mine])
-        cells.append(ijk[keep, 0] + res[0] * (ijk[keep, 1] + res[1] * ijk[keep, 2]))
+        c_res = c_res[keep] if per_entry else c_res[None]
+        cells.append(ijk[keep, 0] + c_res[:, 0] * (ijk[keep, 1] + c_res[:, 1] * ijk[keep, 2]))
         prims.append(p[keep])
+        groups.append(np.zeros(0, np.int64) if group is None else np.asarray(group, np.int64)[j[keep]])
     cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)
     prim = np.concatenate(prims) if prims else np.zeros(0, np.int64)
-    order = np.lexsort((prim, cell))
-    return cell[order], prim[order]
+    if group is None:
+        order = np.lexsort((prim, cell))
+        return cell[order], prim[order]
+    labels = np.concatenate(groups) if groups else np.zeros(0, np.int64)
+    order = np.lexsort((prim, cell, labels))
+    return labels[order], cell[order], prim[order]
 
 
 def build_grid(rows: np.ndarray, first_ids, lo: np.ndarray, hi: np.ndarray, *, density: float = 2.0,

@@ -172,15 +172,37 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
     plans = []  # per node, in breadth-first order: ("leaf", ids) or ("grid", lo, size, res, own, table, children)
     queue = deque([(np.arange(prims.count), *_scene_box(prims), 0)])
     pushed = 1
+    divisions, level = {}, -1  # the grid and overlaps of each node of `level` that may divide, by its index
+
+    def divide_level(nodes):
+        """Each node's grid and (cell, primitive) overlaps, the whole level in one `cell_overlaps`
+        call (one per node was most of an octree's build: numpy's cost per call on small arrays)."""
+        grids = {}
+        for index, (ids, lo, hi, depth) in nodes:
+            if len(ids) > max_leaf_size and depth < max_depth:
+                res = np.asarray(resolution(lo, hi, len(ids), depth), np.int64)
+                size = (hi - lo) / res
+                grids[index] = (lo, np.where(size > 0, size, 1.0), res, ids)
+        if not grids:
+            return {}
+        n = [len(g[3]) for g in grids.values()]
+        ids = np.concatenate([g[3] for g in grids.values()])
+        per = lambda k: np.repeat(np.stack([g[k] for g in grids.values()]), n, axis=0)
+        group, cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], per(0), per(1), per(2),
+                                          group=np.repeat(np.array(list(grids)), n))
+        bounds = np.searchsorted(group, np.array(list(grids)), side="left"), np.searchsorted(group, np.array(list(grids)), side="right")
+        return {index: (g[2], g[1], cell[a:b], prim[a:b]) for (index, g), a, b in zip(grids.items(), *bounds)}
+
     while queue:
+        index = len(plans)
         ids, lo, hi, depth = queue.popleft()
+        if depth != level:  # the queue now holds exactly this level's nodes (breadth first)
+            level = depth
+            divisions = divide_level([(index, (ids, lo, hi, depth))] + [(index + 1 + k, node) for k, node in enumerate(queue)])
         if len(ids) <= max_leaf_size or depth >= max_depth:
             plans.append(("leaf", ids))
             continue
-        res = np.asarray(resolution(lo, hi, len(ids), depth), np.int64)
-        size = (hi - lo) / res
-        size = np.where(size > 0, size, 1.0)
-        cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], lo, size, res)
+        res, size, cell, prim = divisions.pop(index)
         own = np.zeros(0, np.int64)
         if keep_at_intermediate:
             spread = np.bincount(prim, minlength=prims.count)[prim] >= keep_min_cells
@@ -211,28 +233,31 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
             writer.leaf(plans[index][1])
             return 0
         _, lo, size, res, own, t, children = plans[index]
+        t = t.tolist()  # Python ints: this recursion visits every cell, and numpy's cost per element
+        nx, ny = int(res[0]), int(res[1])  # access was most of what remained of an octree's build
 
         def region(r0, r1, own_ids) -> int:
             """The cells r0 <= ijk < r1 as a balanced tree of their boundary planes (`own_ids` only at the top)."""
             (x0, y0, z0), (x1, y1, z1) = r0, r1
-            count = (t[z1, y1, x1] - t[z0, y1, x1] - t[z1, y0, x1] - t[z1, y1, x0] + t[z0, y0, x1] + t[z0, y1, x0]
-                     + t[z1, y0, x0] - t[z0, y0, x0])
+            count = (t[z1][y1][x1] - t[z0][y1][x1] - t[z1][y0][x1] - t[z1][y1][x0] + t[z0][y0][x1] + t[z0][y1][x0]
+                     + t[z1][y0][x0] - t[z0][y0][x0])
             if len(own_ids) == 0 and count == 0:
                 writer.leaf([])
                 return 0
-            if np.all(r1 - r0 == 1):
-                return emit(children[int(x0 + res[0] * (y0 + res[1] * z0))])
-            axis = int(np.argmax(r1 - r0))
+            extent = (x1 - x0, y1 - y0, z1 - z0)
+            if extent == (1, 1, 1):
+                return emit(children[x0 + nx * (y0 + ny * z0)])
+            axis = extent.index(max(extent))  # the first longest axis, as np.argmax
             mid = (r0[axis] + r1[axis]) // 2
             me = writer.split(AXES[axis], np.float32(lo[axis] + mid * size[axis]), own_ids)
-            r1_b, r0_a = r1.copy(), r0.copy()
+            r1_b, r0_a = list(r1), list(r0)
             r1_b[axis] = r0_a[axis] = mid
             d0 = region(r0, r1_b, ())
             writer.above(me)
             d1 = region(r0_a, r1, ())
             return 1 + max(d0, d1)
 
-        return region(np.zeros(3, np.int64), res, own)
+        return region([0, 0, 0], [int(r) for r in res], own)
 
     return writer.finish(emit(0))
 
