@@ -137,31 +137,28 @@ def _region_boxes(tree, lo, hi):
 
 
 def test_overlaps_of_many_nodes_at_once_are_each_nodes_own(rng):
-    """`cell_overlaps` over a whole level (the adaptive builds' one call per level: per-entry grids
+    """`overlaps_by_node` (the adaptive builds' one `cell_overlaps` call per level: per-entry grids
     and node labels) gives every node exactly the (cell, primitive) pairs of its own call: random
     node boxes and grids over a soup with moving primitives and disks. A pair of another node's
     grid, or the cell index of another node's resolution, fails it."""
     from jaxrt.accel.grid_build import cell_overlaps
+    from jaxrt.accel.spatial_build import overlaps_by_node
 
     start, end = moving_soup(rng, 200, 20, 20)
     prims = pack_shapes(start, end)
     plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
-    nodes = []
-    for _ in range(12):
+    nodes = {}
+    for k in range(12):
         lo = rng.uniform(-1.2, 0.2, 3)
         hi = lo + rng.uniform(0.3, 1.5, 3)
         ids = np.nonzero(np.all((plo <= hi) & (phi >= lo), axis=1))[0]
-        nodes.append((ids, lo, (hi - lo) / (res := rng.integers(1, 5, 3)), res))
-    n = [len(ids) for ids, *_ in nodes]
-    ids = np.concatenate([node[0] for node in nodes])
-    per = lambda k: np.repeat(np.stack([node[k] for node in nodes]), n, axis=0)
-    group, cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], per(1), per(2), per(3),
-                                      group=np.repeat(np.arange(len(nodes)), n))
-    assert len(cell) > 500
-    for k, (ids, lo, size, res) in enumerate(nodes):
+        nodes[3 * k + 1] = (ids, lo, (hi - lo) / (res := rng.integers(1, 5, 3)), res)
+    found = overlaps_by_node(prims, nodes)
+    assert sum(len(cell) for cell, _ in found.values()) > 500
+    for label, (ids, lo, size, res) in nodes.items():
         own_cell, own_prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], lo, size, res)
-        np.testing.assert_array_equal(cell[group == k], own_cell)
-        np.testing.assert_array_equal(prim[group == k], own_prim)
+        np.testing.assert_array_equal(found[label][0], own_cell)
+        np.testing.assert_array_equal(found[label][1], own_prim)
 
 
 def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng):

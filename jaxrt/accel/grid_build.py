@@ -57,6 +57,7 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
     res = np.asarray(res, np.int64)
     g_lo, size = np.asarray(g_lo, np.float64), np.asarray(size, np.float64)
     per_entry = g_lo.ndim == 2  # (n, 3): indexed by the candidate's entry below
+    group = None if group is None else np.asarray(group, np.int64)
     # candidate cells by the bounds padded as much as the cells are below: a box ending exactly on
     # a cell boundary must reach the cell beyond it (measured: rays aimed at icosphere vertices on
     # cell corners went through the grid untouched, 24 in 10^5, before the padding)
@@ -89,7 +90,8 @@ def cell_overlaps(rows: np.ndarray, first_ids, ids: np.ndarray, lo: np.ndarray, 
         c_res = c_res[keep] if per_entry else c_res[None]
         cells.append(ijk[keep, 0] + c_res[:, 0] * (ijk[keep, 1] + c_res[:, 1] * ijk[keep, 2]))
         prims.append(p[keep])
-        groups.append(np.zeros(0, np.int64) if group is None else np.asarray(group, np.int64)[j[keep]])
+        if group is not None:
+            groups.append(group[j[keep]])
     cell = np.concatenate(cells) if cells else np.zeros(0, np.int64)
     prim = np.concatenate(prims) if prims else np.zeros(0, np.int64)
     if group is None:

@@ -159,6 +159,23 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
 # ------------------------------------------------------------------------------- octree, nested grids
 
 
+def overlaps_by_node(prims: PrimitiveRows, grids: dict) -> dict:
+    """{label: (cell, primitive id)} for nodes {label: (ids, lo, size, res)}, each node's pairs as
+    its own `cell_overlaps` call gives them, all in one call (one call per node was most of an
+    octree's build: numpy's cost per call on small arrays)."""
+    if not grids:
+        return {}
+    labels = np.array(list(grids))
+    n = [len(g[0]) for g in grids.values()]
+    ids = np.concatenate([g[0] for g in grids.values()])
+    per_entry = lambda k: np.repeat(np.stack([g[k] for g in grids.values()]), n, axis=0)
+    group, cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, prims.lo[ids].astype(np.float64),
+                                      prims.hi[ids].astype(np.float64), per_entry(1), per_entry(2), per_entry(3),
+                                      group=np.repeat(labels, n))
+    starts, ends = np.searchsorted(group, labels, side="left"), np.searchsorted(group, labels, side="right")
+    return {int(label): (cell[a:b], prim[a:b]) for label, a, b in zip(labels, starts, ends)}
+
+
 def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: int, keep_at_intermediate: bool,
               keep_min_cells: int, max_storage: float) -> TreeArrays:
     """A tree of grids: `resolution(lo, hi, n, depth)` gives a node's cells per axis. Decided
@@ -167,31 +184,23 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
     writer = NodeWriter()
     if prims.count == 0:
         return writer.finish(0)
-    plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
     budget = max_storage * prims.count - prims.count  # references that dividing may still add
     plans = []  # per node, in breadth-first order: ("leaf", ids) or ("grid", lo, size, res, own, table, children)
     queue = deque([(np.arange(prims.count), *_scene_box(prims), 0)])
     pushed = 1
     divisions, level = {}, -1  # the grid and overlaps of each node of `level` that may divide, by its index
+    divides = lambda ids, depth: len(ids) > max_leaf_size and depth < max_depth
 
     def divide_level(nodes):
-        """Each node's grid and (cell, primitive) overlaps, the whole level in one `cell_overlaps`
-        call (one per node was most of an octree's build: numpy's cost per call on small arrays)."""
+        """(res, size, cell, primitive) of each node that may divide, the whole level at once."""
         grids = {}
         for index, (ids, lo, hi, depth) in nodes:
-            if len(ids) > max_leaf_size and depth < max_depth:
+            if divides(ids, depth):
                 res = np.asarray(resolution(lo, hi, len(ids), depth), np.int64)
                 size = (hi - lo) / res
-                grids[index] = (lo, np.where(size > 0, size, 1.0), res, ids)
-        if not grids:
-            return {}
-        n = [len(g[3]) for g in grids.values()]
-        ids = np.concatenate([g[3] for g in grids.values()])
-        per = lambda k: np.repeat(np.stack([g[k] for g in grids.values()]), n, axis=0)
-        group, cell, prim = cell_overlaps(prims.rows, prims.first_ids, ids, plo[ids], phi[ids], per(0), per(1), per(2),
-                                          group=np.repeat(np.array(list(grids)), n))
-        bounds = np.searchsorted(group, np.array(list(grids)), side="left"), np.searchsorted(group, np.array(list(grids)), side="right")
-        return {index: (g[2], g[1], cell[a:b], prim[a:b]) for (index, g), a, b in zip(grids.items(), *bounds)}
+                grids[index] = (ids, lo, np.where(size > 0, size, 1.0), res)
+        found = overlaps_by_node(prims, grids)
+        return {index: (res, size, *found[index]) for index, (_, _, size, res) in grids.items()}
 
     while queue:
         index = len(plans)
@@ -199,7 +208,7 @@ def _adaptive(prims: PrimitiveRows, resolution, max_leaf_size: int, max_depth: i
         if depth != level:  # the queue now holds exactly this level's nodes (breadth first)
             level = depth
             divisions = divide_level([(index, (ids, lo, hi, depth))] + [(index + 1 + k, node) for k, node in enumerate(queue)])
-        if len(ids) <= max_leaf_size or depth >= max_depth:
+        if not divides(ids, depth):
             plans.append(("leaf", ids))
             continue
         res, size, cell, prim = divisions.pop(index)
