@@ -161,6 +161,48 @@ def test_overlaps_of_many_nodes_at_once_are_each_nodes_own(rng):
         np.testing.assert_array_equal(found[label][1], own_prim)
 
 
+def test_kdtree_splits_are_each_nodes_cheapest_plane_and_partition_it(rng):
+    """The k-d build decides a depth's nodes together (segmented counts over all of them); here each
+    node is checked on its own, walking the tree from the root: its primitives (followed down by
+    the partition rule: below if lo < s, above if hi > s, both if lying in the plane), a leaf's
+    list exactly them in order, and a split's plane the first cheapest of the SAH cost recomputed
+    per candidate plane with plain comparisons. Fails on a count off by one at equal bounds (the
+    grid-aligned soup has many) or on another node's primitives counted in."""
+    tri = np.floor(rng.uniform(-4, 4, (150, 1, 3))) + np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    for prims in (soup(rng, 120, 10, 10), pack_primitives(tri.astype(np.float32), np.zeros((0, 4)))):
+        tree = build_kdtree(prims, max_leaf_size=2)
+        plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
+        first, count, leaf = _leaves(tree)
+        splits = 0
+        todo = [(0, np.arange(prims.count), plo.min(axis=0), phi.max(axis=0))]
+        while todo:
+            i, ids, lo, hi = todo.pop()
+            if leaf[i]:
+                np.testing.assert_array_equal(tree.refs[first[i]:first[i] + count[i]], ids)
+                continue
+            axis, s = int(np.argmax(tree.nodes[i, :3])), float(tree.nodes[i, 3])
+            ext = hi - lo
+            total = ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0]
+            a_lo, a_hi = np.clip(plo[ids], lo, hi), np.clip(phi[ids], lo, hi)
+            cand = np.concatenate([a_lo, a_hi])  # (candidate, axis) rows, the order the build breaks ties in
+            below = (a_lo[None] < cand[:, None]).sum(axis=1)  # per node, by plain comparison
+            above = (a_hi[None] > cand[:, None]).sum(axis=1)
+            a, b = (np.arange(3) + 1) % 3, (np.arange(3) + 2) % 3
+            sa_b = ext[a] * ext[b] + (cand - lo) * (ext[a] + ext[b])
+            sa_a = ext[a] * ext[b] + (hi - cand) * (ext[a] + ext[b])
+            bonus = np.where((below == 0) | (above == 0), 0.5, 0.0)
+            cost = np.where((cand > lo) & (cand < hi), 1.0 + 80.0 * (1 - bonus) * (sa_b * below + sa_a * above) / total, np.inf)
+            k, best_axis = np.unravel_index(np.argmin(cost), cost.shape)  # the first of the least
+            assert np.isfinite(cost[k, best_axis]) and (best_axis, cand[k, best_axis]) == (axis, s), (i, axis, s)
+            splits += 1
+            flat = (plo[ids, axis] == s) & (phi[ids, axis] == s)
+            hi_b, lo_a = hi.copy(), lo.copy()
+            hi_b[axis] = lo_a[axis] = s
+            far = tree.nodes[i, 4:5].view(np.int32)[0]
+            todo += [(i + 1, ids[(plo[ids, axis] < s) | flat], lo, hi_b), (far, ids[(phi[ids, axis] > s) | flat], lo_a, hi)]
+        assert splits > 20
+
+
 def test_builds_cover_every_primitive_where_it_lies_and_respect_their_limits(rng):
     """Every primitive is listed in every leaf region its bounds overlap (or at an ancestor that
     keeps it); leaves hold at most max_leaf_size unless a limit stopped the division; the BSP's

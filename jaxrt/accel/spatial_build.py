@@ -91,69 +91,148 @@ def _area(ext) -> float:
 # ------------------------------------------------------------------------------------------- k-d tree
 
 
+def _ordered_keys(values: np.ndarray) -> np.ndarray:
+    """int64 keys in the order of `values` (float64 holding float32 values: the builds' bounds and
+    planes are), equal where the values are equal (-0 and +0 alike): float32 bits made monotone."""
+    bits = (values.astype(np.float32) + np.float32(0)).view(np.uint32).astype(np.int64)  # + 0: -0 -> +0
+    return np.where(bits >= 1 << 31, (1 << 32) - 1 - bits, bits + (1 << 31))
+
+
+def _segment_counts(keys, node, n_nodes, probes, probe_node, side):
+    """For each probe (a key and its node): how many of its node's `keys` lie below it (side
+    "left": strictly; "right": at or below), by one search in (node, key) pairs sorted together."""
+    pairs = np.sort((node << 32) | keys)
+    first = np.searchsorted(pairs, np.arange(n_nodes, dtype=np.int64) << 32, side="left")  # the node's first pair
+    return np.searchsorted(pairs, (probe_node << 32) | probes, side=side) - first[probe_node]
+
+
 def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersection_cost: float = 80.0,
                  empty_bonus: float = 0.5, max_leaf_size: int = 1, max_depth: int | None = None) -> TreeArrays:
-    writer = NodeWriter()
+    """The nodes of a depth are decided together (one `best_splits` over all of them: each node's
+    own search was a numpy call on small arrays, 32,770 of them for spot.obj), then written depth
+    first, the below child after its parent, as one node's recursion wrote them."""
     n = prims.count
     if n == 0:
-        return writer.finish(0)
+        return NodeWriter().finish(0)
     if max_depth is None:
         max_depth = int(round(8 + 1.3 * math.log2(n)))
     plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
+    other = np.array([[1, 2], [0, 2], [0, 1]])
 
-    def best_split(ids, lo, hi):
-        """(cost, axis, position) of the cheapest plane among the primitives' clipped bounds, all axes at once."""
+    def best_splits(ids, node, counts, lo, hi):
+        """Per node (its `ids` a run of the concatenated `ids`; `node` the run of each id): (cost,
+        axis, position) of the cheapest plane among its primitives' clipped bounds, all axes at
+        once; (inf, -1, 0) where no plane lies inside the node."""
+        m = len(counts)
         ext = hi - lo
-        total = _area(ext)
-        if total <= 0:
-            return np.inf, -1, 0.0
-        a_lo, a_hi = np.clip(plo[ids], lo, hi), np.clip(phi[ids], lo, hi)
-        cand = np.concatenate([a_lo, a_hi])  # (2n, 3) candidate planes per axis
-        if len(ids) <= 64:  # small nodes: one broadcast comparison beats per-axis sorting
-            n_below = (a_lo[None] < cand[:, None]).sum(axis=1)  # lo < s
-            n_above = (a_hi[None] > cand[:, None]).sum(axis=1)  # hi > s
-        else:
-            n_below = np.stack([np.searchsorted(np.sort(a_lo[:, k]), cand[:, k], side="left") for k in range(3)], axis=1)
-            n_above = len(ids) - np.stack([np.searchsorted(np.sort(a_hi[:, k]), cand[:, k], side="right")
-                                           for k in range(3)], axis=1)
-        other = np.array([[1, 2], [0, 2], [0, 1]])
-        cross, perimeter = ext[other[:, 0]] * ext[other[:, 1]], ext[other[:, 0]] + ext[other[:, 1]]
-        sa_below = cross + (cand - lo) * perimeter
-        sa_above = cross + (hi - cand) * perimeter
+        total = ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0]
+        a_lo, a_hi = np.clip(plo[ids], lo[node], hi[node]), np.clip(phi[ids], lo[node], hi[node])
+        # each node's candidates: its primitives' clipped lower bounds, then their upper bounds
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        at = np.arange(len(ids)) - first[node]
+        order = np.empty(2 * len(ids), np.int64)
+        order[2 * first[node] + at] = np.arange(len(ids))
+        order[2 * first[node] + counts[node] + at] = len(ids) + np.arange(len(ids))
+        cand = np.concatenate([a_lo, a_hi])[order]  # (2 ids, 3)
+        c_node = np.concatenate([node, node])[order]
+        if not np.array_equal(cand.astype(np.float32), cand):  # the keys below compare float32 values
+            raise AssertionError("build_kdtree: a bound or plane is not a float32 value")
+        k_lo, k_hi = _ordered_keys(a_lo), _ordered_keys(a_hi)
+        k_cand = np.concatenate([k_lo, k_hi])[order]
+        node64, c_node64 = node.astype(np.int64), c_node.astype(np.int64)
+        n_below = np.stack([_segment_counts(k_lo[:, k], node64, m, k_cand[:, k], c_node64, "left") for k in range(3)], axis=1)
+        n_above = counts[c_node][:, None] - np.stack(
+            [_segment_counts(k_hi[:, k], node64, m, k_cand[:, k], c_node64, "right") for k in range(3)], axis=1)
+        cross, perimeter = ext[:, other[:, 0]] * ext[:, other[:, 1]], ext[:, other[:, 0]] + ext[:, other[:, 1]]
+        lo_c, hi_c = lo[c_node], hi[c_node]
+        sa_below = cross[c_node] + (cand - lo_c) * perimeter[c_node]
+        sa_above = cross[c_node] + (hi_c - cand) * perimeter[c_node]
         bonus = np.where((n_below == 0) | (n_above == 0), empty_bonus, 0.0)
-        cost = traversal_cost + intersection_cost * (1 - bonus) * (sa_below * n_below + sa_above * n_above) / total
-        cost = np.where((cand > lo) & (cand < hi), cost, np.inf)
-        k, axis = np.unravel_index(int(np.argmin(cost)), cost.shape)
-        if not np.isfinite(cost[k, axis]):
-            return np.inf, -1, 0.0
-        return float(cost[k, axis]), int(axis), float(cand[k, axis])
+        cost = traversal_cost + intersection_cost * (1 - bonus) * (sa_below * n_below + sa_above * n_above) / total[c_node][:, None]
+        cost = np.where((cand > lo_c) & (cand < hi_c), cost, np.inf).reshape(-1)  # node, candidate, axis
+        # each node's first least cost in (candidate, axis) order, as np.argmin over its own (2n, 3)
+        least = np.minimum.reduceat(cost, 6 * first)
+        flat_node = np.repeat(np.arange(m), 6 * counts)
+        hits = np.flatnonzero(cost == least[flat_node])
+        _, where = np.unique(flat_node[hits], return_index=True)
+        best = hits[where]  # every node has one: its least value occurs in it
+        ok = np.isfinite(least) & (total > 0)
+        axis = np.where(ok, best % 3, -1)
+        return np.where(ok, least, np.inf), axis, cand.reshape(-1)[best]
 
-    def node(ids, lo, hi, depth, bad_refines) -> int:
-        if len(ids) <= max_leaf_size or depth >= max_depth:
-            writer.leaf(ids)
-            return 0
-        cost, axis, s = best_split(ids, lo, hi)
-        leaf_cost = intersection_cost * len(ids)
-        if cost > leaf_cost:
-            bad_refines += 1
-        if axis < 0 or (cost > 4 * leaf_cost and len(ids) < 16) or bad_refines == 3:
-            writer.leaf(ids)
-            return 0
+    # A node: ("leaf", ids) or ("split", axis, plane, below, above); decided a depth at a time.
+    tree: list = [None]
+    box_lo, box_hi = _scene_box(prims)
+    level = dict(ids=np.arange(n), counts=np.array([n]), lo=box_lo[None], hi=box_hi[None],
+                 bad=np.zeros(1, np.int64), index=np.zeros(1, np.int64))
+    depth = 0  # ends as the deepest leaf's depth: the tree's depth in binary nodes
+    while True:
+        ids, counts, lo, hi, bad, index = (level[k] for k in ("ids", "counts", "lo", "hi", "bad", "index"))
+        node = np.repeat(np.arange(len(counts)), counts)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        can = (counts > max_leaf_size) & (depth < max_depth) & (counts > 0)  # empty nodes are leaves whatever the limit
+        cost, axis, plane = np.full(len(counts), np.inf), np.full(len(counts), -1), np.zeros(len(counts))
+        if can.any():
+            mine = can[node]
+            sub = np.flatnonzero(can)
+            renum = np.cumsum(can) - 1
+            c, a, s = best_splits(ids[mine], renum[node[mine]], counts[sub], lo[sub], hi[sub])
+            cost[sub], axis[sub], plane[sub] = c, a, s
+        leaf_cost = intersection_cost * counts
+        bad = bad + (can & (cost > leaf_cost))
+        split = can & ~((axis < 0) | ((cost > 4 * leaf_cost) & (counts < 16)) | (bad == 3))
+        for j in np.flatnonzero(~split):
+            tree[index[j]] = ("leaf", ids[first[j]:first[j] + counts[j]])
+        if not split.any():
+            break
         # a primitive lying in the plane goes to both sides (with strict comparisons it went to none)
-        flat = (plo[ids, axis] == s) & (phi[ids, axis] == s)
-        below, above = ids[(plo[ids, axis] < s) | flat], ids[(phi[ids, axis] > s) | flat]
-        s32 = np.float32(s)  # the plane as traced; bounds are float32, so s is exactly a bound value
-        me = writer.split(AXES[axis], s32)
-        hi_b, lo_a = hi.copy(), lo.copy()
-        hi_b[axis] = lo_a[axis] = s
-        d0 = node(below, lo, hi_b, depth + 1, bad_refines)
-        writer.above(me)
-        d1 = node(above, lo_a, hi, depth + 1, bad_refines)
-        return 1 + max(d0, d1)
+        on = split[node]
+        e_ids, e_node = ids[on], node[on]
+        e_axis, e_plane = axis[e_node], plane[e_node]
+        p_lo, p_hi = plo[e_ids, e_axis], phi[e_ids, e_axis]
+        flat = (p_lo == e_plane) & (p_hi == e_plane)
+        below, above = (p_lo < e_plane) | flat, (p_hi > e_plane) | flat
+        js = np.flatnonzero(split)
+        children = len(tree) + np.arange(2 * len(js))
+        tree.extend([None] * (2 * len(js)))
+        for q, j in enumerate(js):
+            tree[index[j]] = ("split", int(axis[j]), float(plane[j]), children[q], children[len(js) + q])
+        renum = np.cumsum(split) - 1
+        hi_b, lo_a = hi[js].copy(), lo[js].copy()
+        hi_b[np.arange(len(js)), axis[js]] = plane[js]
+        lo_a[np.arange(len(js)), axis[js]] = plane[js]
+        level = dict(ids=np.concatenate([e_ids[below], e_ids[above]]),
+                     counts=np.concatenate([np.bincount(renum[e_node[below]], minlength=len(js)),
+                                            np.bincount(renum[e_node[above]], minlength=len(js))]),
+                     lo=np.concatenate([lo[js], lo_a]), hi=np.concatenate([hi_b, hi[js]]),
+                     bad=np.concatenate([bad[js], bad[js]]), index=children)
+        depth += 1
 
-    lo, hi = _scene_box(prims)
-    depth = node(np.arange(n), lo, hi, 0, 0)
-    return writer.finish(depth)
+    # depth first, the below subtree right after its parent: as one node's recursion wrote them
+    order, stack = [], [0]
+    while stack:
+        i = stack.pop()
+        order.append(i)
+        if tree[i][0] == "split":
+            stack += [tree[i][4], tree[i][3]]  # below is popped first
+    row_of = np.empty(len(tree), np.int64)
+    row_of[order] = np.arange(len(order))
+    rows = np.zeros((len(order), NODE_WIDTH), np.float32)
+    ints = np.full((len(order), 3), -1, np.int32)  # far child, own-list first, own-list count
+    lists = []
+    for r, i in enumerate(order):
+        if tree[i][0] == "split":
+            _, a, s, _, above = tree[i]
+            rows[r, a] = 1.0
+            rows[r, 3] = s  # the plane as traced; bounds are float32, so it is exactly a bound value
+            ints[r, 0], ints[r, 2] = row_of[above], 0
+        else:
+            lists.append(tree[i][1])
+            ints[r, 2] = len(tree[i][1])
+    ints[:, 1] = np.concatenate([[0], np.cumsum(ints[:, 2])[:-1]])
+    rows[:, 4:7] = ints.view(np.float32)
+    refs = np.concatenate(lists).astype(np.int32) if ints[:, 2].sum() else np.full(1, -1, np.int32)
+    return TreeArrays(rows, refs, depth)
 
 
 # ------------------------------------------------------------------------------- octree, nested grids
