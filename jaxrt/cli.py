@@ -107,6 +107,7 @@ BENCH_STUDIES = {
     "instancing": "herds of 10-900 placements of a mesh, flattened against shared: build memory and time, render (~5 min)",
     "beams": "beam tracing with analytic coverage against supersampling at equal time, three lightings (~10 min)",
     "vs_mitsuba": "jaxrt and Mitsuba 3 side by side: RMSE against time, time to equal RMSE (~9 min; needs mitsuba)",
+    "sample_floor": "jaxrt and Mitsuba 3 on the Cornell box and on its floor alone: what a sample costs beside its triangle tests (~2 min; needs mitsuba)",
 }
 
 

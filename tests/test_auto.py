@@ -154,7 +154,7 @@ def test_auto_schedule_takes_the_wavefront_for_queued_structures_only():
 
     from jaxrt import wavefront
 
-    # the default scene without its mesh (the k-d tree's build of it takes 18 s): mirror and glass
+    # the default scene without its mesh (the k-d tree's build of it took 18 s, 1.3 s since 2026-12-22): mirror and glass
     # remain, a ray tree of 31 rays at depth 5
     full = jaxrt.default_scene()
     scene = full.replace(shapes=tuple(s for s in full.shapes if not isinstance(s, jaxrt.Group)))
