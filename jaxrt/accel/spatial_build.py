@@ -84,10 +84,6 @@ def _scene_box(prims: PrimitiveRows):
     return prims.lo.min(axis=0).astype(np.float64), prims.hi.max(axis=0).astype(np.float64)
 
 
-def _area(ext) -> float:
-    return float(ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0])
-
-
 # ------------------------------------------------------------------------------------------- k-d tree
 
 
@@ -119,13 +115,12 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
     plo, phi = prims.lo.astype(np.float64), prims.hi.astype(np.float64)
     other = np.array([[1, 2], [0, 2], [0, 1]])
 
-    def best_splits(ids, node, counts, lo, hi):
-        """Per node (its `ids` a run of the concatenated `ids`; `node` the run of each id): (cost,
-        axis, position) of the cheapest plane among its primitives' clipped bounds, all axes at
-        once; (inf, -1, 0) where no plane lies inside the node."""
+    def best_splits(ids, node, counts, lo, hi, total):
+        """Per node (its `ids` a run of the concatenated `ids`; `node` the run of each id; `total`
+        its box's half surface area, positive): (cost, axis, position) of the cheapest plane among
+        its primitives' clipped bounds, all axes at once; (inf, -1, 0) where no plane lies inside."""
         m = len(counts)
         ext = hi - lo
-        total = ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0]
         a_lo, a_hi = np.clip(plo[ids], lo[node], hi[node]), np.clip(phi[ids], lo[node], hi[node])
         # each node's candidates: its primitives' clipped lower bounds, then their upper bounds
         first = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -156,7 +151,7 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
         hits = np.flatnonzero(cost == least[flat_node])
         _, where = np.unique(flat_node[hits], return_index=True)
         best = hits[where]  # every node has one: its least value occurs in it
-        ok = np.isfinite(least) & (total > 0)
+        ok = np.isfinite(least)
         axis = np.where(ok, best % 3, -1)
         return np.where(ok, least, np.inf), axis, cand.reshape(-1)[best]
 
@@ -170,13 +165,16 @@ def build_kdtree(prims: PrimitiveRows, *, traversal_cost: float = 1.0, intersect
         ids, counts, lo, hi, bad, index = (level[k] for k in ("ids", "counts", "lo", "hi", "bad", "index"))
         node = np.repeat(np.arange(len(counts)), counts)
         first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        can = (counts > max_leaf_size) & (depth < max_depth) & (counts > 0)  # empty nodes are leaves whatever the limit
+        ext = hi - lo
+        total = ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0]
+        # empty nodes are leaves whatever the limit, and so are boxes without area (no plane to cost)
+        can = (counts > max_leaf_size) & (depth < max_depth) & (counts > 0) & (total > 0)
         cost, axis, plane = np.full(len(counts), np.inf), np.full(len(counts), -1), np.zeros(len(counts))
         if can.any():
             mine = can[node]
             sub = np.flatnonzero(can)
             renum = np.cumsum(can) - 1
-            c, a, s = best_splits(ids[mine], renum[node[mine]], counts[sub], lo[sub], hi[sub])
+            c, a, s = best_splits(ids[mine], renum[node[mine]], counts[sub], lo[sub], hi[sub], total[sub])
             cost[sub], axis[sub], plane[sub] = c, a, s
         leaf_cost = intersection_cost * counts
         bad = bad + (can & (cost > leaf_cost))
